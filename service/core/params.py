@@ -1,0 +1,386 @@
+"""Actuator parameters, shaped after the PROTOCOL.md actuator description.
+
+The description published on ``plant/<aid>/info`` is the parameter set the
+estimator takes. :func:`actuator_from_description` validates it and builds the
+frozen dataclasses below; :meth:`ActuatorParams.to_description` writes it back.
+
+Geometry (PROTOCOL.md, paper eq. 2 generalised to unequal dead volumes)::
+
+    V_P(y) = V_P0 + S·y,  V_P0 = S·half_stroke + dead_volume_p
+    V_N(y) = V_N0 − S·y,  V_N0 = S·half_stroke + dead_volume_n
+
+With ``V0 = (V_P0 + V_N0)/2`` and ``y_c = (V_N0 − V_P0)/(2S)`` this is the
+paper's symmetric form in the shifted coordinate ``y − y_c``:
+``V_P = V0 + S(y − y_c)``, ``V_N = V0 − S(y − y_c)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ParameterError
+
+__all__ = [
+    "CylinderParams",
+    "GasParams",
+    "ValveTable",
+    "ValveParams",
+    "PositionSensorParams",
+    "ActuatorParams",
+    "actuator_from_description",
+    "AID_PATTERN",
+]
+
+AID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+SensorKind = Literal["incremental", "absolute"]
+FloatArray = NDArray[np.float64]
+
+
+def _positive(name: str, value: Any) -> float:
+    v = _finite(name, value)
+    if v <= 0.0:
+        raise ParameterError(f"{name} must be > 0, got {v!r}")
+    return v
+
+
+def _finite(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ParameterError(f"{name} must be a number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ParameterError(f"{name} must be finite, got {v!r}")
+    return v
+
+
+def _get(d: Mapping[str, Any], key: str, where: str) -> Any:
+    if not isinstance(d, Mapping):
+        raise ParameterError(f"{where} must be an object, got {type(d).__name__}")
+    if key not in d:
+        raise ParameterError(f"{where}.{key} is missing")
+    return d[key]
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    """Cylinder geometry and the stated breakaway-force lower bound.
+
+    Parameters
+    ----------
+    piston_area_m2 : float, m²
+        Effective piston area S (paper Table 1).
+    half_stroke_m : float, m
+        y ranges over [−half_stroke, +half_stroke].
+    dead_volume_p_m3, dead_volume_n_m3 : float, m³
+        Dead volume of each side at its end of stroke (ports and tubing included).
+    static_friction_min_n : float, N
+        Lower bound of the breakaway force; |ΔF_pneu| is kept below it (eq. 23).
+    """
+
+    piston_area_m2: float
+    half_stroke_m: float
+    dead_volume_p_m3: float
+    dead_volume_n_m3: float
+    static_friction_min_n: float
+
+    def __post_init__(self) -> None:
+        _positive("cylinder.piston_area_m2", self.piston_area_m2)
+        _positive("cylinder.half_stroke_m", self.half_stroke_m)
+        _positive("cylinder.dead_volume_p_m3", self.dead_volume_p_m3)
+        _positive("cylinder.dead_volume_n_m3", self.dead_volume_n_m3)
+        _positive("cylinder.static_friction_min_n", self.static_friction_min_n)
+
+    @property
+    def v_p0(self) -> float:
+        """V_P at y = 0, m³."""
+        return self.piston_area_m2 * self.half_stroke_m + self.dead_volume_p_m3
+
+    @property
+    def v_n0(self) -> float:
+        """V_N at y = 0, m³."""
+        return self.piston_area_m2 * self.half_stroke_m + self.dead_volume_n_m3
+
+    @property
+    def v0(self) -> float:
+        """The paper's half volume V0 (mean of V_P0 and V_N0), m³ (eq. 3)."""
+        return 0.5 * (self.v_p0 + self.v_n0)
+
+    @property
+    def y_centre(self) -> float:
+        """y_c where V_P = V_N; 0 for equal dead volumes, m."""
+        return (self.v_n0 - self.v_p0) / (2.0 * self.piston_area_m2)
+
+    @property
+    def half_length(self) -> float:
+        """The paper's l/2 = V0/S (eq. 3), m; > half_stroke + |y_c|."""
+        return self.v0 / self.piston_area_m2
+
+    def volumes(self, y: float) -> tuple[float, float]:
+        """Chamber volumes (V_P(y), V_N(y)), m³ (eq. 2)."""
+        s = self.piston_area_m2
+        return self.v_p0 + s * y, self.v_n0 - s * y
+
+
+@dataclass(frozen=True)
+class GasParams:
+    """The observer's gas model: polytropic index k, gas constant r, supply temperature T."""
+
+    polytropic_k: float = 1.2
+    r_j_per_kg_k: float = 287.0
+    supply_temperature_k: float = 293.15
+
+    def __post_init__(self) -> None:
+        k = _positive("gas.polytropic_k", self.polytropic_k)
+        if not 1.0 <= k <= 1.67:
+            raise ParameterError(f"gas.polytropic_k must lie in [1, 1.67], got {k}")
+        _positive("gas.r_j_per_kg_k", self.r_j_per_kg_k)
+        t = _positive("gas.supply_temperature_k", self.supply_temperature_k)
+        if not 150.0 <= t <= 500.0:
+            raise ParameterError(f"gas.supply_temperature_k out of range [150, 500] K: {t}")
+
+    @property
+    def krt(self) -> float:
+        """k·r·T, J/kg."""
+        return self.polytropic_k * self.r_j_per_kg_k * self.supply_temperature_k
+
+
+def _strictly_increasing(name: str, values: Sequence[float] | FloatArray) -> FloatArray:
+    try:
+        a = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(f"{name} must be a list of numbers") from exc
+    if a.ndim != 1 or a.size < 2:
+        raise ParameterError(f"{name} must be a list of at least 2 numbers")
+    if not np.all(np.isfinite(a)):
+        raise ParameterError(f"{name} contains a non-finite value")
+    if not np.all(np.diff(a) > 0):
+        raise ParameterError(f"{name} must be strictly increasing")
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class ValveTable:
+    """Measured steady-state valve characteristic (paper §2.3).
+
+    ``qm_kg_s[i, j]`` is the mass flow into the chamber (kg/s, negative out of it)
+    at command ``u_v[i]`` and chamber pressure ``p_pa[j]``.
+    """
+
+    u_v: FloatArray
+    p_pa: FloatArray
+    qm_kg_s: FloatArray
+
+    def __post_init__(self) -> None:
+        u = _strictly_increasing("table.u_v", self.u_v)
+        p = _strictly_increasing("table.p_pa", self.p_pa)
+        try:
+            q = np.array(self.qm_kg_s, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ParameterError("table.qm_kg_s must be a 2-D list of numbers") from exc
+        if q.shape != (u.size, p.size):
+            raise ParameterError(
+                f"table.qm_kg_s must have shape ({u.size}, {p.size}) = (len(u_v), len(p_pa)), "
+                f"got {q.shape}"
+            )
+        if not np.all(np.isfinite(q)):
+            raise ParameterError("table.qm_kg_s contains a non-finite value")
+        if np.any(p <= 0):
+            raise ParameterError("table.p_pa must be absolute pressures > 0")
+        # Flow must not decrease with the command at any pressure (more u, more inflow).
+        if np.any(np.diff(q, axis=0) < -1e-12 * max(1.0, float(np.abs(q).max()))):
+            raise ParameterError("table.qm_kg_s must be non-decreasing in u_v at every pressure")
+        q.setflags(write=False)
+        object.__setattr__(self, "u_v", u)
+        object.__setattr__(self, "p_pa", p)
+        object.__setattr__(self, "qm_kg_s", q)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "u_v": self.u_v.tolist(),
+            "p_pa": self.p_pa.tolist(),
+            "qm_kg_s": self.qm_kg_s.tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class ValveParams:
+    """One servovalve: command range, closed-centre command and its flow table."""
+
+    table: ValveTable
+    u_neutral_v: float = 5.0
+    u_min_v: float = 0.0
+    u_max_v: float = 10.0
+
+    def __post_init__(self) -> None:
+        lo = _finite("valve.u_min_v", self.u_min_v)
+        hi = _finite("valve.u_max_v", self.u_max_v)
+        mid = _finite("valve.u_neutral_v", self.u_neutral_v)
+        if not lo < mid < hi:
+            raise ParameterError(f"valve needs u_min_v < u_neutral_v < u_max_v, got {lo}, {mid}, {hi}")
+
+
+@dataclass(frozen=True)
+class PositionSensorParams:
+    kind: SensorKind = "incremental"
+    resolution_m: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("incremental", "absolute"):
+            raise ParameterError(
+                f"position_sensor.kind must be 'incremental' or 'absolute', got {self.kind!r}"
+            )
+        _positive("position_sensor.resolution_m", self.resolution_m)
+
+
+@dataclass(frozen=True)
+class ActuatorParams:
+    """Everything the estimator knows about one actuator (PROTOCOL.md ``info``)."""
+
+    aid: str
+    cylinder: CylinderParams
+    valve_p: ValveParams
+    valve_n: ValveParams
+    gas: GasParams = field(default_factory=GasParams)
+    sample_rate_hz: float = 1000.0
+    supply_pressure_pa: float = 7.0e5
+    exhaust_pressure_pa: float = 1.013e5
+    position_sensor: PositionSensorParams = field(default_factory=PositionSensorParams)
+    protocol: int = 1
+
+    def __post_init__(self) -> None:
+        import re
+
+        if not isinstance(self.aid, str) or not re.match(AID_PATTERN, self.aid):
+            raise ParameterError(f"aid must match {AID_PATTERN}, got {self.aid!r}")
+        fs = _positive("sample_rate_hz", self.sample_rate_hz)
+        if not 200.0 <= fs <= 5000.0:
+            raise ParameterError(f"sample_rate_hz must lie in [200, 5000] Hz, got {fs}")
+        ps = _positive("supply_pressure_pa", self.supply_pressure_pa)
+        pe = _positive("exhaust_pressure_pa", self.exhaust_pressure_pa)
+        if not pe < ps:
+            raise ParameterError("exhaust_pressure_pa must be below supply_pressure_pa")
+        if self.protocol != 1:
+            raise ParameterError(f"unsupported protocol version {self.protocol!r} (this is 1)")
+
+    @property
+    def sample_period_s(self) -> float:
+        return 1.0 / self.sample_rate_hz
+
+    def to_description(self) -> dict[str, Any]:
+        """The PROTOCOL.md actuator description (JSON-ready)."""
+        c, g = self.cylinder, self.gas
+
+        def valve(v: ValveParams) -> dict[str, Any]:
+            return {
+                "u_neutral_v": v.u_neutral_v,
+                "u_min_v": v.u_min_v,
+                "u_max_v": v.u_max_v,
+                "table": v.table.to_dict(),
+            }
+
+        return {
+            "protocol": self.protocol,
+            "aid": self.aid,
+            "sample_rate_hz": self.sample_rate_hz,
+            "cylinder": {
+                "piston_area_m2": c.piston_area_m2,
+                "half_stroke_m": c.half_stroke_m,
+                "dead_volume_p_m3": c.dead_volume_p_m3,
+                "dead_volume_n_m3": c.dead_volume_n_m3,
+                "static_friction_min_n": c.static_friction_min_n,
+            },
+            "gas": {
+                "polytropic_k": g.polytropic_k,
+                "r_j_per_kg_k": g.r_j_per_kg_k,
+                "supply_temperature_k": g.supply_temperature_k,
+            },
+            "supply_pressure_pa": self.supply_pressure_pa,
+            "exhaust_pressure_pa": self.exhaust_pressure_pa,
+            "valves": {"p": valve(self.valve_p), "n": valve(self.valve_n)},
+            "position_sensor": {
+                "kind": self.position_sensor.kind,
+                "resolution_m": self.position_sensor.resolution_m,
+            },
+        }
+
+
+def _valve_from(d: Any, where: str) -> ValveParams:
+    t = _get(d, "table", where)
+    table = ValveTable(
+        u_v=_get(t, "u_v", f"{where}.table"),
+        p_pa=_get(t, "p_pa", f"{where}.table"),
+        qm_kg_s=_get(t, "qm_kg_s", f"{where}.table"),
+    )
+    return ValveParams(
+        table=table,
+        u_neutral_v=_finite(f"{where}.u_neutral_v", d.get("u_neutral_v", 5.0)),
+        u_min_v=_finite(f"{where}.u_min_v", d.get("u_min_v", 0.0)),
+        u_max_v=_finite(f"{where}.u_max_v", d.get("u_max_v", 10.0)),
+    )
+
+
+def actuator_from_description(d: Mapping[str, Any]) -> ActuatorParams:
+    """Validate a PROTOCOL.md actuator description and build :class:`ActuatorParams`.
+
+    Raises
+    ------
+    ParameterError
+        With the offending field named, for a missing field, a wrong type, a
+        non-finite or out-of-range value, or a malformed valve table.
+    """
+    if not isinstance(d, Mapping):
+        raise ParameterError(f"description must be an object, got {type(d).__name__}")
+    cyl = _get(d, "cylinder", "description")
+    cylinder = CylinderParams(
+        piston_area_m2=_finite("cylinder.piston_area_m2", _get(cyl, "piston_area_m2", "cylinder")),
+        half_stroke_m=_finite("cylinder.half_stroke_m", _get(cyl, "half_stroke_m", "cylinder")),
+        dead_volume_p_m3=_finite(
+            "cylinder.dead_volume_p_m3", _get(cyl, "dead_volume_p_m3", "cylinder")
+        ),
+        dead_volume_n_m3=_finite(
+            "cylinder.dead_volume_n_m3", _get(cyl, "dead_volume_n_m3", "cylinder")
+        ),
+        static_friction_min_n=_finite(
+            "cylinder.static_friction_min_n", _get(cyl, "static_friction_min_n", "cylinder")
+        ),
+    )
+    gas_d = d.get("gas", {})
+    if not isinstance(gas_d, Mapping):
+        raise ParameterError("description.gas must be an object")
+    gas = GasParams(
+        polytropic_k=_finite("gas.polytropic_k", gas_d.get("polytropic_k", 1.2)),
+        r_j_per_kg_k=_finite("gas.r_j_per_kg_k", gas_d.get("r_j_per_kg_k", 287.0)),
+        supply_temperature_k=_finite(
+            "gas.supply_temperature_k", gas_d.get("supply_temperature_k", 293.15)
+        ),
+    )
+    valves = _get(d, "valves", "description")
+    sensor_d = d.get("position_sensor", {})
+    if not isinstance(sensor_d, Mapping):
+        raise ParameterError("description.position_sensor must be an object")
+    protocol = d.get("protocol", 1)
+    if isinstance(protocol, bool) or not isinstance(protocol, int):
+        raise ParameterError(f"protocol must be an integer, got {protocol!r}")
+    return ActuatorParams(
+        aid=_get(d, "aid", "description"),
+        cylinder=cylinder,
+        valve_p=_valve_from(_get(valves, "p", "valves"), "valves.p"),
+        valve_n=_valve_from(_get(valves, "n", "valves"), "valves.n"),
+        gas=gas,
+        sample_rate_hz=_finite("sample_rate_hz", d.get("sample_rate_hz", 1000.0)),
+        supply_pressure_pa=_finite("supply_pressure_pa", _get(d, "supply_pressure_pa", "description")),
+        exhaust_pressure_pa=_finite(
+            "exhaust_pressure_pa", _get(d, "exhaust_pressure_pa", "description")
+        ),
+        position_sensor=PositionSensorParams(
+            kind=sensor_d.get("kind", "incremental"),
+            resolution_m=_finite("position_sensor.resolution_m", sensor_d.get("resolution_m", 1e-6)),
+        ),
+        protocol=protocol,
+    )

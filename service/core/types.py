@@ -1,0 +1,74 @@
+"""Plain value types exchanged between the check, its runner and the links."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from typing import Literal
+
+__all__ = [
+    "PressureSample",
+    "PositionSample",
+    "WindowState",
+    "ValveCommand",
+    "CheckKind",
+    "Outcome",
+    "Phase",
+]
+
+CheckKind = Literal["homing", "self_check"]
+
+
+class Outcome(str, Enum):
+    OK = "ok"
+    FAULT = "fault"
+    ABORTED = "aborted"
+
+
+class Phase(str, Enum):
+    """Phases of a check, in order."""
+
+    BASELINE = "baseline"
+    PRESSURISE = "pressurise"
+    EXCITE = "excite"
+    RESTORE = "restore"
+    DONE = "done"
+    ABORTED = "aborted"
+
+
+@dataclass(frozen=True, slots=True)
+class PressureSample:
+    """``plant/<aid>/pressure``: plant time t (s), seq, absolute chamber pressures (Pa)."""
+
+    t: float
+    seq: int
+    p_p: float
+    p_n: float
+
+
+@dataclass(frozen=True, slots=True)
+class PositionSample:
+    """``plant/<aid>/position``: sensor value (m), incremental or absolute."""
+
+    t: float
+    kind: Literal["incremental", "absolute"]
+    value: float
+
+
+@dataclass(frozen=True, slots=True)
+class WindowState:
+    """``plant/<aid>/window``."""
+
+    t: float
+    granted: bool
+
+
+@dataclass(frozen=True, slots=True)
+class ValveCommand:
+    """``plant/<aid>/valves``: answers the pressure sample (t, seq)."""
+
+    t: float
+    seq: int
+    u_p: float
+    u_n: float
+    valid_for_s: float
