@@ -26,9 +26,9 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal
 
-from .differentiator import LevantDifferentiator
+from .differentiator import Differentiator, LevantDifferentiator, LinearDifferentiator
 from .observer import (
     ExcitationSettings,
     Normalisation,
@@ -110,7 +110,12 @@ class CheckConfig:
     """Model-error floor of the 95 % interval (valve table, thermal model), m."""
     valid_for_periods: float = 20.0
     """Valve command deadline in sample periods."""
+    differentiator: Literal["levant", "linear"] = "levant"
+    """The paper's sliding-mode differentiator, or a linear second-order one."""
     differentiator_margin: float = 3.0
+    """Safety factor on the Lipschitz bounds of the Levant differentiator."""
+    linear_cutoff_hz: float = 30.0
+    """Bandwidth of the linear differentiator."""
     y0: float = 0.0
     """Initial estimate (absolute, m); the paper starts from 0."""
     tolerance_m: float = 5e-4
@@ -182,8 +187,15 @@ class StandstillCheck:
         l_f = config.differentiator_margin * max(
             params.cylinder.piston_area_m2 * ex.amplitude_pa * ex.omega_rad_s**2, 1e5
         )
-        self.diff_f = LevantDifferentiator.from_bounds(l_f, sample_period=dt)
-        self.diff_pt = LevantDifferentiator.from_bounds(l_pt, sample_period=dt)
+        self.diff_f: Differentiator
+        self.diff_pt: Differentiator
+        if config.differentiator == "linear":
+            wc = 2.0 * math.pi * config.linear_cutoff_hz
+            self.diff_f = LinearDifferentiator(wc)
+            self.diff_pt = LinearDifferentiator(wc)
+        else:
+            self.diff_f = LevantDifferentiator.from_bounds(l_f, sample_period=dt)
+            self.diff_pt = LevantDifferentiator.from_bounds(l_pt, sample_period=dt)
         self.phase = Phase.BASELINE
         self.outcome: Outcome | None = None
         self.reason = ""
