@@ -35,13 +35,23 @@ from service.runner import run_check
 
 BAND_M = 0.25e-3
 TEST1_Y = -10e-3
-TEST2_Y = (-20e-3, -5e-3, 8e-3, 20e-3)
-REQ = {"test1_conv_s": 2.0, "test2_conv_s": 3.0, "steady_m": 0.25e-3, "force_n": 70.0,
-       "disp_m": 10e-6}
+TEST2_Y = (-15e-3, -5e-3, 5e-3, 15e-3)
+BEYOND_Y = (-20e-3, 20e-3)  # reported, not part of the paper's test
+REQ = {
+    "test1_conv_s": 2.0,
+    "test2_conv_s": 3.0,
+    "steady_m": 0.25e-3,
+    "force_n": 70.0,
+    "disp_m": 10e-6,
+}
 
 
 def run_case(
-    preset_name: str, form: ObserverForm, y0: float, seed: int, excite_s: float,
+    preset_name: str,
+    form: ObserverForm,
+    y0: float,
+    seed: int,
+    excite_s: float,
     baseline_s: float = 0.5,
 ) -> tuple[dict[str, Any], CheckReport, np.ndarray]:
     cfg = preset(preset_name, form)
@@ -54,8 +64,13 @@ def run_case(
     )
     link = SimLink(reference_bench(), y0=y0, seed=seed)
     truth: list[float] = []
-    rep = run_check(link, cfg, "self_check", check_id=f"{preset_name}-{form}-{y0 * 1e3:+.0f}",
-                    on_step=lambda c: truth.append(link.true_y))
+    rep = run_check(
+        link,
+        cfg,
+        "self_check",
+        check_id=f"{preset_name}-{form}-{y0 * 1e3:+.0f}",
+        on_step=lambda c: truth.append(link.true_y),
+    )
     tr = rep.trace
     t = np.asarray(tr["t"]) - tr["t"][0]
     y_hat = np.asarray(tr["y_hat"])
@@ -177,8 +192,9 @@ def main(argv: list[str] | None = None) -> int:
             m, rep, truth = run_case(pname, form, TEST1_Y, args.seed, args.excite_s)
             m["test"] = 1
             rows.append(m)
-            _fig_test1(rep, truth, out / f"test1_{pname}_{form}.png",
-                       f"Test 1, {pname} settings, {form}")
+            _fig_test1(
+                rep, truth, out / f"test1_{pname}_{form}.png", f"Test 1, {pname} settings, {form}"
+            )
             runs = []
             for k, y0 in enumerate(TEST2_Y):
                 m2, rep2, truth2 = run_case(pname, form, y0, args.seed + 1 + k, args.excite_s)
@@ -186,30 +202,49 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(m2)
                 runs.append((rep2, truth2))
             _fig_test2(runs, out / f"test2_{pname}_{form}.png", f"{pname}, {form}")
+            for k, y0 in enumerate(BEYOND_Y):
+                m3, _, _ = run_case(pname, form, y0, args.seed + 11 + k, args.excite_s)
+                m3["test"] = "2+"
+                rows.append(m3)
     wall = time.perf_counter() - wall0
 
-    hdr = (f"{'test':>4} {'preset':<6} {'form':<5} {'y (mm)':>7} {'conv (s)':>8} "
-           f"{'steady max (mm)':>15} {'steady mean (mm)':>16} {'max|F| (N)':>10} "
-           f"{'max disp (µm)':>13}  verdict")
+    hdr = (
+        f"{'test':>4} {'preset':<6} {'form':<5} {'y (mm)':>7} {'conv (s)':>8} "
+        f"{'steady max (mm)':>15} {'steady mean (mm)':>16} {'max|F| (N)':>10} "
+        f"{'max disp (µm)':>13}  verdict"
+    )
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         lim = REQ["test1_conv_s"] if r["test"] == 1 else REQ["test2_conv_s"]
         ok = (
-            r["convergence_s"] is not None and r["convergence_s"] <= lim
+            r["convergence_s"] is not None
+            and r["convergence_s"] <= lim
             and r["steady_error_max_m"] <= REQ["steady_m"]
             and r["max_abs_force_n"] <= REQ["force_n"]
             and r["max_displacement_m"] <= REQ["disp_m"]
         )
         r["meets_issue_targets"] = ok
-        print(f"{r['test']:>4} {r['preset']:<6} {r['form']:<5} {r['y_true_m'] * 1e3:>7.1f} "
-              f"{_s(r['convergence_s']):>8} {r['steady_error_max_m'] * 1e3:>15.3f} "
-              f"{r['steady_error_mean_m'] * 1e3:>16.3f} {r['max_abs_force_n']:>10.1f} "
-              f"{r['max_displacement_m'] * 1e6:>13.1f}  {'meets' if ok else 'short'}")
+        print(
+            f"{r['test']:>4} {r['preset']:<6} {r['form']:<5} {r['y_true_m'] * 1e3:>7.1f} "
+            f"{_s(r['convergence_s']):>8} {r['steady_error_max_m'] * 1e3:>15.3f} "
+            f"{r['steady_error_mean_m'] * 1e3:>16.3f} {r['max_abs_force_n']:>10.1f} "
+            f"{r['max_displacement_m'] * 1e6:>13.1f}  {'meets' if ok else 'short'}"
+        )
     print(f"wall time {wall:.1f} s; figures and JSON in {out}/")
-    (out / "paper.json").write_text(json.dumps(
-        {"targets": REQ, "band_m": BAND_M, "excite_s": args.excite_s, "wall_s": wall,
-         "rows": rows}, indent=2, default=lambda x: None if isinstance(x, float) and math.isnan(x) else x))
+    (out / "paper.json").write_text(
+        json.dumps(
+            {
+                "targets": REQ,
+                "band_m": BAND_M,
+                "excite_s": args.excite_s,
+                "wall_s": wall,
+                "rows": rows,
+            },
+            indent=2,
+            default=lambda x: None if isinstance(x, float) and math.isnan(x) else x,
+        )
+    )
     return 0
 
 

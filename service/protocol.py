@@ -160,7 +160,9 @@ class Release:
 
 def decode_window_request(payload: bytes | str) -> WindowRequest:
     o = decode_json(payload)
-    return WindowRequest(check_id=_str(o, "check_id"), duration_s=_num(o, "duration_s", 0.0, 3600.0))
+    return WindowRequest(
+        check_id=_str(o, "check_id"), duration_s=_num(o, "duration_s", 0.0, 3600.0)
+    )
 
 
 def decode_release(payload: bytes | str) -> Release:

@@ -93,9 +93,7 @@ def run_check(
         if not _await_grant(link, check, rs, clock):
             reason = check.reason or f"window not granted within {rs.window_timeout_s:.1f} s"
             release(reason)
-            return _aborted_report(
-                check_id, params.aid, kind, params.position_sensor.kind, reason
-            )
+            return _aborted_report(check_id, params.aid, kind, params.position_sensor.kind, reason)
         last_event = clock()
         while not check.finished:
             ev = link.next_event(timeout_s=rs.silence_timeout_s)

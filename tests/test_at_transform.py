@@ -87,8 +87,10 @@ def test_observability_criterion_and_j31() -> None:
     # J31 (eq. 35) vs a finite difference of eq. 31 in y at fixed ŷ
     y, y_hat, qa, qt = 0.004, -0.006, 1e-3, 3e-3
     h = 1e-7
-    fd = (at.w_model(y_hat - (y + h), y + h, qa, qt, S, V0)
-          - at.w_model(y_hat - (y - h), y - h, qa, qt, S, V0)) / (2 * h)
+    fd = (
+        at.w_model(y_hat - (y + h), y + h, qa, qt, S, V0)
+        - at.w_model(y_hat - (y - h), y - h, qa, qt, S, V0)
+    ) / (2 * h)
     assert at.observability_jacobian_j31(y_hat, y, qa, qt, S, V0) == pytest.approx(fd, rel=1e-5)
     # eq. 39 never vanishes inside the stroke: J31 < 0 whenever q̂_A² ≠ q̂_T²
     ys = np.linspace(-0.025, 0.025, 51)

@@ -8,8 +8,20 @@ import sys
 from pathlib import Path
 
 CORE = Path(__file__).resolve().parents[1] / "service" / "core"
-FORBIDDEN = {"zenoh", "fastapi", "uvicorn", "starlette", "sqlite3", "pydantic", "matplotlib",
-             "socket", "asyncio", "threading", "httpx", "plant_adapter"}
+FORBIDDEN = {
+    "zenoh",
+    "fastapi",
+    "uvicorn",
+    "starlette",
+    "sqlite3",
+    "pydantic",
+    "matplotlib",
+    "socket",
+    "asyncio",
+    "threading",
+    "httpx",
+    "plant_adapter",
+}
 
 
 def test_core_sources_import_nothing_forbidden() -> None:
@@ -29,8 +41,8 @@ def test_core_sources_import_nothing_forbidden() -> None:
 def test_importing_core_loads_no_io_module() -> None:
     code = (
         "import sys, service.core.check, service.core.presets;"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in %r);"
-        "print(','.join(bad))" % (FORBIDDEN,)
+        f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {FORBIDDEN!r});"
+        "print(','.join(bad))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""

@@ -74,7 +74,11 @@ def test_parse_and_round_trip() -> None:
         (("protocol",), 2, "unsupported protocol"),
         (("position_sensor", "kind"), "laser", "position_sensor.kind"),
         (("valves", "p", "u_neutral_v"), 11.0, "u_min_v < u_neutral_v < u_max_v"),
-        (("valves", "p", "table", "u_v"), [0.0, 5.0, 5.0, 6.0, 7.0, 8.0, 9.0], "strictly increasing"),
+        (
+            ("valves", "p", "table", "u_v"),
+            [0.0, 5.0, 5.0, 6.0, 7.0, 8.0, 9.0],
+            "strictly increasing",
+        ),
         (("valves", "n", "table", "p_pa"), [1.0, 2.0, math.inf, 4.0], "non-finite"),
         (("valves", "n", "table", "qm_kg_s"), [[0.0] * 4] * 6, "must have shape"),
     ],

@@ -269,7 +269,8 @@ def test_incremental_position_sensor() -> None:
 
 def test_absolute_position_sensor_bias_and_drift() -> None:
     cfg = reference_bench().with_changes(
-        sensors__position_kind="absolute", sensors__absolute_bias_m=1e-4,
+        sensors__position_kind="absolute",
+        sensors__absolute_bias_m=1e-4,
         sensors__absolute_drift_m_per_s=1e-5,
     )
     plant = SimulatedPlant(cfg, y0=-0.01, u_p0=0.0, u_n0=0.0)

@@ -241,8 +241,9 @@ def test_table_is_monotone_signed_and_matches_the_steady_flow() -> None:
 
 def test_bench_waits_for_the_spool() -> None:
     """Reading the flow before the spool settles measures less: the dynamics are simulated."""
-    early = characterise_valve(ValveConfig(), PS, PE, TS, [5.0, 10.0], [2e5, 3e5], settle_s=1e-3,
-                               average_s=1e-3)
+    early = characterise_valve(
+        ValveConfig(), PS, PE, TS, [5.0, 10.0], [2e5, 3e5], settle_s=1e-3, average_s=1e-3
+    )
     late = characterise_valve(ValveConfig(), PS, PE, TS, [5.0, 10.0], [2e5, 3e5])
     assert early["qm_kg_s"][1][0] < 0.9 * late["qm_kg_s"][1][0]
 

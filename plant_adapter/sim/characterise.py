@@ -128,8 +128,14 @@ def characterise_valve(
     sg = np.ascontiguousarray(sg, dtype=np.float64)
     pg = np.ascontiguousarray(pg, dtype=np.float64)
     q_s, _, _, q_e, _, _ = model.flows_into(
-        VECTOR, sg, pg, np.full_like(pg, supply_temperature_k), supply_pressure_pa,
-        supply_temperature_k, exhaust_pressure_pa, supply_temperature_k,
+        VECTOR,
+        sg,
+        pg,
+        np.full_like(pg, supply_temperature_k),
+        supply_pressure_pa,
+        supply_temperature_k,
+        exhaust_pressure_pa,
+        supply_temperature_k,
     )
     qm = (q_s + q_e).reshape(n_avg, u.size, p.size).mean(axis=0)
     return {"u_v": u.tolist(), "p_pa": p.tolist(), "qm_kg_s": qm.tolist()}
@@ -172,8 +178,12 @@ def describe(
 
     def valve(v: ValveConfig) -> dict[str, Any]:
         table = characterise_valve(
-            v.nominal(), nom.supply_pressure_pa, nom.exhaust_pressure_pa,
-            gas.supply_temperature_k, u_grid, p_grid,
+            v.nominal(),
+            nom.supply_pressure_pa,
+            nom.exhaust_pressure_pa,
+            gas.supply_temperature_k,
+            u_grid,
+            p_grid,
         )
         return {
             "u_neutral_v": v.u_neutral_v,

@@ -87,8 +87,13 @@ class CylinderConfig:
     def __post_init__(self) -> None:
         _check(
             _finite(
-                self.piston_area_m2, self.half_stroke_m, self.dead_volume_p_m3,
-                self.dead_volume_n_m3, self.bore_m, self.rod_m, self.moving_mass_kg,
+                self.piston_area_m2,
+                self.half_stroke_m,
+                self.dead_volume_p_m3,
+                self.dead_volume_n_m3,
+                self.bore_m,
+                self.rod_m,
+                self.moving_mass_kg,
                 self.viscous_n_s_per_m,
             ),
             "cylinder parameters must be finite numbers",
@@ -185,8 +190,13 @@ class GasConfig:
 
     def __post_init__(self) -> None:
         _check(
-            _finite(self.r, self.gamma, self.supply_temperature_k, self.wall_temperature_k,
-                    self.heat_transfer_w_m2k),
+            _finite(
+                self.r,
+                self.gamma,
+                self.supply_temperature_k,
+                self.wall_temperature_k,
+                self.heat_transfer_w_m2k,
+            ),
             "gas parameters must be finite",
         )
         _check(self.r > 0, "gas.r must be > 0")
@@ -267,11 +277,20 @@ class ValveConfig:
     def __post_init__(self) -> None:
         _check(
             _finite(
-                self.sonic_conductance_m3_s_pa, self.critical_ratio_b, self.laminar_ratio,
-                self.u_neutral_v, self.u_min_v, self.u_max_v, self.centre_leakage_l_min_anr,
-                self.leakage_reference_supply_pa, self.leakage_reference_exhaust_pa,
-                self.spool_frequency_hz, self.spool_damping, self.gain_error,
-                self.gain_error_supply, self.gain_error_exhaust,
+                self.sonic_conductance_m3_s_pa,
+                self.critical_ratio_b,
+                self.laminar_ratio,
+                self.u_neutral_v,
+                self.u_min_v,
+                self.u_max_v,
+                self.centre_leakage_l_min_anr,
+                self.leakage_reference_supply_pa,
+                self.leakage_reference_exhaust_pa,
+                self.spool_frequency_hz,
+                self.spool_damping,
+                self.gain_error,
+                self.gain_error_supply,
+                self.gain_error_exhaust,
             ),
             "valve parameters must be finite",
         )
@@ -368,9 +387,15 @@ class SensorConfig:
     def __post_init__(self) -> None:
         _check(
             _finite(
-                self.pressure_min_pa, self.pressure_max_pa, self.pressure_noise_sigma_pa,
-                self.offset_p_pa, self.offset_n_pa, self.position_resolution_m,
-                self.incremental_offset_m, self.absolute_bias_m, self.absolute_drift_m_per_s,
+                self.pressure_min_pa,
+                self.pressure_max_pa,
+                self.pressure_noise_sigma_pa,
+                self.offset_p_pa,
+                self.offset_n_pa,
+                self.position_resolution_m,
+                self.incremental_offset_m,
+                self.absolute_bias_m,
+                self.absolute_drift_m_per_s,
                 self.position_noise_sigma_m,
             ),
             "sensor parameters must be finite",
@@ -433,8 +458,13 @@ class PlantConfig:
 
     def __post_init__(self) -> None:
         _check(
-            _finite(self.supply_pressure_pa, self.exhaust_pressure_pa, self.sample_rate_hz,
-                    self.static_friction_min_n, self.integration_dt_s),
+            _finite(
+                self.supply_pressure_pa,
+                self.exhaust_pressure_pa,
+                self.sample_rate_hz,
+                self.static_friction_min_n,
+                self.integration_dt_s,
+            ),
             "plant parameters must be finite",
         )
         _check(

@@ -339,15 +339,32 @@ class SimulatedPlant:
         self._z_cache: tuple[float, _Z, _Z] | None = None
         if self._vector:
             self._sv: _State[FloatArray] = _State(
-                y=y, v=zeros.copy(), stuck=np.ones(n, dtype=bool), m_p=m_p, p_p=pp, m_n=m_n,
-                p_n=pn, s_p=sp, w_p=zeros.copy(), s_n=sn, w_n=zeros.copy(),
+                y=y,
+                v=zeros.copy(),
+                stuck=np.ones(n, dtype=bool),
+                m_p=m_p,
+                p_p=pp,
+                m_n=m_n,
+                p_n=pn,
+                s_p=sp,
+                w_p=zeros.copy(),
+                s_n=sn,
+                w_n=zeros.copy(),
             )
             self._iv: _Inputs[FloatArray] = _Inputs(sp.copy(), sn.copy(), zeros.copy())
         else:
             self._ss: _State[float] = _State(
-                y=float(y[0]), v=0.0, stuck=True, m_p=float(m_p[0]), p_p=float(pp[0]),
-                m_n=float(m_n[0]), p_n=float(pn[0]), s_p=float(sp[0]), w_p=0.0,
-                s_n=float(sn[0]), w_n=0.0,
+                y=float(y[0]),
+                v=0.0,
+                stuck=True,
+                m_p=float(m_p[0]),
+                p_p=float(pp[0]),
+                m_n=float(m_n[0]),
+                p_n=float(pn[0]),
+                s_p=float(sp[0]),
+                w_p=0.0,
+                s_n=float(sn[0]),
+                w_n=0.0,
             )
             self._is: _Inputs[float] = _Inputs(float(sp[0]), float(sn[0]), 0.0)
 

@@ -335,8 +335,11 @@ class ValveModel:
         q_spec = l_min_anr_to_kg_s(config.centre_leakage_l_min_anr)
         if q_spec > 0:
             _, q_unit = blocked_port_leakage(
-                1.0, config.leakage_reference_supply_pa, config.leakage_reference_exhaust_pa,
-                b, b_lam,
+                1.0,
+                config.leakage_reference_supply_pa,
+                config.leakage_reference_exhaust_pa,
+                b,
+                b_lam,
             )
             frac = q_spec / q_unit / config.sonic_conductance_m3_s_pa
             if not frac < 0.5:
@@ -442,8 +445,14 @@ class ValveModel:
         tc = supply_temperature_k if chamber_temperature_k is None else chamber_temperature_k
         te = supply_temperature_k if exhaust_temperature_k is None else exhaust_temperature_k
         q_s, _, _, q_e, _, _ = self.flows_into(
-            VECTOR, s, p, np.full_like(p, tc), supply_pressure_pa, supply_temperature_k,
-            exhaust_pressure_pa, te,
+            VECTOR,
+            s,
+            p,
+            np.full_like(p, tc),
+            supply_pressure_pa,
+            supply_temperature_k,
+            exhaust_pressure_pa,
+            te,
         )
         out: FloatArray = q_s + q_e
         return out

@@ -80,7 +80,7 @@ def zero_speed_model(q_a: Num, q_t: Num, b1: float, b2: float) -> tuple[Num, Num
 
 
 def observability_criterion(q_a_hat: Num, q_t_hat: Num) -> Num:
-    """q̂_A² − q̂_T² (eq. 38); the position is locally weakly observable iff it is non-zero (eq. 41)."""
+    """q̂_A² − q̂_T² (eq. 38); y is locally weakly observable iff it is non-zero (eq. 41)."""
     return q_a_hat * q_a_hat - q_t_hat * q_t_hat
 
 
@@ -106,6 +106,9 @@ def observability_jacobian_j31(
     """J31 = ∂W/∂y (eq. 35); non-zero iff the system is locally weakly observable (eq. 36)."""
     vpvn = (v0 + s * y) * (v0 - s * y)
     return (
-        -s * v0 * (q_t_hat**2 - q_a_hat**2) ** 2 * (v0**2 + y**2 * s**2 - 2.0 * y_hat * y * s**2)
+        -s
+        * v0
+        * (q_t_hat**2 - q_a_hat**2) ** 2
+        * (v0**2 + y**2 * s**2 - 2.0 * y_hat * y * s**2)
         / vpvn**2
     )

@@ -79,8 +79,14 @@ class GuardSettings:
     """Abort after this many consecutive malformed / non-finite / out-of-range samples."""
     position_timeout_s: float = 0.5
     """Abort when the position sensor has been silent this long."""
-    observability_threshold: float = 0.02
-    """|q̂_A² − q̂_T²| / q_ref² below this counts as unobservable (eq. 41)."""
+    observability_min_rate_pa_s: float = 1.0e5
+    """Unobservable (eq. 41) while B2·√|q̂_A² − q̂_T²| is below this rate, Pa/s: the
+    excitation then moves p_T slower than the sensor noise can resolve."""
+    max_pressurisation_rate_pa_s: float = 2.0e6
+    """Safety limiter on q̂_T: |B2·q̂_T| may not exceed this rate, scaled down linearly to
+    0 as |F − F0| approaches ``force_abort_fraction`` of the bound (active with ``enforce``)."""
+    force_horizon_s: float = 0.005
+    """The force guard looks ahead: it trips on |F − F0| + |dF/dt|·horizon."""
     observability_timeout_s: float = 0.5
     """Abort when unobservable this long while the observer should be converging."""
     timeout_s: float = 15.0
@@ -100,9 +106,9 @@ class CheckConfig:
     min_excite_s: float = 0.5
     max_excite_s: float = 8.0
     stop_on_convergence: bool = True
-    convergence_band_m: float = 5e-5
+    convergence_band_m: float = 2e-4
     """Converged when ŷ stays within this band (max − min) over one excitation period."""
-    settle_periods: int = 1
+    settle_periods: int = 2
     """Periods averaged after convergence for the final estimate."""
     restore: bool = True
     restore_rate_pa_s: float = 4.0e5
@@ -207,6 +213,7 @@ class StandstillCheck:
             "lost_samples": 0,
             "commands": 0,
             "governor_samples": 0,
+            "limited_samples": 0,
         }
         self.trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS}
         self._t0: float | None = None
@@ -236,6 +243,7 @@ class StandstillCheck:
         self.u95: float | None = None
         self._started_excite_t = 0.0
         self._exit_at_tau: float | None = None
+        self._crit_avg = 0.0
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -255,10 +263,18 @@ class StandstillCheck:
             return
         self.position = v
         self._last_pos_t = sample.t
+        g = self.config.guards
+        if (
+            g.enforce
+            and self._last_t is not None
+            and not self.finished
+            and sample.t - self._last_t > g.max_gap_s
+        ):
+            self.abort(f"stale: no pressure sample for {(sample.t - self._last_t) * 1e3:.0f} ms")
+            return
         if self.pos0 is not None and self.phase not in (Phase.DONE, Phase.ABORTED):
             disp = abs(v - self.pos0)
             self.max_disp = max(self.max_disp, disp)
-            g = self.config.guards
             if g.enforce and disp > g.motion_threshold_m:
                 self.abort(f"motion: the position sensor moved {disp * 1e6:.1f} µm")
 
@@ -341,10 +357,12 @@ class StandstillCheck:
         z1 = force - self.f0
         self.max_abs_df = max(self.max_abs_df, abs(z1))
         bound = c.static_friction_min_n
-        if g.enforce and abs(z1) > g.force_abort_fraction * bound:
+        predicted = abs(z1) + abs(dforce) * g.force_horizon_s
+        if g.enforce and predicted > g.force_abort_fraction * bound:
             self.abort(
-                f"force: |F - F0| = {abs(z1):.0f} N exceeded {g.force_abort_fraction:.0%} "
-                f"of the stiction bound {bound:.0f} N"
+                f"force: |F - F0| = {abs(z1):.0f} N, heading for {predicted:.0f} N within "
+                f"{g.force_horizon_s * 1e3:.0f} ms, beyond {g.force_abort_fraction:.0%} of the "
+                f"stiction bound {bound:.0f} N"
             )
             return None
 
@@ -363,11 +381,21 @@ class StandstillCheck:
         # Observer (eq. 50 / 58) with the derivatives the previous command produced.
         step = self.observer.update(dt, dforce, dpt, z1, z2, dp_d)
         if self.phase in (Phase.PRESSURISE, Phase.EXCITE):
-            self._watch_observability(s.t, step.criterion_n)
+            a = min(1.0, dt / 0.05)  # 50 ms average of |q̂_A² − q̂_T²|
+            self._crit_avg += a * (abs(step.criterion) - self._crit_avg)
+            self._watch_observability(s.t, math.sqrt(self._crit_avg) * self.model.b2)
             if self.finished:
                 return None
         # Control law (eqs. 48, 49) and the inverse A-T transform at ŷ (eq. 24).
         q_a, q_t = control_law(z1, z2, dp_d, self.config.gains, self.model)
+        if g.enforce:
+            # Safety limiter: while ŷ may be wrong, pressurising leaks into the force
+            # (eq. 26); throttle q̂_T as the force margin shrinks.
+            room = max(0.0, 1.0 - abs(z1) / (g.force_abort_fraction * bound))
+            q_lim = g.max_pressurisation_rate_pa_s * room / self.model.b2
+            if abs(q_t) > q_lim:
+                q_t = math.copysign(q_lim, q_t)
+                self.counters["limited_samples"] += 1
         self.observer.push_flows(q_a, q_t)
         cmd = self._command(s, q_a, q_t)
         self._record(s, force, p_t, p_d, step.y_hat, step.criterion_n, dforce, dpt, cmd)
@@ -438,15 +466,16 @@ class StandstillCheck:
             )
         return self.p_t0, 0.0
 
-    def _watch_observability(self, t: float, crit_n: float) -> None:
+    def _watch_observability(self, t: float, rate: float) -> None:
         g = self.config.guards
-        if abs(crit_n) < g.observability_threshold:
+        if rate < g.observability_min_rate_pa_s:
             if self._unobs_since is None:
                 self._unobs_since = t
             elif g.enforce and t - self._unobs_since > g.observability_timeout_s:
                 self.abort(
-                    f"observability lost: |q̂_A² − q̂_T²| stayed below {g.observability_threshold}"
-                    f" q_ref² for {t - self._unobs_since:.2f} s (eq. 41)"
+                    f"observability lost: B2·√|q̂_A² − q̂_T²| stayed below "
+                    f"{g.observability_min_rate_pa_s:.0f} Pa/s for {t - self._unobs_since:.2f} s"
+                    " (eq. 41)"
                 )
         else:
             self._unobs_since = None

@@ -222,7 +222,9 @@ class ValveParams:
         hi = _finite("valve.u_max_v", self.u_max_v)
         mid = _finite("valve.u_neutral_v", self.u_neutral_v)
         if not lo < mid < hi:
-            raise ParameterError(f"valve needs u_min_v < u_neutral_v < u_max_v, got {lo}, {mid}, {hi}")
+            raise ParameterError(
+                f"valve needs u_min_v < u_neutral_v < u_max_v, got {lo}, {mid}, {hi}"
+            )
 
 
 @dataclass(frozen=True)
@@ -374,13 +376,17 @@ def actuator_from_description(d: Mapping[str, Any]) -> ActuatorParams:
         valve_n=_valve_from(_get(valves, "n", "valves"), "valves.n"),
         gas=gas,
         sample_rate_hz=_finite("sample_rate_hz", d.get("sample_rate_hz", 1000.0)),
-        supply_pressure_pa=_finite("supply_pressure_pa", _get(d, "supply_pressure_pa", "description")),
+        supply_pressure_pa=_finite(
+            "supply_pressure_pa", _get(d, "supply_pressure_pa", "description")
+        ),
         exhaust_pressure_pa=_finite(
             "exhaust_pressure_pa", _get(d, "exhaust_pressure_pa", "description")
         ),
         position_sensor=PositionSensorParams(
             kind=sensor_d.get("kind", "incremental"),
-            resolution_m=_finite("position_sensor.resolution_m", sensor_d.get("resolution_m", 1e-6)),
+            resolution_m=_finite(
+                "position_sensor.resolution_m", sensor_d.get("resolution_m", 1e-6)
+            ),
         ),
         protocol=protocol,
     )

@@ -5,15 +5,22 @@
 ``TUNED`` keeps the paper's structure and changes what this bench needs
 (reasons in ``docs/estimator.md``):
 
-* C1 10 → 150 s⁻¹: while ŷ is wrong, pressurising leaks into the force at a
-  rate ≈ 2·S·ȳ/V0 · S·ṗ_T (eq. 26), and the force loop holds it at that rate / C1.
-  S/V0 = 36 m⁻¹ here, so C1 = 10 lets |F| reach several hundred newtons, far
-  beyond the 120 N stiction bound; 150 s⁻¹ keeps it near 50 N at ȳ = 20 mm.
+* C1 10 → 80 s⁻¹: while ŷ is wrong, pressurising leaks into the force at a
+  rate ≈ B1·S·V0·ȳ/(V_P V_N)·q̂_T (eq. 26), and the force loop holds it at that
+  rate / C1. S/V0 = 36 m⁻¹ here, so C1 = 10 lets |F| reach several hundred
+  newtons, far beyond the 120 N stiction bound. Higher C1 holds the force
+  lower but, with ŷ wrong, the loop gain is off by V0/V_P(y) (2× at 20 mm) and
+  the force ripple grows; 80 s⁻¹ is the compromise measured on this bench.
 * a ramp of 6 bar/s peak to A0 instead of the step of eq. 57 from ambient,
-  which would saturate the valves (q̂_T ≈ C2·2 bar / B2) and push the piston;
+  which saturates the valves (q̂_T ≈ C2·2 bar / B2) and pushes the piston;
   the ramp already excites q̂_T, so the observer converges during it.
-* λ 2 → 8 and W paired with q̂ two samples back, the delay of valve + differentiator.
-* an excitation governor that slows the trajectory when |F − F0| nears the bound.
+* the linear 30 Hz differentiator instead of the sliding-mode one: on 300 Pa
+  sensor noise it gives a W with a fraction of the noise, and its ≈ 8 ms lag is
+  matched by pairing W with the q̂ of 8 samples back (eq. 30).
+* λ 2 → 8, and for eq. 50 the Lyapunov weight γ = 0.2: the cross terms of
+  eq. 50 act on the force error, which carries sensor noise and ripple.
+* an excitation governor that slows the trajectory when |F − F0| exceeds 20 %
+  of the stiction bound and stops it at 45 %.
 """
 
 from __future__ import annotations
@@ -36,9 +43,17 @@ def paper_config(form: ObserverForm = "eq50") -> CheckConfig:
 def tuned_config(form: ObserverForm = "eq58") -> CheckConfig:
     """The project's tuning of the paper's observer for the reference bench."""
     return CheckConfig(
-        gains=ObserverGains(c1=150.0, c2=50.0, lam=8.0, form=form, q_delay_samples=2),
+        gains=ObserverGains(
+            c1=80.0, c2=50.0, lam=8.0, form=form, q_delay_samples=8, lyapunov_weight=0.2
+        ),
         excitation=ExcitationSettings(a0_pa=3.0e5, amplitude_pa=0.5e5, ramp_rate_pa_s=6.0e5),
-        guards=GuardSettings(governor=True),
+        guards=GuardSettings(
+            governor=True, governor_start_fraction=0.2, governor_stop_fraction=0.45
+        ),
+        differentiator="linear",
+        linear_cutoff_hz=30.0,
+        convergence_band_m=2.0e-4,
+        settle_periods=2,
     )
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Literal
 
 __all__ = [
@@ -19,13 +19,13 @@ __all__ = [
 CheckKind = Literal["homing", "self_check"]
 
 
-class Outcome(str, Enum):
+class Outcome(StrEnum):
     OK = "ok"
     FAULT = "fault"
     ABORTED = "aborted"
 
 
-class Phase(str, Enum):
+class Phase(StrEnum):
     """Phases of a check, in order."""
 
     BASELINE = "baseline"
