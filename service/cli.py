@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     c.add_argument("--bias-mm", type=float, default=0.0, help="absolute sensor bias (fault)")
     c.add_argument("--form", choices=["eq50", "eq58"], default="eq58")
-    c.add_argument("--settings", choices=["paper", "tuned"], default="tuned")
+    c.add_argument("--settings", choices=["paper", "tuned", "project"], default="project")
     c.add_argument("--seed", type=int, default=1)
     c.add_argument("--plot", default="out/check.png", help="write a PNG of the check ('' for none)")
     c.add_argument("--json", default="", help="write the result as JSON")

@@ -14,7 +14,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from .core.types import PositionSample, PressureSample, ValveCommand, WindowState
 
-__all__ = ["ActuatorLink", "Event"]
+__all__ = ["ActuatorLink", "BatchingLink", "Event"]
 
 Event = PressureSample | PositionSample | WindowState
 
@@ -41,4 +41,19 @@ class ActuatorLink(Protocol):
 
     def release(self, check_id: str, reason: str) -> None:
         """Hand the valves back (``plant/<aid>/valves/release``)."""
+        ...
+
+
+@runtime_checkable
+class BatchingLink(Protocol):
+    """Optional extension of a real-time link: how many pressure samples wait in its queue.
+
+    When samples pile up (a host stall), :func:`service.runner.run_check` still
+    feeds every one of them to the check (the observer and the differentiators
+    run on plant time), but sends only the command answering the newest: the
+    older ones would reach the valves after their successor anyway.
+    """
+
+    def pressure_backlog(self) -> int:
+        """Number of pressure samples queued and not yet returned by ``next_event``."""
         ...

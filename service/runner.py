@@ -15,8 +15,15 @@ from dataclasses import dataclass
 from .core.check import CheckConfig, CheckReport, StandstillCheck
 from .core.errors import ParameterError
 from .core.params import ActuatorParams, actuator_from_description
-from .core.types import CheckKind, Outcome, PositionSample, PressureSample, WindowState
-from .link import ActuatorLink
+from .core.types import (
+    CheckKind,
+    Outcome,
+    PositionSample,
+    PressureSample,
+    ValveCommand,
+    WindowState,
+)
+from .link import ActuatorLink, BatchingLink
 
 __all__ = ["RunSettings", "run_check"]
 
@@ -68,10 +75,39 @@ def run_check(
     params: ActuatorParams | None = None,
     clock: Callable[[], float] = time.monotonic,
     on_step: Callable[[StandstillCheck], None] | None = None,
+    cancel: Callable[[], str | None] | None = None,
 ) -> CheckReport:
     """Run one check to its end and return its report.
 
     The valves are released on every path out of this function.
+
+    Parameters
+    ----------
+    link : ActuatorLink
+        The actuator. If it is also a :class:`~service.link.BatchingLink`, a
+        command is sent only when no newer pressure sample is already queued
+        (every sample is still processed by the check, in order).
+    config : CheckConfig
+        Check settings.
+    kind : {"homing", "self_check"}
+        What the check is for.
+    check_id : str
+        Identifier carried by the window request and the release.
+    settings : RunSettings, optional
+        Runner timeouts.
+    params : ActuatorParams, optional
+        The actuator's parameters; parsed from ``link.describe()`` if None.
+    clock : callable
+        Wall clock for the silence and window timeouts.
+    on_step : callable, optional
+        Called with the check after every processed pressure sample.
+    cancel : callable, optional
+        Polled between events; a non-empty string it returns aborts the check
+        with that reason (the link should then wake ``next_event`` promptly).
+
+    Returns
+    -------
+    CheckReport
     """
     rs = settings or RunSettings()
     if params is None:
@@ -88,15 +124,31 @@ def run_check(
             released = True
             link.release(check_id, reason)
 
+    backlog = link.pressure_backlog if isinstance(link, BatchingLink) else None
+    held: ValveCommand | None = None  # newest command, waiting for the queue to drain
+    superseded = 0
+
+    def cancelled() -> bool:
+        why = cancel() if cancel is not None else None
+        if why:
+            check.abort(why)
+            return True
+        return False
+
     try:
         link.request_window(check_id, rs.window_duration_s)
-        if not _await_grant(link, check, rs, clock):
+        if not _await_grant(link, check, rs, clock, cancelled):
             reason = check.reason or f"window not granted within {rs.window_timeout_s:.1f} s"
             release(reason)
             return _aborted_report(check_id, params.aid, kind, params.position_sensor.kind, reason)
         last_event = clock()
         while not check.finished:
+            if held is not None and backlog is not None and backlog() == 0:
+                link.send_valves(held)
+                held = None
             ev = link.next_event(timeout_s=rs.silence_timeout_s)
+            if cancelled():
+                break
             now = clock()
             if ev is None:
                 if now - last_event > rs.silence_timeout_s:
@@ -106,7 +158,11 @@ def run_check(
             if isinstance(ev, PressureSample):
                 cmd = check.on_pressure(ev)
                 if cmd is not None:
-                    link.send_valves(cmd)
+                    if backlog is None:
+                        link.send_valves(cmd)
+                    else:
+                        superseded += held is not None
+                        held = cmd
                 if on_step is not None:
                     on_step(check)
             elif isinstance(ev, PositionSample):
@@ -114,6 +170,8 @@ def run_check(
             elif isinstance(ev, WindowState):
                 check.on_window(ev.granted)
         report = check.report()
+        if backlog is not None:
+            report.counters["commands_superseded"] = superseded
         release(report.reason or "check finished")
         return report
     except Exception as exc:  # never leave the valves driven
@@ -127,13 +185,19 @@ def run_check(
 
 
 def _await_grant(
-    link: ActuatorLink, check: StandstillCheck, rs: RunSettings, clock: Callable[[], float]
+    link: ActuatorLink,
+    check: StandstillCheck,
+    rs: RunSettings,
+    clock: Callable[[], float],
+    cancelled: Callable[[], bool],
 ) -> bool:
     """Wait for ``granted``; feed position samples meanwhile. Plant time bounds the wait."""
     start_wall = clock()
     first_t: float | None = None
     while True:
         ev = link.next_event(timeout_s=min(rs.silence_timeout_s, rs.window_timeout_s))
+        if cancelled():
+            return False
         now = clock()
         if now - start_wall > rs.window_timeout_s:
             return False

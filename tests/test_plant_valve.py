@@ -219,11 +219,12 @@ def test_plant_spool_follows_the_command() -> None:
 # ------------------------------------------------------ characterisation table
 def test_default_grids() -> None:
     u = default_u_grid(ValveConfig())
-    assert 41 <= u.size <= 61 and u[0] == 0.0 and u[-1] == 10.0 and 5.0 in u
+    assert 80 <= u.size <= 100 and u[0] == 0.0 and u[-1] == 10.0 and 5.0 in u
     assert np.all(np.diff(u) > 0)
     assert np.max(np.diff(u[(u >= 4.0) & (u <= 6.0)])) <= 0.05 + 1e-12
+    assert np.max(np.diff(u[(u >= 4.8) & (u <= 5.2)])) <= 0.01 + 1e-12  # the underlap
     p = default_p_grid(PE, PS)
-    assert 20 <= p.size <= 30 and p[0] == PE and p[-1] == PS and np.all(np.diff(p) > 0)
+    assert 35 <= p.size <= 45 and p[0] == PE and p[-1] == PS and np.all(np.diff(p) > 0)
 
 
 def test_table_is_monotone_signed_and_matches_the_steady_flow() -> None:

@@ -28,7 +28,8 @@ __all__ = ["default_u_grid", "default_p_grid", "characterise_valve", "describe"]
 
 
 def default_u_grid(valve: ValveConfig) -> FloatArray:
-    """Command axis: 0.05 V steps within ±1 V of neutral, 0.5 V steps outside (57 points).
+    """Command axis: 0.01 V steps within ±0.2 V of neutral (the underlap, where the centre
+    leakage and the opening edges meet), 0.05 V within ±1 V, 0.5 V outside (89 points).
 
     Generalised to any range: ``u_min … u_neutral − 1`` and
     ``u_neutral + 1 … u_max`` in at most 0.5 V steps, ``u_neutral ± 1`` in 0.05 V
@@ -36,9 +37,11 @@ def default_u_grid(valve: ValveConfig) -> FloatArray:
     """
     lo, mid, hi = valve.u_min_v, valve.u_neutral_v, valve.u_max_v
     a, b = max(lo, mid - 1.0), min(hi, mid + 1.0)
+    c, d = max(lo, mid - 0.2), min(hi, mid + 0.2)
     parts = [
         np.linspace(lo, a, max(2, math.ceil((a - lo) / 0.5) + 1)) if a > lo else np.array([lo]),
         np.linspace(a, b, max(2, round((b - a) / 0.05) + 1)),
+        np.linspace(c, d, max(2, round((d - c) / 0.01) + 1)),
         np.linspace(b, hi, max(2, math.ceil((hi - b) / 0.5) + 1)) if hi > b else np.array([hi]),
     ]
     u = np.unique(np.round(np.concatenate(parts), 12))
@@ -46,7 +49,7 @@ def default_u_grid(valve: ValveConfig) -> FloatArray:
 
 
 def default_p_grid(
-    exhaust_pressure_pa: float, supply_pressure_pa: float, n: int = 25
+    exhaust_pressure_pa: float, supply_pressure_pa: float, n: int = 41
 ) -> FloatArray:
     """Pressure axis from exhaust to supply, both included, denser near both ends.
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from .differentiator import Differentiator, LevantDifferentiator, LinearDifferentiator
+from .estimator import PycnometerEstimator, PycnometerSettings
 from .observer import (
     ExcitationSettings,
     Normalisation,
@@ -99,6 +100,9 @@ class GuardSettings:
 class CheckConfig:
     """Everything a check needs besides the actuator description."""
 
+    estimator: Literal["paper", "pycnometer"] = "paper"
+    """The paper's observer (eq. 50/58, ``gains.form``) or the project's pycnometer."""
+    pycnometer: PycnometerSettings = field(default_factory=PycnometerSettings)
     gains: ObserverGains = field(default_factory=ObserverGains)
     excitation: ExcitationSettings = field(default_factory=ExcitationSettings)
     guards: GuardSettings = field(default_factory=GuardSettings)
@@ -182,6 +186,12 @@ class StandstillCheck:
         self.model = ZeroSpeedModel.from_params(params)
         self.norm = Normalisation.for_excitation(self.model, config.excitation)
         self.observer = PaperObserver(self.model, config.gains, self.norm, y0=config.y0)
+        self.pycnometer: PycnometerEstimator | None = None
+        if config.estimator == "pycnometer":
+            self.pycnometer = PycnometerEstimator(self.model, config.pycnometer, y0=config.y0)
+        self._q_prev = (0.0, 0.0)
+        self._period_index = 0
+        self._batch_from = -1
         self.valve_p = ValveModel(params.valve_p)
         self.valve_n = ValveModel(params.valve_n)
         ex = config.excitation
@@ -378,11 +388,18 @@ class StandstillCheck:
         dp_d *= speed
         z2 = p_t - p_d
 
-        # Observer (eq. 50 / 58) with the derivatives the previous command produced.
-        step = self.observer.update(dt, dforce, dpt, z1, z2, dp_d)
+        # Estimate ŷ from what the previous commands produced.
+        if self.pycnometer is not None:
+            y_hat = self.pycnometer.update(dt, s.p_p, s.p_n)
+            qa_prev, qt_prev = self._q_prev
+            crit = qa_prev * qa_prev - qt_prev * qt_prev
+            crit_n = crit / self.norm.flow_kg_s**2
+        else:
+            step = self.observer.update(dt, dforce, dpt, z1, z2, dp_d)  # eq. 50 / 58
+            y_hat, crit, crit_n = step.y_hat, step.criterion, step.criterion_n
         if self.phase in (Phase.PRESSURISE, Phase.EXCITE):
             a = min(1.0, dt / 0.05)  # 50 ms average of |q̂_A² − q̂_T²|
-            self._crit_avg += a * (abs(step.criterion) - self._crit_avg)
+            self._crit_avg += a * (abs(crit) - self._crit_avg)
             self._watch_observability(s.t, math.sqrt(self._crit_avg) * self.model.b2)
             if self.finished:
                 return None
@@ -397,9 +414,10 @@ class StandstillCheck:
                 q_t = math.copysign(q_lim, q_t)
                 self.counters["limited_samples"] += 1
         self.observer.push_flows(q_a, q_t)
+        self._q_prev = (q_a, q_t)
         cmd = self._command(s, q_a, q_t)
-        self._record(s, force, p_t, p_d, step.y_hat, step.criterion_n, dforce, dpt, cmd)
-        self._advance_phase(s.t, step.y_hat)
+        self._record(s, force, p_t, p_d, y_hat, crit_n, dforce, dpt, cmd)
+        self._advance_phase(s.t, y_hat)
         if self.phase is Phase.DONE:
             return None
         return cmd
@@ -413,7 +431,7 @@ class StandstillCheck:
         if self.position is not None:
             self._base_pos.append(self.position)
         cmd = self._command(s, 0.0, 0.0, hold=True)
-        self._record(s, force, p_t, p_t, self.observer.y_hat, 0.0, dforce, dpt, cmd)
+        self._record(s, force, p_t, p_t, self.y_hat, 0.0, dforce, dpt, cmd)
         if self.elapsed_s >= self.config.baseline_s:
             if not self._base_pos:
                 self.abort("no position sample during the baseline")
@@ -422,6 +440,8 @@ class StandstillCheck:
             self.f0 = sum(self._base_f) / n
             self.p_t0 = sum(self._base_pt) / n
             self.pos0 = sum(self._base_pos) / len(self._base_pos)
+            if self.pycnometer is not None:
+                self.pycnometer.start(s.p_p, s.p_n)
             ex = self.config.excitation
             self._phase_t0 = s.t
             self._tau = 0.0
@@ -491,11 +511,24 @@ class StandstillCheck:
             self._hist.append((t, y_hat))
             while self._hist and self._hist[0][0] < t - period:
                 self._hist.popleft()
+            idx = int((self._tau - self._ramp_dur) / period)
+            if idx > self._period_index:
+                self._period_index = idx
+                if self.pycnometer is not None:
+                    self.pycnometer.end_period()
+                    if self._batch_from == idx:
+                        self.pycnometer.discard_periods()  # batches start after convergence
             if self.converged_at is None and excite_t >= cfg.min_excite_s:
                 ys = [y for _, y in self._hist]
                 if max(ys) - min(ys) <= cfg.convergence_band_m:
                     self.converged_at = t
-                    self._settle_end = t + cfg.settle_periods * period
+                    if self.pycnometer is not None:
+                        # whole periods only: from the next boundary, settle_periods of them
+                        self._batch_from = idx + 1
+                        t_next = (idx + 1) * period - (self._tau - self._ramp_dur)
+                        self._settle_end = t + t_next + cfg.settle_periods * period - 1e-9
+                    else:
+                        self._settle_end = t + cfg.settle_periods * period
             if self._settle_end is not None and t <= self._settle_end:
                 self._settle_vals.append(y_hat)
             done_settle = self._settle_end is not None and t > self._settle_end
@@ -521,6 +554,11 @@ class StandstillCheck:
                 self._finalise()
 
     def _finish_estimate(self) -> None:
+        if self.pycnometer is not None:
+            iv = self.pycnometer.interval()
+            if iv is not None:
+                self.y_final, self.u95 = iv
+                return
         vals = self._settle_vals or [y for _, y in self._hist]
         self.y_final = sum(vals) / len(vals)
         spread = (max(vals) - min(vals)) / 2.0 if len(vals) > 1 else 0.0
@@ -549,12 +587,15 @@ class StandstillCheck:
         if hold:
             q_p = q_n = 0.0
         else:
-            y_c = self.observer.y_hat_centred
+            y_c = self.y_hat_centred
             m = self.model
             q_p = (m.v0 + m.s * y_c) * (q_a + q_t) / (2.0 * m.v0)  # eq. 24
             q_n = (m.v0 - m.s * y_c) * (q_t - q_a) / (2.0 * m.v0)
         u_p = self.valve_p.command(q_p, s.p_p)
         u_n = self.valve_n.command(q_n, s.p_n)
+        if self.pycnometer is not None:
+            # the flows the table says these (possibly saturated) commands give
+            self.pycnometer.push_flows(self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n))
         self.counters["commands"] += 1
         return ValveCommand(
             t=s.t,
@@ -563,6 +604,17 @@ class StandstillCheck:
             u_n=u_n,
             valid_for_s=self.config.valid_for_periods / self.params.sample_rate_hz,
         )
+
+    @property
+    def y_hat(self) -> float:
+        """The active estimate ŷ (absolute, m)."""
+        return self.pycnometer.y_hat if self.pycnometer is not None else self.observer.y_hat
+
+    @property
+    def y_hat_centred(self) -> float:
+        if self.pycnometer is not None:
+            return self.pycnometer.y_hat_centred
+        return self.observer.y_hat_centred
 
     def _record(
         self,
@@ -622,7 +674,7 @@ class StandstillCheck:
             kind=self.kind,
             outcome=outcome,
             reason=reason,
-            y_hat_m=y_hat if outcome is not Outcome.ABORTED else self.observer.y_hat,
+            y_hat_m=y_hat if outcome is not Outcome.ABORTED else self.y_hat,
             uncertainty_m=u95 if outcome is not Outcome.ABORTED else None,
             sensor_kind=sensor_kind,
             sensor_value_m=sensor,

@@ -25,10 +25,13 @@
 
 from __future__ import annotations
 
+import math
+
 from .check import CheckConfig, GuardSettings
+from .estimator import PycnometerSettings
 from .observer import ExcitationSettings, ObserverForm, ObserverGains
 
-__all__ = ["paper_config", "tuned_config", "preset"]
+__all__ = ["paper_config", "tuned_config", "project_config", "preset"]
 
 
 def paper_config(form: ObserverForm = "eq50") -> CheckConfig:
@@ -57,9 +60,33 @@ def tuned_config(form: ObserverForm = "eq58") -> CheckConfig:
     )
 
 
+def project_config() -> CheckConfig:
+    """The project's estimator: the two-chamber pycnometer (``estimator.py``) driving the
+    paper's control law (eqs. 48, 49) through the A-T transformation.
+
+    The ramp to A0 already pins y down (recursive least squares on the integrated masses);
+    from the first whole sine period on, ŷ comes from lock-in demodulation at 6 Hz, where
+    the wall heat exchange that differs between a small and a large chamber matters
+    least. The final value and its 95 % interval are the batch means of 4 periods."""
+    base = tuned_config("eq58")
+    omega = 2.0 * math.pi * 6.0
+    return base.with_(
+        estimator="pycnometer",
+        pycnometer=PycnometerSettings(lockin_omega_rad_s=omega),
+        excitation=ExcitationSettings(
+            a0_pa=3.0e5, amplitude_pa=0.35e5, omega_rad_s=omega, ramp_rate_pa_s=6.0e5
+        ),
+        min_excite_s=0.0,
+        settle_periods=4,
+        convergence_band_m=1.0e-4,
+    )
+
+
 def preset(name: str, form: ObserverForm) -> CheckConfig:
+    if name == "project":
+        return project_config()
     if name == "paper":
         return paper_config(form)
     if name == "tuned":
         return tuned_config(form)
-    raise ValueError(f"unknown preset {name!r}: use 'paper' or 'tuned'")
+    raise ValueError(f"unknown preset {name!r}: use 'paper', 'tuned' or 'project'")
