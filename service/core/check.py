@@ -58,7 +58,9 @@ TRACE_FIELDS = (
     "u_p",
     "u_n",
     "position",
+    "phase",
 )
+PHASE_CODES = {p: i for i, p in enumerate(Phase)}
 
 
 @dataclass(frozen=True)
@@ -388,8 +390,10 @@ class StandstillCheck:
         dp_d *= speed
         z2 = p_t - p_d
 
-        # Estimate ŷ from what the previous commands produced.
-        if self.pycnometer is not None:
+        # Estimate ŷ from what the previous commands produced (frozen once final).
+        if self.phase is Phase.RESTORE and self.y_final is not None:
+            y_hat, crit, crit_n = self.y_final, 0.0, 0.0
+        elif self.pycnometer is not None:
             y_hat = self.pycnometer.update(dt, s.p_p, s.p_n)
             qa_prev, qt_prev = self._q_prev
             crit = qa_prev * qa_prev - qt_prev * qt_prev
@@ -608,10 +612,14 @@ class StandstillCheck:
     @property
     def y_hat(self) -> float:
         """The active estimate ŷ (absolute, m)."""
+        if self.phase is Phase.RESTORE and self.y_final is not None:
+            return self.y_final
         return self.pycnometer.y_hat if self.pycnometer is not None else self.observer.y_hat
 
     @property
     def y_hat_centred(self) -> float:
+        if self.phase is Phase.RESTORE and self.y_final is not None:
+            return self.y_final - self.model.y_c
         if self.pycnometer is not None:
             return self.pycnometer.y_hat_centred
         return self.observer.y_hat_centred
@@ -642,6 +650,7 @@ class StandstillCheck:
         tr["u_p"].append(cmd.u_p)
         tr["u_n"].append(cmd.u_n)
         tr["position"].append(self.position if self.position is not None else math.nan)
+        tr["phase"].append(float(PHASE_CODES[self.phase]))
 
     def report(self) -> CheckReport:
         """The check's result, comparing the estimate with the position sensor."""
