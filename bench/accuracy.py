@@ -88,7 +88,9 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
         conv = None
     else:
         conv = float(t[out[-1] + 1] - first_cmd)
-    err = None if rep.y_hat_m is None else rep.y_hat_m - link.true_y
+    err = (
+        None if rep.y_hat_m is None or rep.outcome.value == "aborted" else rep.y_hat_m - link.true_y
+    )
     covered = None
     if err is not None and rep.uncertainty_m is not None:
         covered = abs(err) <= rep.uncertainty_m

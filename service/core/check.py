@@ -190,7 +190,12 @@ class StandstillCheck:
         self.observer = PaperObserver(self.model, config.gains, self.norm, y0=config.y0)
         self.pycnometer: PycnometerEstimator | None = None
         if config.estimator == "pycnometer":
-            self.pycnometer = PycnometerEstimator(self.model, config.pycnometer, y0=config.y0)
+            self.pycnometer = PycnometerEstimator(
+                self.model,
+                config.pycnometer,
+                y0=config.y0,
+                temperature_k=params.gas.supply_temperature_k,
+            )
         self._q_prev = (0.0, 0.0)
         self._period_index = 0
         self._batch_from = -1

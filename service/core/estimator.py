@@ -90,6 +90,20 @@ class PycnometerSettings:
     """When > 0, once a whole excitation period has been seen, ŷ comes from synchronous
     (lock-in) demodulation of M_i and Δp_i at this angular frequency over the last period:
     slow effects (wall heat exchange, leak-through heating, drift) fall out of the band."""
+    wall_htc_w_m2k: float | None = 20.0
+    """Wall heat-transfer coefficient of the lock-in's thermal correction (None = off).
+    Linearised energy equation of a chamber at fixed volume with wall exchange::
+
+        δp/δm = (r T / V) · (γ jωτ + 1)/(jωτ + 1),   τ = p V / ((γ − 1) h A_wall T)
+
+    Off-centre the small chamber has the shorter τ (more wall per volume), so it is less
+    adiabatic at ω than the large one; without this factor ŷ is pulled towards the centre
+    by ≈ 1 % of |y|."""
+    gamma: float = 1.4
+    """Adiabatic index of the gas (air) for the thermal correction."""
+    bore_m: float | None = None
+    """Bore for the barrel's wall area; None: from the piston area, assuming a rod of 28 % of
+    the bore (the reference bench's proportions)."""
     lockin_every: int = 10
     """Recompute the lock-in estimate every this many samples."""
     highpass_hz: float = 0.0
@@ -101,9 +115,18 @@ class PycnometerSettings:
 class PycnometerEstimator:
     """Recursive least squares on the two-chamber pycnometer equations (see module doc)."""
 
-    def __init__(self, model: ZeroSpeedModel, settings: PycnometerSettings, y0: float = 0.0):
+    def __init__(
+        self,
+        model: ZeroSpeedModel,
+        settings: PycnometerSettings,
+        y0: float = 0.0,
+        temperature_k: float = 293.15,
+    ):
         self.model = model
         self.settings = settings
+        self._temp = temperature_k
+        bore = settings.bore_m or math.sqrt(4.0 * model.s / (math.pi * (1.0 - 0.28**2)))
+        self._perimeter = math.pi * bore
         s = model.s
         # V_P0, V_N0 from the symmetric form: V_P(y) = V0 + S(y - y_c)
         self._vp0 = model.v0 - s * model.y_c
@@ -215,6 +238,7 @@ class PycnometerEstimator:
         period = 2.0 * math.pi / w
         t = self._t
         self._hist.append((t, dt, mp, mn, dpp, dpn))
+        self._p_last = (self._p0[0] + dpp, self._p0[1] + dpn)
         while self._hist and self._hist[0][0] <= t - period:
             self._hist.popleft()
         if t < period:
@@ -240,6 +264,15 @@ class PycnometerEstimator:
             z[2] += c * e
             z[3] += d * e
         mp_, mn_, pp_, pn_ = z
+        st = self.settings
+        if st.wall_htc_w_m2k is not None and st.wall_htc_w_m2k > 0.0:
+            # chamber-specific thermal factor at the current volume estimate (one fixed-point
+            # step per call; ŷ moves little between calls)
+            vp = self._vp0 + self.model.s * self._y
+            vn = self._vsum - vp
+            p_p, p_n = getattr(self, "_p_last", (3e5, 3e5))
+            mp_ = mp_ * self._thermal(vp, p_p, w)
+            mn_ = mn_ * self._thermal(vn, p_n, w)
         cn = self._c_nom
         # unknowns x = (c_r/cn, c_i/cn, V_P/V_Σ); rows scaled by 1/(V_Σ·|P| scale)
         vs = self._vsum
@@ -254,6 +287,16 @@ class PycnometerEstimator:
         if x is None:
             return None
         return self._clip((x[2] * vs - self._vp0) / self.model.s)
+
+    def _thermal(self, v: float, p: float, w: float) -> complex:
+        """(γ jωτ + 1)/(jωτ + 1)/γ for a chamber of volume v at pressure p."""
+        st = self.settings
+        s = self.model.s
+        area = 2.0 * s + self._perimeter * v / s
+        h = st.wall_htc_w_m2k or 0.0
+        tau = p * v / ((st.gamma - 1.0) * h * area * self._temp)
+        jwt = 1j * w * tau
+        return (st.gamma * jwt + 1.0) / (jwt + 1.0) / st.gamma
 
     def end_period(self) -> None:
         """Close a batch (one excitation period): store its own estimate."""
