@@ -113,7 +113,7 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
 def _jobs(n_nom: int, n_sweep: int, seed: int) -> list[dict[str, Any]]:
     rng = np.random.default_rng(seed)
     jobs: list[dict[str, Any]] = []
-    for i in range(n_nom):
+    for _i in range(n_nom):
         y0 = float(rng.uniform(-0.022, 0.022))
         s = int(rng.integers(1 << 30))
         for name, form in (("tuned", "eq50"), ("tuned", "eq58"), ("project", "eq58")):
@@ -129,7 +129,7 @@ def _jobs(n_nom: int, n_sweep: int, seed: int) -> list[dict[str, Any]]:
                     "plant": {},
                 }
             )
-    for i in range(n_sweep):
+    for _i in range(n_sweep):
         y0 = float(rng.uniform(-0.022, 0.022))
         temp = float(rng.uniform(283.0, 313.0))
         plant = {
@@ -274,8 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * len(hdr))
     for k, s in stats.items():
         print(
-            f"{k:<24} {s['n']:>4} {s['aborted']:>5} {s['time_median_s']:>9.2f} {s['time_p95_s']:>9.2f} "
-            f"{s['err_median_m'] * 1e3:>12.3f} {s['err_p95_m'] * 1e3:>12.3f} {s['err_max_m'] * 1e3:>12.3f} "
+            f"{k:<24} {s['n']:>4} {s['aborted']:>5} {s['time_median_s']:>9.2f} "
+            f"{s['time_p95_s']:>9.2f} {s['err_median_m'] * 1e3:>12.3f} "
+            f"{s['err_p95_m'] * 1e3:>12.3f} {s['err_max_m'] * 1e3:>12.3f} "
             f"{s['max_force_n']:>10.1f} {s['max_disp_m'] * 1e6:>9.2f} {s['coverage']:>8.2f}"
         )
     sim_s = sum(r["sim_s"] for r in rows)

@@ -175,6 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", default="out/demo", help="directory for the plots")
     d.set_defaults(func=cmd_demo)
 
+    from plant_adapter.cli import add_plant_parser  # noqa: E402 - networked sub-commands
+    from service.serve_cli import add_serve_parser  # noqa: E402
+
+    add_serve_parser(sub)
+    add_plant_parser(sub)
+
     args = ap.parse_args(argv)
     if getattr(args, "plot", None):
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)

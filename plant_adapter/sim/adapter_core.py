@@ -24,6 +24,7 @@ integrated up to that time before a command or a release takes effect.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -70,6 +71,12 @@ class LinkSettings:
         Without a command for this long while granted, the adapter takes the valves back.
     window_rate_hz : float, Hz
         Rate of the periodic window-state message (PROTOCOL.md: at least 1 Hz).
+    idle_integration_dt_s : float, optional, s
+        Integration substep while the plant's own controller has the valves and no
+        window is pending (the vented, stuck piston); None keeps the plant's
+        ``integration_dt_s`` throughout. From a window request until the valves
+        are handed back the plant's own substep is used. The real-time adapter
+        sets it to save CPU on idle actuators.
     """
 
     window_policy: WindowPolicy = "always"
@@ -82,6 +89,12 @@ class LinkSettings:
     idle_u_v: float = 2.0
     release_silence_s: float = 0.5
     window_rate_hz: float = 1.0
+    idle_integration_dt_s: float | None = None
+
+    def __post_init__(self) -> None:
+        dt = self.idle_integration_dt_s
+        if dt is not None and not (0.0 < dt <= 1e-2):
+            raise ValueError("idle_integration_dt_s must lie in (0, 0.01] s")
 
 
 @dataclass(frozen=True)
@@ -154,6 +167,12 @@ class SimActuator:
             "grants": 0,
         }
         self.released_reasons: list[str] = []
+        self._fine = config
+        self._coarse = (
+            dataclasses.replace(config, integration_dt_s=self.settings.idle_integration_dt_s)
+            if self.settings.idle_integration_dt_s is not None
+            else config
+        )
         self._apply_idle()
 
     # -------------------------------------------------------------- state
@@ -172,7 +191,12 @@ class SimActuator:
         """True while the service's commands drive the valves."""
         return self._controlled
 
+    def _use_substep(self, fine: bool) -> None:
+        # SimulatedPlant.advance reads config.integration_dt_s at every call.
+        self.plant.config = self._fine if fine else self._coarse
+
     def _apply_idle(self) -> None:
+        self._use_substep(False)
         s = self.settings
         if s.idle_mode == "vent":
             self.plant.set_valves(s.idle_u_v, s.idle_u_v)
@@ -199,6 +223,7 @@ class SimActuator:
         t_arr = self.t if at is None else max(at, self.t)
         delay = self.settings.grant_delay_s + (self.settings.busy_s if pol == "busy" else 0.0)
         self._grant_at = t_arr + delay
+        self._use_substep(True)
         self._requested_s = duration_s if duration_s > 0 else math.inf
         self.check_id = check_id
 

@@ -34,8 +34,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from .errors import ParameterError
 from .check import CheckConfig
+from .errors import ParameterError
 from .params import ActuatorParams, CylinderParams
 
 __all__ = [
