@@ -62,13 +62,44 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
         settings=LinkSettings(lost_sample_fraction=job.get("lost", 0.0)),
         description=describe(cfg, nominal=nominal),
     )
-    truth: list[float] = []
+    config = preset(job["preset"], job["form"])
+    params = None
     t0 = time.perf_counter()
+    cal_info: dict[str, Any] = {}
+    if job.get("calibrate"):
+        from service.core.calibration import CalibrationPoint, apply_calibration, calibrate
+        from service.core.params import actuator_from_description
+
+        enc_cfg = cfg.with_changes(
+            sensors__position_kind="incremental", sensors__incremental_offset_m=0.0031
+        )
+        pts = []
+        for k, yc in enumerate((-0.019, 0.001, 0.019)):
+            cl = SimLink(
+                enc_cfg,
+                y0=yc,
+                seed=job["seed"] + 17 + k,
+                description=describe(enc_cfg, nominal=nominal),
+            )
+            r = run_check(cl, config, "homing", "cal")
+            if r.y_hat_m is None or r.uncertainty_m is None or r.sensor_value_m is None:
+                continue
+            pts.append(CalibrationPoint(r.y_hat_m, r.uncertainty_m, r.sensor_value_m))
+        base_params = actuator_from_description(describe(cfg, nominal=nominal))
+        cal = calibrate(pts, base_params.cylinder)
+        params, config = apply_calibration(base_params, config, cal)
+        cal_info = {
+            "cal_ratio_error": cal.ratio_error,
+            "cal_sigma_ratio": cal.sigma_ratio,
+            "cal_dead_volume_m3": cal.dead_volume_error_m3,
+        }
+    truth: list[float] = []
     rep = run_check(
         link,
-        preset(job["preset"], job["form"]),
+        config,
         "self_check",
         "mc",
+        params=params,
         on_step=lambda c: truth.append(link.true_y),
     )
     wall = time.perf_counter() - t0
@@ -106,11 +137,12 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
         "max_abs_force_n": rep.max_abs_force_n,
         "displacement_m": float(np.max(np.abs(y - job["y0"]))) if y.size else 0.0,
         "wall_s": wall,
+        **cal_info,
         "sim_s": rep.duration_s,
     }
 
 
-def _jobs(n_nom: int, n_sweep: int, seed: int) -> list[dict[str, Any]]:
+def _jobs(n_nom: int, n_sweep: int, seed: int, n_cal: int = 0) -> list[dict[str, Any]]:
     rng = np.random.default_rng(seed)
     jobs: list[dict[str, Any]] = []
     for _i in range(n_nom):
@@ -157,6 +189,24 @@ def _jobs(n_nom: int, n_sweep: int, seed: int) -> list[dict[str, Any]]:
                 "lost": float(rng.uniform(0.0, 0.05)),
             }
         )
+    for _i in range(n_cal):
+        y0 = float(rng.uniform(-0.022, 0.022))
+        sgn = float(rng.choice([-1.0, 1.0]))
+        plant = {"valve_p__gain_error": 0.03 * sgn, "valve_n__gain_error": -0.03 * sgn}
+        s = int(rng.integers(1 << 30))
+        for calib in (False, True):
+            jobs.append(
+                {
+                    "study": "valve ±3 %",
+                    "estimator": "project",
+                    "preset": "project",
+                    "form": "eq58",
+                    "y0": y0,
+                    "seed": s,
+                    "plant": plant,
+                    "calibrate": calib,
+                }
+            )
     return jobs
 
 
@@ -241,13 +291,19 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--nominal", type=int, default=60, help="plant draws at nominal conditions")
     ap.add_argument("--sweep", type=int, default=60, help="plant draws with error sources")
+    ap.add_argument(
+        "--calibrated",
+        type=int,
+        default=20,
+        help="plant draws with ±3 %% differential valve error, uncal. and calibrated",
+    )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="bench/out")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = _jobs(args.nominal, args.sweep, args.seed)
+    jobs = _jobs(args.nominal, args.sweep, args.seed, args.calibrated)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as ex:
         rows = list(ex.map(_one, jobs, chunksize=4))
@@ -263,6 +319,12 @@ def main(argv: list[str] | None = None) -> int:
             r for r in rows if r["study"] == "nominal" and r["estimator"] == "project"
         ],
         "sweep project (uncal.)": [r for r in rows if r["study"] == "sweep"],
+        "±3 % valves, uncal.": [
+            r for r in rows if r["study"] == "valve ±3 %" and not r.get("calibrate")
+        ],
+        "±3 % valves, 3-pt cal.": [
+            r for r in rows if r["study"] == "valve ±3 %" and r.get("calibrate")
+        ],
     }
     stats = {k: _stats(v) for k, v in groups.items() if v}
     hdr = (
