@@ -125,7 +125,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         truth: list[float] = []
         rep = run_check(
             link,
-            preset("tuned", args.form),
+            preset(args.settings, args.form),
             kind,
             check_id=uuid.uuid4().hex[:12],
             on_step=_recorder(link, truth),
@@ -171,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
 
     d = sub.add_parser("demo", help="homing and self-checks on simulated actuators")
     d.add_argument("--form", choices=["eq50", "eq58"], default="eq58")
+    d.add_argument("--settings", choices=["paper", "tuned", "project"], default="project")
     d.add_argument("--seed", type=int, default=1)
     d.add_argument("--out", default="out/demo", help="directory for the plots")
     d.set_defaults(func=cmd_demo)
