@@ -3,8 +3,9 @@
 Two studies, on seeded random draws:
 
 * **nominal:** positions uniform over ±22 mm at nominal conditions (fresh noise per
-  check). The paper's eq. 50 and eq. 58 (tuned settings) and the project's pycnometer
-  each run on the same plant draw: same position, same seed.
+  check). The paper's eq. 50 and eq. 58 (tuned settings), an EKF baseline
+  (``service.core.ekf``, same control and excitation as the project's) and the project's
+  pycnometer each run on the same plant draw: same position, same seed.
 * **sweep:** the error sources of SCENARIO.md drawn at random per check, for the project's
   estimator:
   - pressure noise ×0.3–×3;
@@ -148,8 +149,13 @@ def _jobs(n_nom: int, n_sweep: int, seed: int, n_cal: int = 0) -> list[dict[str,
     for _i in range(n_nom):
         y0 = float(rng.uniform(-0.022, 0.022))
         s = int(rng.integers(1 << 30))
-        for name, form in (("tuned", "eq50"), ("tuned", "eq58"), ("project", "eq58")):
-            est = "project" if name == "project" else form
+        for name, form in (
+            ("tuned", "eq50"),
+            ("tuned", "eq58"),
+            ("ekf", "eq58"),
+            ("project", "eq58"),
+        ):
+            est = name if name in ("project", "ekf") else form
             jobs.append(
                 {
                     "study": "nominal",
@@ -238,7 +244,7 @@ def _plots(rows: list[dict[str, Any]], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 5))
-    for est, mk in (("eq50", "x"), ("eq58", "+"), ("project", "o")):
+    for est, mk in (("eq50", "x"), ("eq58", "+"), ("ekf", "s"), ("project", "o")):
         rs = [
             r
             for r in rows
@@ -314,6 +320,9 @@ def main(argv: list[str] | None = None) -> int:
         ],
         "nominal eq58 (tuned)": [
             r for r in rows if r["study"] == "nominal" and r["estimator"] == "eq58"
+        ],
+        "nominal EKF baseline": [
+            r for r in rows if r["study"] == "nominal" and r["estimator"] == "ekf"
         ],
         "nominal project": [
             r for r in rows if r["study"] == "nominal" and r["estimator"] == "project"

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from .differentiator import Differentiator, LevantDifferentiator, LinearDifferentiator
+from .ekf import EKFEstimator, EKFSettings
 from .estimator import PycnometerEstimator, PycnometerSettings
 from .observer import (
     ExcitationSettings,
@@ -102,9 +103,11 @@ class GuardSettings:
 class CheckConfig:
     """Everything a check needs besides the actuator description."""
 
-    estimator: Literal["paper", "pycnometer"] = "paper"
-    """The paper's observer (eq. 50/58, ``gains.form``) or the project's pycnometer."""
+    estimator: Literal["paper", "pycnometer", "ekf"] = "paper"
+    """The paper's observer (eq. 50/58, ``gains.form``), the project's pycnometer, or the
+    EKF baseline."""
     pycnometer: PycnometerSettings = field(default_factory=PycnometerSettings)
+    ekf: EKFSettings = field(default_factory=EKFSettings)
     gains: ObserverGains = field(default_factory=ObserverGains)
     excitation: ExcitationSettings = field(default_factory=ExcitationSettings)
     guards: GuardSettings = field(default_factory=GuardSettings)
@@ -188,8 +191,10 @@ class StandstillCheck:
         self.model = ZeroSpeedModel.from_params(params)
         self.norm = Normalisation.for_excitation(self.model, config.excitation)
         self.observer = PaperObserver(self.model, config.gains, self.norm, y0=config.y0)
-        self.pycnometer: PycnometerEstimator | None = None
-        if config.estimator == "pycnometer":
+        self.pycnometer: PycnometerEstimator | EKFEstimator | None = None
+        if config.estimator == "ekf":
+            self.pycnometer = EKFEstimator(self.model, config.ekf, y0=config.y0)
+        elif config.estimator == "pycnometer":
             self.pycnometer = PycnometerEstimator(
                 self.model,
                 config.pycnometer,

@@ -31,7 +31,7 @@ from .check import CheckConfig, GuardSettings
 from .estimator import PycnometerSettings
 from .observer import ExcitationSettings, ObserverForm, ObserverGains
 
-__all__ = ["paper_config", "tuned_config", "project_config", "preset"]
+__all__ = ["paper_config", "tuned_config", "project_config", "ekf_config", "preset"]
 
 
 def paper_config(form: ObserverForm = "eq50") -> CheckConfig:
@@ -82,11 +82,18 @@ def project_config() -> CheckConfig:
     )
 
 
+def ekf_config() -> CheckConfig:
+    """The EKF baseline (``ekf.py``) in the project's check (same excitation and control)."""
+    return project_config().with_(estimator="ekf")
+
+
 def preset(name: str, form: ObserverForm) -> CheckConfig:
     if name == "project":
         return project_config()
+    if name == "ekf":
+        return ekf_config()
     if name == "paper":
         return paper_config(form)
     if name == "tuned":
         return tuned_config(form)
-    raise ValueError(f"unknown preset {name!r}: use 'paper', 'tuned' or 'project'")
+    raise ValueError(f"unknown preset {name!r}: use 'paper', 'tuned', 'project' or 'ekf'")
