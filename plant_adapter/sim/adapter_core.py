@@ -75,8 +75,11 @@ class LinkSettings:
         Integration substep while the plant's own controller has the valves and no
         window is pending (the vented, stuck piston); None keeps the plant's
         ``integration_dt_s`` throughout. From a window request until the valves
-        are handed back the plant's own substep is used. The real-time adapter
+        are handed back ``active_integration_dt_s`` is used. The real-time adapter
         sets it to save CPU on idle actuators.
+    active_integration_dt_s : float, optional, s
+        Integration substep from a window request until the valves are handed
+        back; None keeps the plant's ``integration_dt_s``.
     """
 
     window_policy: WindowPolicy = "always"
@@ -90,11 +93,13 @@ class LinkSettings:
     release_silence_s: float = 0.5
     window_rate_hz: float = 1.0
     idle_integration_dt_s: float | None = None
+    active_integration_dt_s: float | None = None
 
     def __post_init__(self) -> None:
-        dt = self.idle_integration_dt_s
-        if dt is not None and not (0.0 < dt <= 1e-2):
-            raise ValueError("idle_integration_dt_s must lie in (0, 0.01] s")
+        for name in ("idle_integration_dt_s", "active_integration_dt_s"):
+            dt = getattr(self, name)
+            if dt is not None and not (0.0 < dt <= 1e-2):
+                raise ValueError(f"{name} must lie in (0, 0.01] s")
 
 
 @dataclass(frozen=True)
@@ -167,7 +172,12 @@ class SimActuator:
             "grants": 0,
         }
         self.released_reasons: list[str] = []
-        self._fine = config
+        st = self.settings
+        self._fine = (
+            dataclasses.replace(config, integration_dt_s=st.active_integration_dt_s)
+            if st.active_integration_dt_s is not None
+            else config
+        )
         self._coarse = (
             dataclasses.replace(config, integration_dt_s=self.settings.idle_integration_dt_s)
             if self.settings.idle_integration_dt_s is not None
@@ -254,6 +264,10 @@ class SimActuator:
             if self._controlled or self.granted:
                 self._release_local(reason)
             else:
+                if self._grant_at is not None:  # released before the grant: no window
+                    self._grant_at = None
+                    self.check_id = None
+                    self._apply_idle()
                 self.released_reasons.append(reason)
             return
         self._pending.append((max(at, self.t), _Release(reason)))

@@ -1,0 +1,129 @@
+"""Prometheus text exposition (format 0.0.4), written by hand.
+
+Metrics:
+
+* ``standstill_checks_total{kind,outcome}`` counter — checks finished since start;
+* ``standstill_checks_stored{outcome}`` gauge — rows in the history database;
+* ``standstill_active_checks`` gauge — checks queued or running;
+* ``standstill_actuators_present`` gauge — adapters with a liveliness token;
+* ``standstill_dropped_payloads_total{key,reason}`` counter — PROTOCOL.md drops;
+* ``standstill_loop_latency_seconds`` histogram — sample in → command out;
+* ``standstill_checks_unrecorded_total`` counter — results the store missed;
+* ``standstill_http_requests_total{method,route,status}`` counter.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import Counter
+from collections.abc import Iterable, Mapping
+
+from .facade import LatencyStats, ServiceMetrics
+
+__all__ = ["CONTENT_TYPE", "HttpCounter", "render_metrics"]
+
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+
+
+def _esc(value: str) -> str:
+    return value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+
+
+def _labels(labels: Mapping[str, str]) -> str:
+    if not labels:
+        return ""
+    return "{" + ",".join(f'{k}="{_esc(v)}"' for k, v in labels.items()) + "}"
+
+
+def _num(v: float) -> str:
+    if math.isinf(v):
+        return "+Inf" if v > 0 else "-Inf"
+    if math.isnan(v):
+        return "NaN"
+    return repr(float(v)) if not float(v).is_integer() else str(int(v))
+
+
+class _Writer:
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    def family(self, name: str, kind: str, help_text: str) -> None:
+        self.lines.append(f"# HELP {name} {help_text}")
+        self.lines.append(f"# TYPE {name} {kind}")
+
+    def sample(self, name: str, value: float, labels: Mapping[str, str] | None = None) -> None:
+        self.lines.append(f"{name}{_labels(labels or {})} {_num(value)}")
+
+    def text(self) -> str:
+        return "\n".join(self.lines) + "\n"
+
+
+class HttpCounter:
+    """Thread-safe count of HTTP requests by (method, route template, status)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: Counter[tuple[str, str, str]] = Counter()
+
+    def add(self, method: str, route: str, status: int) -> None:
+        with self._lock:
+            self._counts[(method, route, str(status))] += 1
+
+    def items(self) -> list[tuple[tuple[str, str, str], int]]:
+        with self._lock:
+            return sorted(self._counts.items())
+
+
+def _histogram(w: _Writer, name: str, stats: LatencyStats) -> None:
+    for bound, count in zip(stats.buckets_s, stats.cumulative_counts, strict=True):
+        w.sample(f"{name}_bucket", count, {"le": _num(bound)})
+    w.sample(f"{name}_bucket", stats.count, {"le": "+Inf"})
+    w.sample(f"{name}_sum", stats.sum_s)
+    w.sample(f"{name}_count", stats.count)
+
+
+def render_metrics(
+    service: ServiceMetrics,
+    finished: Mapping[tuple[str, str], int],
+    stored: Mapping[str, int],
+    unrecorded: int,
+    http: Iterable[tuple[tuple[str, str, str], int]],
+) -> str:
+    """The whole exposition text."""
+    w = _Writer()
+    w.family("standstill_checks_total", "counter", "Checks finished since start.")
+    for (kind, outcome), n in sorted(finished.items()):
+        w.sample("standstill_checks_total", n, {"kind": kind, "outcome": outcome})
+    w.family("standstill_checks_stored", "gauge", "Checks in the history database.")
+    for outcome, n in sorted(stored.items()):
+        w.sample("standstill_checks_stored", n, {"outcome": outcome})
+    w.family("standstill_active_checks", "gauge", "Checks queued or running.")
+    w.sample("standstill_active_checks", service.active_checks)
+    w.family("standstill_actuators_present", "gauge", "Actuators whose adapter is present.")
+    w.sample("standstill_actuators_present", service.actuators_present)
+    w.family(
+        "standstill_dropped_payloads_total", "counter", "Payloads received and dropped, by reason."
+    )
+    for key_reason, n in sorted(service.dropped_payloads.items()):
+        key, _, reason = key_reason.partition("|")
+        w.sample("standstill_dropped_payloads_total", n, {"key": key, "reason": reason})
+    if service.loop_latency is not None:
+        w.family(
+            "standstill_loop_latency_seconds",
+            "histogram",
+            "Control loop latency, pressure sample received to valve command sent.",
+        )
+        _histogram(w, "standstill_loop_latency_seconds", service.loop_latency)
+    w.family(
+        "standstill_checks_unrecorded_total", "counter", "Check events the store did not record."
+    )
+    w.sample("standstill_checks_unrecorded_total", unrecorded)
+    w.family("standstill_http_requests_total", "counter", "HTTP requests served.")
+    for (method, route, status), n in http:
+        w.sample(
+            "standstill_http_requests_total",
+            n,
+            {"method": method, "route": route, "status": status},
+        )
+    return w.text()

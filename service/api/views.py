@@ -1,0 +1,157 @@
+"""Service and store objects → wire models; the lookups routes share."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from ..core.check import TRACE_FIELDS
+from ..store import CheckRecord, trace_table
+from .deps import AppContext
+from .errors import ApiError
+from .facade import ActuatorStatus, CheckStatus, UnknownActuator
+from .schemas import ActuatorOut, CheckLinks, CheckOut, HealthOut, ResultOut
+
+__all__ = [
+    "API_PREFIX",
+    "check_links",
+    "check_from_status",
+    "check_from_record",
+    "find_check",
+    "actuator_out",
+    "known_actuator",
+    "ordered_fields",
+    "json_trace",
+]
+
+API_PREFIX = "/api/v1"
+
+
+def check_links(check_id: str) -> CheckLinks:
+    """URLs of a check's resources."""
+    base = f"{API_PREFIX}/checks/{check_id}"
+    return CheckLinks(
+        self=base,
+        trace=f"{base}/trace",
+        trace_csv=f"{base}/trace.csv",
+        report_png=f"{base}/report.png",
+        live=f"{base}/live",
+    )
+
+
+def _result(result: Mapping[str, Any] | None) -> ResultOut | None:
+    if result is None:
+        return None
+    clean = {
+        k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.items()
+    }
+    return ResultOut.model_validate(clean)
+
+
+def check_from_status(s: CheckStatus, trace_points: int = 0) -> CheckOut:
+    """A check the service holds."""
+    res = _result(s.result)
+    return CheckOut(
+        check_id=s.check_id,
+        aid=s.aid,
+        kind=s.kind,
+        state=s.state,
+        phase=s.phase,
+        outcome=res.outcome if res is not None else None,
+        reason=res.reason if res is not None else "",
+        started_at=s.started_at,
+        ended_at=s.ended_at,
+        result=res,
+        trace_points=trace_points,
+        links=check_links(s.check_id),
+    )
+
+
+def check_from_record(r: CheckRecord) -> CheckOut:
+    """A check from the history."""
+    return CheckOut(
+        check_id=r.check_id,
+        aid=r.aid,
+        kind=r.kind,
+        state=r.state,
+        outcome=r.outcome,  # type: ignore[arg-type]
+        reason=r.reason,
+        started_at=r.started_at,
+        ended_at=r.ended_at,
+        result=_result(r.result),
+        trace_points=r.trace_points,
+        links=check_links(r.check_id),
+    )
+
+
+def find_check(ctx: AppContext, check_id: str) -> CheckOut:
+    """The service's view while it runs, the store's once finished; 404 if neither."""
+    live = ctx.facade.get_check(check_id)
+    rec = ctx.store.get(check_id) if ctx.store is not None else None
+    if live is not None and (live.state != "finished" or rec is None or rec.state != "finished"):
+        return check_from_status(live, rec.trace_points if rec is not None else 0)
+    if rec is not None:
+        return check_from_record(rec)
+    raise ApiError(404, "check_not_found", f"no check {check_id!r}", {"check_id": check_id})
+
+
+def _status_or_none(ctx: AppContext, aid: str) -> ActuatorStatus | None:
+    try:
+        return ctx.facade.get_actuator(aid)
+    except UnknownActuator:
+        return None
+
+
+def known_actuator(ctx: AppContext, aid: str) -> ActuatorStatus | None:
+    """The service's status of ``aid``, None if only the history knows it; 404 if neither."""
+    st = _status_or_none(ctx, aid)
+    if st is not None:
+        return st
+    store = ctx.store
+    if store is not None and store.history(aid, limit=1).total > 0:
+        return None
+    raise ApiError(404, "actuator_not_found", f"no actuator {aid!r}", {"aid": aid})
+
+
+def actuator_out(ctx: AppContext, aid: str, st: ActuatorStatus | None) -> ActuatorOut:
+    """An actuator, its last result completed from the history if the service has none."""
+    last: Mapping[str, Any] | None = st.last_result if st is not None else None
+    if last is None and ctx.store is not None:
+        rec = ctx.store.latest(aid)
+        last = rec.result if rec is not None else None
+    if st is not None:
+        health = HealthOut.of(st.health, st.health_reason, st.active_check_id)
+    else:
+        health = HealthOut.of("FAILURE", "adapter not present (known from the history only)")
+    base = f"{API_PREFIX}/actuators/{aid}"
+    return ActuatorOut(
+        aid=aid,
+        present=st.present if st is not None else False,
+        health=health,
+        sensor_kind=(st.sensor_kind if st is not None else None)
+        or (str(last["sensor_kind"]) if last and last.get("sensor_kind") else None),
+        active_check_id=st.active_check_id if st is not None else None,
+        last_result=_result(last),
+        links={
+            "self": base,
+            "checks": f"{base}/checks",
+            "health": f"{base}/health",
+            "offset": f"{base}/offset",
+            "latest_result": f"{base}/result/latest",
+        },
+    )
+
+
+def ordered_fields(trace: Mapping[str, Sequence[float]]) -> list[str]:
+    """TRACE_FIELDS first (in their order), then any others alphabetically."""
+    known = [f for f in TRACE_FIELDS if f in trace]
+    return known + sorted(f for f in trace if f not in TRACE_FIELDS)
+
+
+def json_trace(trace: Mapping[str, Sequence[float]]) -> dict[str, list[float | None]]:
+    """The trace's table (:func:`~service.store.trace_table`), NaN/inf as None."""
+    table = trace_table(trace)
+    return {
+        k: [float(x) if math.isfinite(x) else None for x in table[k]] for k in ordered_fields(table)
+    }

@@ -1,0 +1,161 @@
+"""The dashboard in headless Chromium, on the real service and a simulated plant.
+
+The page is served by uvicorn on a loopback port; the service runs in this
+process over Zenoh, the plant adapter in a subprocess. The test refuses a
+check without a token, enters the token, starts a homing from the actuator
+table, watches it live and checks the result the page shows, its redrawn plots
+and its row in the history. Needs Debian's Chromium (/usr/bin/chromium) and the
+``playwright`` package (its driver only; no browser download).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import SecretStr
+
+CHROMIUM = Path("/usr/bin/chromium")
+if not CHROMIUM.exists():
+    pytest.skip(
+        "Debian's chromium is not installed at /usr/bin/chromium (apt-get install chromium)",
+        allow_module_level=True,
+    )
+sync_api = pytest.importorskip(
+    "playwright.sync_api", reason="the playwright package is not installed (pip install playwright)"
+)
+
+from service.api import create_app  # noqa: E402
+from service.api.facade import DiagServiceFacade  # noqa: E402
+from service.api.server import HttpServer  # noqa: E402
+from service.diag_service import DiagService  # noqa: E402
+from service.runner import RunSettings  # noqa: E402
+from service.service_settings import ServiceSettings  # noqa: E402
+from service.settings import StandstillSettings  # noqa: E402
+
+from .zenoh_util import free_port, peer_config, plant_process  # noqa: E402
+
+pytestmark = pytest.mark.zenoh
+
+OFFSET = float(np.random.default_rng(20261214).uniform(-8e-3, 8e-3))
+TOKEN = "browser-test-token"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+PLANT = f"""
+[[actuator]]
+aid = "home-ui"
+y_m = 0.006
+sensor = "incremental"
+incremental_offset_m = {OFFSET!r}
+seed = 31
+
+[[actuator]]
+aid = "abs-ui"
+y_m = -0.003
+sensor = "absolute"
+seed = 32
+"""
+
+
+@pytest.fixture(scope="module")
+def base_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    tmp = tmp_path_factory.mktemp("browser")
+    sp = free_port()
+    svc_settings = ServiceSettings(
+        instance="browser", run=replace(RunSettings(), window_timeout_s=1.5)
+    )
+    api_settings = StandstillSettings(db_path=tmp / "checks.sqlite3", tokens=[SecretStr(TOKEN)])
+    with (
+        DiagService(peer_config(listen=[sp]), svc_settings) as svc,
+        plant_process(PLANT, tmp, "plant", listen=[], connect=[sp]) as proc,
+        DiagServiceFacade(svc) as facade,
+    ):
+        for aid in ("home-ui", "abs-ui"):
+            assert svc.wait_actuator(aid, 60.0), f"{aid} not discovered ({proc.poll()=})"
+        with HttpServer(create_app(api_settings, facade), "127.0.0.1", 0) as http:
+            yield http.url
+
+
+def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path: Path) -> None:
+    problems: list[str] = []
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.on(
+                "console",
+                lambda msg: (
+                    problems.append(f"console {msg.type}: {msg.text}")
+                    if msg.type == "error" and "401" not in msg.text
+                    else None
+                ),
+            )
+            page.goto(base_url + "/")
+            home = page.locator('tr[data-aid="home-ui"] button[data-action="homing"]')
+            sync_api.expect(home).to_be_enabled(timeout=15_000)
+            badge = page.locator('tr[data-aid="home-ui"] .badge')
+            sync_api.expect(badge).to_have_attribute("data-health", "NORMAL")
+            assert page.locator('tr[data-aid="abs-ui"] button[data-action="homing"]').count() == 0
+            sync_api.expect(page.locator("#ready")).to_have_text("ready")
+
+            # Without a token the service refuses, and the page says why.
+            home.click()
+            sync_api.expect(page.locator("#message")).to_contain_text("auth_required")
+
+            page.fill("#token", TOKEN)
+            page.click("#token-save")
+            sync_api.expect(page.locator("#token-state")).to_have_text("token set")
+            aborted: list[str] = []
+            for _attempt in range(2):
+                home.click()
+                sync_api.expect(page.locator("#message")).to_contain_text("queued as")
+                state = page.locator("#check-state")
+                sync_api.expect(state).to_have_text("running", timeout=10_000)
+                sync_api.expect(state).to_have_text("finished", timeout=45_000)
+                outcome = page.locator("#check-outcome").get_attribute("data-outcome")
+                if outcome != "aborted":
+                    break
+                # A real-time check may abort on a loaded host (window revoked, stale
+                # samples); that is the estimator's business, tested elsewhere. Once more.
+                aborted.append(page.locator("#check-reason").inner_text())
+                sync_api.expect(home).to_be_enabled(timeout=10_000)
+            assert outcome == "ok", (outcome, page.locator("#check-reason").inner_text(), aborted)
+            text = page.locator("#check-comparison").inner_text()
+            m = re.fullmatch(r"offset ([+-]\d+\.\d+) mm", text.strip())
+            assert m is not None, text
+            assert abs(float(m.group(1)) * 1e-3 - OFFSET) <= 0.3e-3, (text, OFFSET)
+            # The finished check's plots are redrawn from its stored trace.
+            sync_api.expect(page.locator("#trace-source")).to_contain_text("points")
+            for plot in ("position", "pressure", "force", "criterion"):
+                assert page.locator(f"#plot-{plot} canvas").count() >= 1, plot
+            check_id = page.locator("#check-title").inner_text().split(" ")[0]
+            row = page.locator(f'#history tr[data-check="{check_id}"]')
+            sync_api.expect(row).to_have_count(1, timeout=5_000)
+            sync_api.expect(row).to_contain_text("ok")
+            sync_api.expect(page.locator("#link-csv")).to_have_attribute(
+                "href", f"/api/v1/checks/{check_id}/trace.csv"
+            )
+            sync_api.expect(page.locator('tr[data-aid="home-ui"] .badge')).to_have_attribute(
+                "data-health", "NORMAL"
+            )
+            shot_dir = Path(os.environ.get("STANDSTILL_SCREENSHOTS", str(tmp_path)))
+            shot_dir.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(shot_dir / "dashboard.png"), full_page=True)
+        finally:
+            browser.close()
+    assert problems == []
