@@ -228,6 +228,11 @@ class DropCounter:
         if due:
             log.warning("dropped payload on %s: %s (%d so far for this reason)", key, reason, n)
 
+    def add(self, key: str, reason: str, n: int) -> None:
+        """Add ``n`` drops counted elsewhere (no log line)."""
+        with self._lock:
+            self.counts[(key, reason)] += n
+
     def total(self) -> int:
         with self._lock:
             return sum(self.counts.values())

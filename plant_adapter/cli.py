@@ -1,0 +1,273 @@
+"""``standstill plant``: serve simulated actuators over Zenoh (PROTOCOL.md's adapter side).
+
+Actuators come from a TOML file (``--plant FILE.toml``) or from flags (one
+actuator, or ``--count N`` copies with seeded random positions and offsets).
+
+.. code-block:: toml
+
+    prefix = "plant"                 # PROTOCOL.md plant prefix
+    position_rate_hz = 100.0         # >= 50 Hz
+    max_lag_s = 0.5                  # rebase the plant clock beyond this lag
+    idle_mode = "vent"               # what the plant's controller does with the valves
+    idle_integration_dt_s = 1e-3     # plant substep while the plant's controller has the valves
+    active_integration_dt_s = 2e-4   # ... and from a window request to the hand-back
+
+    [defaults]                       # applied to every [[actuator]]
+    window_policy = "always"         # always | never | busy
+
+    [[actuator]]
+    aid = "press-7"
+    y_m = -0.010                     # true piston position
+    sensor = "incremental"           # incremental | absolute
+    incremental_offset_m = 0.0073    # encoder power-up offset
+    absolute_bias_m = 0.0            # absolute sensor bias (a fault beyond tolerance)
+    window_policy = "busy"
+    busy_s = 2.0
+    seed = 7
+    [actuator.changes]               # PlantConfig.with_changes, nested tables or a__b keys
+    valve_p = { gain_error = 0.03 }
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+import tomllib
+from collections.abc import Mapping
+from types import FrameType
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from service.transport.zenoh_config import add_zenoh_arguments, build_config, options_from_args
+
+from .sim.adapter_core import LinkSettings
+from .zenoh_adapter import ActuatorSpec, AdapterSettings, PlantAdapter
+
+__all__ = ["add_plant_parser", "cmd_plant", "settings_from_toml", "settings_from_args"]
+
+log = logging.getLogger(__name__)
+
+_SPEC_KEYS = {f.name for f in dataclasses.fields(ActuatorSpec)} - {"y0_m"} | {"y_m"}
+
+
+def _flatten(changes: Mapping[str, Any], head: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in changes.items():
+        key = f"{head}__{k}" if head else k
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+def _spec(d: Mapping[str, Any], defaults: Mapping[str, Any], index: int) -> ActuatorSpec:
+    merged = {**defaults, **d}
+    extra = set(merged) - _SPEC_KEYS
+    if extra:
+        raise ValueError(f"actuator #{index}: unknown key(s) {', '.join(sorted(extra))}")
+    if "aid" not in merged:
+        raise ValueError(f"actuator #{index}: 'aid' is required")
+    kw: dict[str, Any] = {k: v for k, v in merged.items() if k not in ("y_m", "changes")}
+    kw["y0_m"] = float(merged.get("y_m", 0.0))
+    for k in ("incremental_offset_m", "absolute_bias_m", "busy_s"):
+        if k in kw:
+            kw[k] = float(kw[k])
+    kw.setdefault("seed", index)
+    if "changes" in merged:
+        ch = merged["changes"]
+        if not isinstance(ch, Mapping):
+            raise ValueError(f"actuator #{index}: 'changes' must be a table")
+        kw["changes"] = _flatten(ch)
+    return ActuatorSpec(**kw)
+
+
+def settings_from_toml(doc: Mapping[str, Any]) -> AdapterSettings:
+    """:class:`AdapterSettings` from a parsed plant TOML document (module docstring).
+
+    Parameters
+    ----------
+    doc : mapping
+        The document.
+
+    Returns
+    -------
+    AdapterSettings
+    """
+    top = {
+        "prefix",
+        "position_rate_hz",
+        "max_lag_s",
+        "idle_mode",
+        "idle_integration_dt_s",
+        "defaults",
+        "actuator",
+    }
+    extra = set(doc) - top
+    if extra:
+        raise ValueError(f"unknown plant setting(s) {', '.join(sorted(extra))}")
+    defaults = doc.get("defaults", {})
+    acts = doc.get("actuator", [])
+    if not isinstance(defaults, Mapping) or not isinstance(acts, list):
+        raise ValueError("[defaults] must be a table and [[actuator]] an array of tables")
+    link = LinkSettings(
+        position_rate_hz=float(doc.get("position_rate_hz", 100.0)),
+        idle_mode=doc.get("idle_mode", "vent"),
+        idle_integration_dt_s=float(doc.get("idle_integration_dt_s", 1e-3)),
+        active_integration_dt_s=float(doc.get("active_integration_dt_s", 2e-4)),
+    )
+    return AdapterSettings(
+        actuators=tuple(_spec(a, defaults, i) for i, a in enumerate(acts)),
+        prefix=str(doc.get("prefix", "plant")),
+        link=link,
+        max_lag_s=float(doc.get("max_lag_s", 0.5)),
+    )
+
+
+def settings_from_args(args: argparse.Namespace) -> AdapterSettings:
+    """:class:`AdapterSettings` from the flags (no ``--plant`` file).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed ``standstill plant`` arguments.
+
+    Returns
+    -------
+    AdapterSettings
+    """
+    specs = []
+    rng = np.random.default_rng(args.seed)
+    for i in range(args.count):
+        if args.count == 1:
+            aid, y_mm, off_mm = args.aid, args.y_mm, args.encoder_offset_mm
+        else:
+            aid = f"{args.aid}-{i}"
+            y_mm = float(rng.uniform(-20.0, 20.0))
+            off_mm = float(rng.uniform(-10.0, 10.0))
+        specs.append(
+            ActuatorSpec(
+                aid=aid,
+                y0_m=y_mm * 1e-3,
+                sensor=args.sensor,
+                incremental_offset_m=off_mm * 1e-3,
+                absolute_bias_m=args.bias_mm * 1e-3,
+                window_policy=args.window_policy,
+                busy_s=args.busy_s,
+                seed=args.seed + i,
+            )
+        )
+    return AdapterSettings(actuators=tuple(specs), prefix=args.prefix)
+
+
+def add_plant_parser(sub: Any) -> argparse.ArgumentParser:
+    """Register ``standstill plant`` on an ``add_subparsers()`` object.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The sub-command registry of the ``standstill`` parser.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The new sub-parser.
+    """
+    p: argparse.ArgumentParser = sub.add_parser(
+        "plant",
+        help="serve simulated actuators over Zenoh (the plant adapter)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_zenoh_arguments(p)
+    p.add_argument("--plant", metavar="FILE.toml", help="actuators and adapter settings")
+    p.add_argument("--prefix", default="plant", help="plant key prefix (without --plant)")
+    p.add_argument("--aid", default="press-7", help="actuator id (prefix with --count > 1)")
+    p.add_argument("--count", type=int, default=1, help="number of simulated actuators")
+    p.add_argument("--y-mm", type=float, default=-10.0, help="true piston position (mm)")
+    p.add_argument("--sensor", choices=["incremental", "absolute"], default="incremental")
+    p.add_argument(
+        "--encoder-offset-mm",
+        type=float,
+        default=7.3,
+        help="incremental encoder power-up offset (mm)",
+    )
+    p.add_argument("--bias-mm", type=float, default=0.0, help="absolute sensor bias (mm)")
+    p.add_argument("--window-policy", choices=["always", "never", "busy"], default="always")
+    p.add_argument("--busy-s", type=float, default=2.0, help="grant delay of the busy policy")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument(
+        "--switch-interval-s",
+        type=float,
+        default=2e-4,
+        help="sys.setswitchinterval of the adapter process (0: leave CPython's 5 ms): the "
+        "simulation loop is CPU-bound between ticks and the command callbacks must get "
+        "the GIL promptly to take effect (and be time-stamped) on arrival",
+    )
+    p.set_defaults(func=cmd_plant)
+    return p
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    """Run the adapter until SIGINT or SIGTERM.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed arguments.
+
+    Returns
+    -------
+    int
+        Exit status.
+    """
+    try:
+        if args.plant:
+            with open(args.plant, "rb") as f:
+                settings = settings_from_toml(tomllib.load(f))
+        else:
+            settings = settings_from_args(args)
+        conf = build_config(options_from_args(args))
+    except (OSError, ValueError, tomllib.TOMLDecodeError) as exc:
+        log.error("standstill plant: %s", exc)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old_switch = sys.getswitchinterval()
+    if args.switch_interval_s > 0:
+        sys.setswitchinterval(args.switch_interval_s)
+    try:
+        with zenoh.open(conf) as session, PlantAdapter(session, settings) as adapter:
+            adapter.run(stop)
+    finally:
+        sys.setswitchinterval(old_switch)
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m plant_adapter.cli``: the ``plant`` sub-command on its own."""
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    ap = argparse.ArgumentParser(prog="standstill")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    add_plant_parser(sub)
+    args = ap.parse_args(["plant", *(sys.argv[1:] if argv is None else argv)])
+    rc: int = args.func(args)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
