@@ -169,7 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--json", default="", help="write the result as JSON")
     c.set_defaults(func=cmd_check)
 
-    d = sub.add_parser("demo", help="homing and self-checks on simulated actuators")
+    d = sub.add_parser(
+        "sim-demo", help="homing and self-checks on simulated actuators, in-process (fast)"
+    )
     d.add_argument("--form", choices=["eq50", "eq58"], default="eq58")
     d.add_argument("--settings", choices=["paper", "tuned", "project"], default="project")
     d.add_argument("--seed", type=int, default=1)
@@ -177,9 +179,11 @@ def main(argv: list[str] | None = None) -> int:
     d.set_defaults(func=cmd_demo)
 
     from plant_adapter.cli import add_plant_parser  # noqa: E402 - networked sub-commands
+    from service.demo import add_demo_parser  # noqa: E402
     from service.serve_cli import add_serve_parser  # noqa: E402
 
     add_serve_parser(sub)
+    add_demo_parser(sub)
     add_plant_parser(sub)
 
     args = ap.parse_args(argv)

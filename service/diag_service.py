@@ -45,6 +45,7 @@ republishes health, and each check has a worker thread.
 from __future__ import annotations
 
 import contextlib
+import inspect
 import json
 import logging
 import math
@@ -168,6 +169,19 @@ class _Actuator:
     aborts_in_a_row: int = 0
 
 
+def _takes_trace(fn: Callable[..., None]) -> bool:
+    """A result listener with a second positional parameter also gets the full trace."""
+    try:
+        params = [
+            p
+            for p in inspect.signature(fn).parameters.values()
+            if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL)
+        ]
+    except (TypeError, ValueError):
+        return False
+    return len(params) >= 2 or any(p.kind is p.VAR_POSITIONAL for p in params)
+
+
 def _iso(t: datetime) -> str:
     return t.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
@@ -246,7 +260,8 @@ def _aborted(check_id: str, aid: str, kind: CheckKind, sensor: str, reason: str)
     )
 
 
-ResultListener = Callable[[Mapping[str, Any]], None]
+ResultListener = Callable[..., None]
+"""Called with the result object, and also with the full trace if it takes two arguments."""
 
 
 class DiagService:
@@ -867,7 +882,10 @@ class DiagService:
         )
         for fn in listeners:
             try:
-                fn(result)
+                if _takes_trace(fn):
+                    fn(result, report.trace)
+                else:
+                    fn(result)
             except Exception:
                 log.exception("result listener %r failed", fn)
 
