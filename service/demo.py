@@ -108,10 +108,10 @@ def _mm(v: Any) -> str:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from plant_adapter.sim.characterise import describe
-    from plant_adapter.sim.config import reference_bench
     from pydantic import SecretStr
 
+    from plant_adapter.sim.characterise import describe
+    from plant_adapter.sim.config import reference_bench
     from service.api.app import create_app
     from service.api.facade import DiagServiceFacade
     from service.api.server import HttpServer
