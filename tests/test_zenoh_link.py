@@ -65,6 +65,10 @@ def test_link_orders_by_plant_time_and_drops_garbage(
         ts = [e.t for e in got]
         assert ts == sorted(ts), got
         assert isinstance(got[-1], (PositionSample, WindowState))
+        # the window key has its own subscriber: its drop may land after the 5 events
+        deadline = time.monotonic() + 5.0
+        while len(link.drop_counts()) < 3 and time.monotonic() < deadline:
+            time.sleep(0.005)
         assert link.drop_counts() == {
             "plant/a1/pressure|not UTF-8 JSON": 1,
             "plant/a1/pressure|field 't' is not finite": 1,
