@@ -17,6 +17,7 @@ or with ``--check AID:KIND`` at start-up (repeatable); the results appear on
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import signal
 import sys
@@ -66,6 +67,13 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--wait-s", type=float, default=30.0, help="how long --check waits for its actuator"
     )
+    p.add_argument(
+        "--api-settings",
+        metavar="FILE.toml",
+        help="REST API, history and schedule settings (StandstillSettings; STANDSTILL_* "
+        "environment variables apply too)",
+    )
+    p.add_argument("--no-http", action="store_true", help="serve Zenoh only, no REST/dashboard")
     p.set_defaults(func=cmd_serve)
     return p
 
@@ -128,8 +136,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with DiagService(conf, settings) as svc:
+        with contextlib.ExitStack() as stack:
+            svc = stack.enter_context(DiagService(conf, settings))
             svc.add_result_listener(_log_result)
+            if not args.no_http:
+                from service.api.app import create_app
+                from service.api.facade import DiagServiceFacade
+                from service.api.server import HttpServer
+                from service.settings import StandstillSettings
+
+                api = (
+                    StandstillSettings.load(args.api_settings)
+                    if args.api_settings
+                    else StandstillSettings()
+                )
+                facade = stack.enter_context(DiagServiceFacade(svc))
+                http = stack.enter_context(
+                    HttpServer(create_app(api, facade), api.host, api.port)
+                )
+                log.info("REST API and dashboard on %s/", http.url)
             if args.check:
                 threading.Thread(
                     target=_start_requested,
