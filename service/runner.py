@@ -161,7 +161,9 @@ def run_check(
                     if backlog is None:
                         link.send_valves(cmd)
                     else:
-                        superseded += held is not None
+                        if held is not None:
+                            superseded += 1
+                            check.command_superseded(held)
                         held = cmd
                 if on_step is not None:
                     on_step(check)

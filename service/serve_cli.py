@@ -151,9 +151,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
                     else StandstillSettings()
                 )
                 facade = stack.enter_context(DiagServiceFacade(svc))
-                http = stack.enter_context(
-                    HttpServer(create_app(api, facade), api.host, api.port)
-                )
+                http = stack.enter_context(HttpServer(create_app(api, facade), api.host, api.port))
                 log.info("REST API and dashboard on %s/", http.url)
             if args.check:
                 threading.Thread(

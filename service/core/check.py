@@ -204,6 +204,7 @@ class StandstillCheck:
         self._q_prev = (0.0, 0.0)
         self._period_index = 0
         self._batch_from = -1
+        self._cmd_seqs: deque[int] = deque(maxlen=2)
         self.valve_p = ValveModel(params.valve_p)
         self.valve_n = ValveModel(params.valve_n)
         ex = config.excitation
@@ -303,6 +304,17 @@ class StandstillCheck:
     def on_window(self, granted: bool) -> None:
         if not granted and not self.finished:
             self.abort("window revoked by the plant")
+
+    def command_superseded(self, cmd: ValveCommand) -> None:
+        """The runner replaced ``cmd`` by a newer command before sending it (it fell behind
+        the samples); the valves kept the previous command, so the estimator must too."""
+        self.counters["superseded"] = self.counters.get("superseded", 0) + 1
+        if (
+            self.pycnometer is not None
+            and len(self._cmd_seqs) == 2
+            and self._cmd_seqs[0] == cmd.seq
+        ):
+            self.pycnometer.supersede_previous()
 
     def abort(self, reason: str) -> None:
         if self.finished:
@@ -611,6 +623,7 @@ class StandstillCheck:
             # the flows the table says these (possibly saturated) commands give
             self.pycnometer.push_flows(self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n))
         self.counters["commands"] += 1
+        self._cmd_seqs.append(s.seq)
         return ValveCommand(
             t=s.t,
             seq=s.seq,

@@ -57,7 +57,7 @@ class EKFEstimator:
         self.model = model
         self.settings = settings
         self._krt = 2.0 * model.b2 * model.v0
-        self._q_hist: deque[tuple[float, float]] = deque(maxlen=max(1, settings.flow_delay_samples))
+        self._q_hist: deque[tuple[float, float]] = deque(maxlen=max(3, settings.flow_delay_samples))
         s = settings
         sp = s.pressure_sigma_pa
         f_var = (model.s * sp) ** 2 * 2.0
@@ -86,6 +86,14 @@ class EKFEstimator:
     def sigma_y(self) -> float:
         return math.sqrt(max(float(self._p[0, 0]), 0.0))
 
+    def supersede_previous(self) -> None:
+        """The command before the newest was never applied: the one before it stayed."""
+        h = self._q_hist
+        if len(h) >= 3:
+            h[-2] = h[-3]
+        elif len(h) == 2:
+            h[-2] = (0.0, 0.0)
+
     def push_flows(self, q_p: float, q_n: float) -> None:
         self._q_hist.append((q_p, q_n))
 
@@ -100,7 +108,8 @@ class EKFEstimator:
         if not self._started:
             return self.y_hat
         m, st = self.model, self.settings
-        q_p, q_n = self._q_hist[0] if self._q_hist else (0.0, 0.0)
+        h, d = self._q_hist, max(1, self.settings.flow_delay_samples)
+        q_p, q_n = (h[-d] if len(h) >= d else h[0]) if h else (0.0, 0.0)
         y = float(self._x[0])
         vp, vn = m.v0 + m.s * y, m.v0 - m.s * y
         kap = float(self._x[3])
@@ -128,8 +137,8 @@ class EKFEstimator:
         s_mat = self._p[1:3, 1:3] + self._r
         gain = self._p[:, 1:3] @ np.linalg.inv(s_mat)
         self._x = self._x + gain @ innov
-        h = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-        self._p = (np.eye(4) - gain @ h) @ self._p
+        obs = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        self._p = (np.eye(4) - gain @ obs) @ self._p
         lim = m.half_stroke
         lo, hi = -lim - m.y_c, lim - m.y_c
         self._x[0] = min(max(float(self._x[0]), lo), hi)

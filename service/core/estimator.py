@@ -132,7 +132,7 @@ class PycnometerEstimator:
         self._vp0 = model.v0 - s * model.y_c
         self._vsum = 2.0 * model.v0
         self._c_nom = 2.0 * model.b2 * model.v0  # k r T of the description
-        self._q_hist: deque[tuple[float, float]] = deque(maxlen=max(1, settings.flow_delay_samples))
+        self._q_hist: deque[tuple[float, float]] = deque(maxlen=max(3, settings.flow_delay_samples))
         self._y0 = y0
         self.reset(y0)
 
@@ -171,6 +171,14 @@ class PycnometerEstimator:
         """Estimated k·r·T (J/kg); a common valve gain error shows up here."""
         return self._c_hat
 
+    def supersede_previous(self) -> None:
+        """The command before the newest was never applied: the one before it stayed."""
+        h = self._q_hist
+        if len(h) >= 3:
+            h[-2] = h[-3]
+        elif len(h) == 2:
+            h[-2] = (0.0, 0.0)
+
     def push_flows(self, q_p: float, q_n: float) -> None:
         """Record the chamber mass flows commanded from now on (kg/s)."""
         self._q_hist.append((q_p, q_n))
@@ -186,7 +194,8 @@ class PycnometerEstimator:
         if not self._started:
             return self._y
         st = self.settings
-        q_p, q_n = self._q_hist[0] if self._q_hist else (0.0, 0.0)
+        h, d = self._q_hist, max(1, self.settings.flow_delay_samples)
+        q_p, q_n = (h[-d] if len(h) >= d else h[0]) if h else (0.0, 0.0)
         self._m[0] += q_p * dt
         self._m[1] += q_n * dt
         dpp = p_p - self._p0[0]
