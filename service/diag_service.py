@@ -238,28 +238,6 @@ def report_to_result(
     return out
 
 
-def _aborted(check_id: str, aid: str, kind: CheckKind, sensor: str, reason: str) -> CheckReport:
-    return CheckReport(
-        check_id=check_id,
-        aid=aid,
-        kind=kind,
-        outcome=Outcome.ABORTED,
-        reason=reason,
-        y_hat_m=None,
-        uncertainty_m=None,
-        sensor_kind=sensor,
-        sensor_value_m=None,
-        offset_m=None,
-        residual_m=None,
-        max_abs_force_n=0.0,
-        max_displacement_m=0.0,
-        duration_s=0.0,
-        converged_at_s=None,
-        counters={},
-        trace={},
-    )
-
-
 ResultListener = Callable[..., None]
 """Called with the result object, and also with the full trace if it takes two arguments."""
 
@@ -798,13 +776,13 @@ class DiagService:
                     cancel=link.interrupted,
                 )
         except (ParameterError, LinkError) as exc:
-            report = _aborted(check_id, aid, kind, sensor, f"cannot run: {exc}")
+            report = CheckReport.aborted(check_id, aid, kind, sensor, f"cannot run: {exc}")
         except Exception as exc:
             log.exception("check %s on %s failed", check_id, aid)
-            report = _aborted(check_id, aid, kind, sensor, f"internal error: {exc}")
+            report = CheckReport.aborted(check_id, aid, kind, sensor, f"internal error: {exc}")
         finally:
             if report is None:
-                report = _aborted(check_id, aid, kind, sensor, "check did not run")
+                report = CheckReport.aborted(check_id, aid, kind, sensor, "check did not run")
             self._finish(a, active, report)
 
     def _on_step(self, a: _Actuator, active: _Active, check: StandstillCheck) -> None:

@@ -17,7 +17,6 @@ from .core.errors import ParameterError
 from .core.params import ActuatorParams, actuator_from_description
 from .core.types import (
     CheckKind,
-    Outcome,
     PositionSample,
     PressureSample,
     ValveCommand,
@@ -40,30 +39,6 @@ class RunSettings:
     """Abort (stale) when no event at all arrives for this long (wall clock)."""
     window_duration_s: float = 20.0
     """Window length asked for."""
-
-
-def _aborted_report(
-    check_id: str, aid: str, kind: CheckKind, sensor_kind: str, reason: str
-) -> CheckReport:
-    return CheckReport(
-        check_id=check_id,
-        aid=aid,
-        kind=kind,
-        outcome=Outcome.ABORTED,
-        reason=reason,
-        y_hat_m=None,
-        uncertainty_m=None,
-        sensor_kind=sensor_kind,
-        sensor_value_m=None,
-        offset_m=None,
-        residual_m=None,
-        max_abs_force_n=0.0,
-        max_displacement_m=0.0,
-        duration_s=0.0,
-        converged_at_s=None,
-        counters={},
-        trace={},
-    )
 
 
 def run_check(
@@ -114,7 +89,7 @@ def run_check(
         try:
             params = actuator_from_description(link.describe())
         except ParameterError as exc:
-            return _aborted_report(check_id, "?", kind, "?", f"bad actuator description: {exc}")
+            return CheckReport.aborted(check_id, "?", kind, "?", f"bad actuator description: {exc}")
     check = StandstillCheck(params, config, check_id, kind)
     released = False
 
@@ -140,7 +115,9 @@ def run_check(
         if not _await_grant(link, check, rs, clock, cancelled):
             reason = check.reason or f"window not granted within {rs.window_timeout_s:.1f} s"
             release(reason)
-            return _aborted_report(check_id, params.aid, kind, params.position_sensor.kind, reason)
+            return CheckReport.aborted(
+                check_id, params.aid, kind, params.position_sensor.kind, reason
+            )
         last_event = clock()
         while not check.finished:
             if held is not None and backlog is not None and backlog() == 0:

@@ -162,6 +162,31 @@ class CheckReport:
     counters: dict[str, int]
     trace: dict[str, list[float]]
 
+    @classmethod
+    def aborted(
+        cls, check_id: str, aid: str, kind: CheckKind, sensor_kind: str, reason: str
+    ) -> CheckReport:
+        """A check that ended before it drove the valves (no window, bad description, ...)."""
+        return cls(
+            check_id=check_id,
+            aid=aid,
+            kind=kind,
+            outcome=Outcome.ABORTED,
+            reason=reason,
+            y_hat_m=None,
+            uncertainty_m=None,
+            sensor_kind=sensor_kind,
+            sensor_value_m=None,
+            offset_m=None,
+            residual_m=None,
+            max_abs_force_n=0.0,
+            max_displacement_m=0.0,
+            duration_s=0.0,
+            converged_at_s=None,
+            counters={},
+            trace={},
+        )
+
     def summary(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k != "trace"}
         d["outcome"] = self.outcome.value

@@ -22,11 +22,11 @@ as its noise model, which is the point of comparing it with the batch-means inte
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+from .estimator import FlowHistory
 from .observer import ZeroSpeedModel
 
 __all__ = ["EKFSettings", "EKFEstimator"]
@@ -57,7 +57,7 @@ class EKFEstimator:
         self.model = model
         self.settings = settings
         self._krt = 2.0 * model.b2 * model.v0
-        self._q_hist: deque[tuple[float, float]] = deque(maxlen=max(3, settings.flow_delay_samples))
+        self._q_hist = FlowHistory(settings.flow_delay_samples)
         s = settings
         sp = s.pressure_sigma_pa
         f_var = (model.s * sp) ** 2 * 2.0
@@ -88,14 +88,10 @@ class EKFEstimator:
 
     def supersede_previous(self) -> None:
         """The command before the newest was never applied: the one before it stayed."""
-        h = self._q_hist
-        if len(h) >= 3:
-            h[-2] = h[-3]
-        elif len(h) == 2:
-            h[-2] = (0.0, 0.0)
+        self._q_hist.supersede_previous()
 
     def push_flows(self, q_p: float, q_n: float) -> None:
-        self._q_hist.append((q_p, q_n))
+        self._q_hist.push(q_p, q_n)
 
     def start(self, p_p: float, p_n: float) -> None:
         self._started = True
@@ -108,8 +104,7 @@ class EKFEstimator:
         if not self._started:
             return self.y_hat
         m, st = self.model, self.settings
-        h, d = self._q_hist, max(1, self.settings.flow_delay_samples)
-        q_p, q_n = (h[-d] if len(h) >= d else h[0]) if h else (0.0, 0.0)
+        q_p, q_n = self._q_hist.delayed()
         y = float(self._x[0])
         vp, vn = m.v0 + m.s * y, m.v0 - m.s * y
         kap = float(self._x[3])

@@ -52,6 +52,35 @@ _T975 = (
 )  # fmt: skip
 
 
+class FlowHistory:
+    """The chamber mass flows of the last commands, read back with the plant's delay."""
+
+    def __init__(self, delay_samples: int) -> None:
+        self.delay = max(1, delay_samples)
+        self._h: deque[tuple[float, float]] = deque(maxlen=max(3, self.delay))
+
+    def clear(self) -> None:
+        self._h.clear()
+
+    def push(self, q_p: float, q_n: float) -> None:
+        self._h.append((q_p, q_n))
+
+    def delayed(self) -> tuple[float, float]:
+        """(q_P, q_N) of the command ``delay`` samples back (kg/s)."""
+        h = self._h
+        if not h:
+            return 0.0, 0.0
+        return h[-self.delay] if len(h) >= self.delay else h[0]
+
+    def supersede_previous(self) -> None:
+        """The command before the newest was never applied: the one before it stayed."""
+        h = self._h
+        if len(h) >= 3:
+            h[-2] = h[-3]
+        elif len(h) == 2:
+            h[-2] = (0.0, 0.0)
+
+
 def student_t975(dof: int) -> float:
     """The 0.975 quantile of Student's t with ``dof`` degrees of freedom."""
     if dof < 1:
@@ -132,7 +161,7 @@ class PycnometerEstimator:
         self._vp0 = model.v0 - s * model.y_c
         self._vsum = 2.0 * model.v0
         self._c_nom = 2.0 * model.b2 * model.v0  # k r T of the description
-        self._q_hist: deque[tuple[float, float]] = deque(maxlen=max(3, settings.flow_delay_samples))
+        self._q_hist = FlowHistory(settings.flow_delay_samples)
         self._y0 = y0
         self.reset(y0)
 
@@ -173,15 +202,11 @@ class PycnometerEstimator:
 
     def supersede_previous(self) -> None:
         """The command before the newest was never applied: the one before it stayed."""
-        h = self._q_hist
-        if len(h) >= 3:
-            h[-2] = h[-3]
-        elif len(h) == 2:
-            h[-2] = (0.0, 0.0)
+        self._q_hist.supersede_previous()
 
     def push_flows(self, q_p: float, q_n: float) -> None:
         """Record the chamber mass flows commanded from now on (kg/s)."""
-        self._q_hist.append((q_p, q_n))
+        self._q_hist.push(q_p, q_n)
 
     def start(self, p_p: float, p_n: float) -> None:
         """Begin integrating: the pressures at the start of the excitation."""
@@ -194,8 +219,7 @@ class PycnometerEstimator:
         if not self._started:
             return self._y
         st = self.settings
-        h, d = self._q_hist, max(1, self.settings.flow_delay_samples)
-        q_p, q_n = (h[-d] if len(h) >= d else h[0]) if h else (0.0, 0.0)
+        q_p, q_n = self._q_hist.delayed()
         self._m[0] += q_p * dt
         self._m[1] += q_n * dt
         dpp = p_p - self._p0[0]
