@@ -99,6 +99,7 @@ def add_demo_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--http-port", type=int, default=8080, help="REST and dashboard port (0: any)")
     p.add_argument("--token", default="", help="bearer token for mutating calls (default: random)")
     p.add_argument("--exit", action="store_true", help="stop after the table instead of serving")
+    p.add_argument("-v", "--verbose", action="store_true", help="log the service's INFO lines")
     p.set_defaults(func=cmd_demo)
     return p
 
@@ -120,6 +121,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from service.settings import StandstillSettings
     from service.transport.zenoh_config import ZenohOptions, build_config
 
+    if not args.verbose:
+        logging.getLogger().setLevel(logging.WARNING)  # the table is the demo's output
     data = Path(args.data)
     data.mkdir(parents=True, exist_ok=True)
     toml = data / "demo-plant.toml"
