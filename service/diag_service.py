@@ -61,6 +61,7 @@ from typing import Any, Literal
 
 import zenoh
 
+from .core.calibration import Calibration, apply_calibration, calibration_from_dict
 from .core.check import CheckConfig, CheckReport, StandstillCheck
 from .core.errors import ParameterError
 from .core.params import ActuatorParams, actuator_from_description
@@ -150,6 +151,7 @@ class _Active:
     thread: threading.Thread | None = None
     drove: bool = False
     last_live_t: float = -math.inf
+    calibration_version: int | None = None
 
 
 @dataclass
@@ -289,6 +291,7 @@ class DiagService:
         self._decls: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
         self._pubs: dict[tuple[str, str], zenoh.Publisher] = {}
+        self._calibrations: dict[str, tuple[int, Calibration]] = {}
         self.drops = DropCounter()
         """Every payload dropped by any of the service's links, per key and reason."""
 
@@ -744,6 +747,28 @@ class DiagService:
                     h = a.health
                 self._publish(self.dkeys.health(a.aid), h.payload(a.aid))
 
+    # -------------------------------------------------------- calibration
+    def set_calibration(
+        self, aid: str, version: int | None, data: Mapping[str, Any] | None
+    ) -> None:
+        """Apply a stored calibration (``data`` as in :class:`Calibration`) to the checks of
+        ``aid`` from the next one on; ``None`` removes it."""
+        with self._lock:
+            if data is None or version is None:
+                self._calibrations.pop(aid, None)
+            else:
+                self._calibrations[aid] = (version, calibration_from_dict(data))
+
+    def actuator_params(self, aid: str) -> ActuatorParams | None:
+        """The parsed (and overridden) description of ``aid``, once fetched."""
+        with self._lock:
+            a = self._actuators.get(aid)
+            return a.params if a is not None else None
+
+    def calibration(self, aid: str) -> tuple[int, Calibration] | None:
+        with self._lock:
+            return self._calibrations.get(aid)
+
     # ------------------------------------------------------------- checks
     def _params_for(self, a: _Actuator) -> ActuatorParams:
         if not a.fetched.wait(self.settings.describe_timeout_s + 1.0):
@@ -764,10 +789,15 @@ class DiagService:
                 raise ParameterError(
                     f"{kind} needs an {_REQUIRED_SENSOR[kind]} position sensor, not {sensor}"
                 )
+            config = self.config
+            cal = self.calibration(aid)
+            if cal is not None and config.estimator == "pycnometer":
+                params, config = apply_calibration(params, config, cal[1])
+                active.calibration_version = cal[0]
             with link:
                 report = run_check(
                     link,
-                    self.config,
+                    config,
                     kind,
                     check_id,
                     self.settings.run,
@@ -831,7 +861,11 @@ class DiagService:
             report,
             active.started_at,
             ended,
-            extra={"dropped": dropped, "service": self.settings.instance},
+            extra={
+                "dropped": dropped,
+                "service": self.settings.instance,
+                "calibration_version": active.calibration_version,
+            },
         )
         interrupted = link.interrupted() is not None
         with self._changed:

@@ -685,6 +685,45 @@ class CheckStore:
             aid, kind, version, iso_utc(now), source_check_id, dict(data), RECORD_VERSION
         )
 
+    def calibrations(self, aid: str, kind: str) -> list[CalibrationRecord]:
+        """Every version of an actuator's calibration, newest first."""
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT aid, kind, version, created_at, source_check_id, data_json, "
+                "record_version FROM calibrations WHERE aid = ? AND kind = ? "
+                "ORDER BY version DESC",
+                (aid, kind),
+            ).fetchall()
+        return [self._calibration_row(r) for r in rows]
+
+    def latest_calibrations(self, kind: str) -> dict[str, CalibrationRecord]:
+        """The newest version of every actuator's calibration of ``kind``."""
+        with self._lock:
+            aids = [
+                r[0]
+                for r in self._conn.execute(
+                    "SELECT DISTINCT aid FROM calibrations WHERE kind = ?", (kind,)
+                ).fetchall()
+            ]
+        out = {}
+        for aid in aids:
+            rec = self.calibration(aid, kind)
+            if rec is not None:
+                out[aid] = rec
+        return out
+
+    @staticmethod
+    def _calibration_row(row: sqlite3.Row) -> CalibrationRecord:
+        return CalibrationRecord(
+            aid=row["aid"],
+            kind=row["kind"],
+            version=row["version"],
+            created_at=row["created_at"],
+            source_check_id=row["source_check_id"],
+            data=json.loads(row["data_json"]),
+            record_version=row["record_version"],
+        )
+
     def calibration(
         self, aid: str, kind: str, version: int | None = None
     ) -> CalibrationRecord | None:

@@ -31,6 +31,7 @@ from service.api.facade import (
     Unsubscribe,
 )
 from service.core.check import TRACE_FIELDS
+from service.core.params import ActuatorParams
 
 _SENSOR_FOR = {"homing": "incremental", "self_check": "absolute"}
 
@@ -65,6 +66,8 @@ class FakeService:
     """Scripted service: actuators are added by the test, checks finished by it."""
 
     def __init__(self) -> None:
+        self.calibrations: dict[str, tuple[int | None, dict[str, Any] | None]] = {}
+        self.params: dict[str, ActuatorParams] = {}
         self._lock = threading.Lock()
         self._actuators: dict[str, ActuatorStatus] = {}
         self._checks: dict[str, CheckStatus] = {}
@@ -249,6 +252,16 @@ class FakeService:
     def subscribers(self, check_id: str) -> int:
         with self._lock:
             return len(self._subs.get(check_id, []))
+
+    def set_calibration(
+        self, aid: str, version: int | None, data: Mapping[str, Any] | None
+    ) -> None:
+        self.calibrations[aid] = (version, dict(data) if data is not None else None)
+
+    def actuator_params(self, aid: str) -> ActuatorParams | None:
+        if aid not in self.params:
+            return None
+        return self.params[aid]
 
     def readiness(self) -> Readiness:
         if self.ready:

@@ -79,3 +79,19 @@ def test_absolute_reference_point() -> None:
         params.cylinder,  # type: ignore[arg-type]
     )
     assert cal.ratio_error == pytest.approx(1.02 / 0.98 - 1.0, abs=0.01)
+
+
+def test_calibration_record_round_trip_and_validation() -> None:
+    from dataclasses import asdict
+
+    from service.core.calibration import Calibration, calibration_from_dict
+
+    cal = Calibration(0.02, 1e-6, 3e-3, 1e-3, 1e-7, 1e-4, 3, 40.0, 1e-6)
+    assert calibration_from_dict(asdict(cal)) == cal
+    bad = asdict(cal)
+    bad["ratio_error"] = float("nan")
+    with pytest.raises(ParameterError, match="finite"):
+        calibration_from_dict(bad)
+    del bad["offset_m"]
+    with pytest.raises(ParameterError, match="lacks"):
+        calibration_from_dict(bad)

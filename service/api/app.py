@@ -31,7 +31,7 @@ from .background import Recorder, ScheduleDriver
 from .deps import AppContext
 from .errors import install_error_handlers
 from .facade import ServiceFacade
-from .routes import actuators, checks, system
+from .routes import actuators, calibrations, checks, system
 from .views import API_PREFIX
 
 __all__ = ["create_app", "web_directory"]
@@ -121,6 +121,12 @@ def create_app(
             ctx.store = opened
             opened.prune()
         recorder.store = ctx.store
+        for aid, rec in ctx.store.latest_calibrations("pycnometer").items():
+            cal = rec.data.get("calibration")
+            try:
+                facade.set_calibration(aid, rec.version if cal else None, cal)
+            except ValueError as exc:  # a record this version cannot read: say so, go on
+                log.error("calibration v%d of %s not applied: %s", rec.version, aid, exc)
         task: asyncio.Task[None] | None = None
         if rules:
             scheduler = Scheduler(
@@ -180,6 +186,7 @@ def create_app(
 
     app.include_router(actuators.router, prefix=API_PREFIX)
     app.include_router(checks.router, prefix=API_PREFIX)
+    app.include_router(calibrations.router, prefix=API_PREFIX)
     app.include_router(system.schedule_router, prefix=API_PREFIX)
     app.include_router(system.probes)
     app.include_router(system.metrics_router)

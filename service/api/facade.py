@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
+from ..core.params import ActuatorParams
 from ..transport.handles import undeclare
 
 if TYPE_CHECKING:
@@ -245,6 +246,16 @@ class ServiceFacade(Protocol):
 
     def readiness(self) -> Readiness:
         """Is the service connected and able to run checks?"""
+        ...
+
+    def set_calibration(
+        self, aid: str, version: int | None, data: Mapping[str, Any] | None
+    ) -> None:
+        """Apply calibration ``version`` (``data``) to ``aid``'s next checks; None removes it."""
+        ...
+
+    def actuator_params(self, aid: str) -> ActuatorParams | None:
+        """The parsed description of ``aid``, once fetched."""
         ...
 
     def metrics(self) -> ServiceMetrics:
@@ -558,6 +569,15 @@ class DiagServiceFacade:
                     t.subscribers.remove(entry)
 
         return unsubscribe
+
+    def set_calibration(
+        self, aid: str, version: int | None, data: Mapping[str, Any] | None
+    ) -> None:
+        """Hand a stored calibration to the service (it validates the record)."""
+        self.svc.set_calibration(aid, version, data)
+
+    def actuator_params(self, aid: str) -> ActuatorParams | None:
+        return self.svc.actuator_params(aid)
 
     def readiness(self) -> Readiness:
         """Ready while the service's Zenoh session is open."""

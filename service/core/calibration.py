@@ -28,8 +28,9 @@ one point suffices for r (:func:`calibrate_absolute`).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -44,6 +45,7 @@ __all__ = [
     "calibrate",
     "calibrate_absolute",
     "apply_calibration",
+    "calibration_from_dict",
     "ratio_of",
 ]
 
@@ -211,3 +213,18 @@ def apply_calibration(
     p = replace(params, cylinder=cal.apply_to(params.cylinder))
     c = config.with_(pycnometer=replace(config.pycnometer, calibration_ratio=cal.calibration_ratio))
     return p, c
+
+
+def calibration_from_dict(d: Mapping[str, Any]) -> Calibration:
+    """A :class:`Calibration` from its stored form (``dataclasses.asdict``)."""
+    try:
+        values = {f.name: d[f.name] for f in fields(Calibration)}
+    except KeyError as exc:
+        raise ParameterError(f"calibration record lacks {exc}") from None
+    for k, v in values.items():
+        if k == "points":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ParameterError(f"calibration field {k} must be a finite number")
+    values["points"] = int(values["points"])
+    return Calibration(**values)
