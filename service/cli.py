@@ -179,11 +179,13 @@ def main(argv: list[str] | None = None) -> int:
     d.set_defaults(func=cmd_demo)
 
     from plant_adapter.cli import add_plant_parser  # noqa: E402 - networked sub-commands
+    from service.characterise_cli import add_characterise_parser  # noqa: E402
     from service.demo import add_demo_parser  # noqa: E402
     from service.serve_cli import add_serve_parser  # noqa: E402
 
     add_serve_parser(sub)
     add_demo_parser(sub)
+    add_characterise_parser(sub)
     add_plant_parser(sub)
 
     args = ap.parse_args(argv)

@@ -24,7 +24,13 @@ from ._ops import VECTOR, FloatArray
 from .config import PlantConfig, ValveConfig
 from .valve import ValveModel, spool_transition
 
-__all__ = ["default_u_grid", "default_p_grid", "characterise_valve", "describe"]
+__all__ = [
+    "default_u_grid",
+    "default_p_grid",
+    "characterise_valve",
+    "characterisation_run",
+    "describe",
+]
 
 
 def default_u_grid(valve: ValveConfig) -> FloatArray:
@@ -219,3 +225,45 @@ def describe(
             "resolution_m": config.sensors.position_resolution_m,
         },
     }
+
+
+def characterisation_run(
+    valve_config: ValveConfig,
+    supply_pressure_pa: float,
+    exhaust_pressure_pa: float,
+    supply_temperature_k: float,
+    *,
+    repeats: int = 3,
+    flow_noise_rel: float = 0.005,
+    flow_noise_abs_kg_s: float = 2e-6,
+    seed: int = 0,
+    u_grid: Sequence[float] | FloatArray | None = None,
+    p_grid: Sequence[float] | FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Raw samples (u, p, q) of a characterisation run on the simulated flow bench.
+
+    The valve as it is, gain errors included. Each grid cell is read ``repeats`` times
+    by a flow meter with relative and absolute white noise (seeded).
+    """
+    tab = characterise_valve(
+        valve_config,
+        supply_pressure_pa,
+        exhaust_pressure_pa,
+        supply_temperature_k,
+        u_grid,
+        p_grid,
+    )
+    u = np.asarray(tab["u_v"])
+    p = np.asarray(tab["p_pa"])
+    q = np.asarray(tab["qm_kg_s"])
+    rng = np.random.default_rng(seed)
+    uu, pp = np.meshgrid(u, p, indexing="ij")
+    reps = []
+    for _ in range(repeats):
+        noise = rng.normal(0.0, 1.0, q.shape) * (flow_noise_rel * np.abs(q) + flow_noise_abs_kg_s)
+        reps.append((uu.ravel(), pp.ravel(), (q + noise).ravel()))
+    return (
+        np.concatenate([r[0] for r in reps]),
+        np.concatenate([r[1] for r in reps]),
+        np.concatenate([r[2] for r in reps]),
+    )
