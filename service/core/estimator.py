@@ -112,9 +112,10 @@ class PycnometerSettings:
     min_mass_kg: float = 2.0e-5
     calibration_ratio: float = 1.0
     floor_m: float = 3.0e-5
-    scale_floor: float = 0.01
+    scale_floor: float = 0.006
     """Model-error floor proportional to |ŷ − y_c|: off-centre the two chambers differ most
-    in their wall heat exchange, which the polytropic model ignores (measured ≈ 0.9 %)."""
+    in their wall heat exchange, which the polytropic model ignores (measured ≤ 0.45 % at
+    A0 = 2 bar)."""
     lockin_omega_rad_s: float = 0.0
     """When > 0, once a whole excitation period has been seen, ŷ comes from synchronous
     (lock-in) demodulation of M_i and Δp_i at this angular frequency over the last period:
