@@ -14,6 +14,8 @@ the catalogue valve measured, and the plant's own valves may differ from it.
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -150,6 +152,15 @@ def characterise_valve(
     return {"u_v": u.tolist(), "p_pa": p.tolist(), "qm_kg_s": qm.tolist()}
 
 
+@functools.lru_cache(maxsize=64)
+def _default_table(
+    valve: ValveConfig, supply_pa: float, exhaust_pa: float, temperature_k: float
+) -> dict[str, Any]:
+    """:func:`characterise_valve` on the default grids, cached: a simulated bench measures
+    the same valve the same way every time (0.2 s a table)."""
+    return characterise_valve(valve, supply_pa, exhaust_pa, temperature_k)
+
+
 def describe(
     config: PlantConfig,
     nominal: PlantConfig | None = None,
@@ -186,14 +197,24 @@ def describe(
     cyl, gas = nom.cylinder, nom.gas
 
     def valve(v: ValveConfig) -> dict[str, Any]:
-        table = characterise_valve(
-            v.nominal(),
-            nom.supply_pressure_pa,
-            nom.exhaust_pressure_pa,
-            gas.supply_temperature_k,
-            u_grid,
-            p_grid,
-        )
+        if u_grid is None and p_grid is None:  # the default grids: measured once per valve
+            table = copy.deepcopy(
+                _default_table(
+                    v.nominal(),
+                    nom.supply_pressure_pa,
+                    nom.exhaust_pressure_pa,
+                    gas.supply_temperature_k,
+                )
+            )
+        else:
+            table = characterise_valve(
+                v.nominal(),
+                nom.supply_pressure_pa,
+                nom.exhaust_pressure_pa,
+                gas.supply_temperature_k,
+                u_grid,
+                p_grid,
+            )
         return {
             "u_neutral_v": v.u_neutral_v,
             "u_min_v": v.u_min_v,
