@@ -28,7 +28,7 @@ For every check it reports:
 It prints a table, writes ``bench/out/accuracy.json`` and PNG plots of the error against
 the position and against each error source.
 
-    python -m bench.accuracy [--nominal 60] [--sweep 60] [--workers 2] [--seed 1]
+    python -m bench.accuracy [--nominal 150] [--sweep 250] [--calibrated 50] [--workers 2]
 """
 
 from __future__ import annotations
@@ -60,7 +60,11 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
         cfg,
         y0=job["y0"],
         seed=job["seed"],
-        settings=LinkSettings(lost_sample_fraction=job.get("lost", 0.0)),
+        settings=LinkSettings(
+            lost_sample_fraction=job.get("lost", 0.0),
+            active_integration_dt_s=job.get("substep_s"),
+            idle_integration_dt_s=1e-3 if job.get("substep_s") else None,
+        ),
         description=describe(cfg, nominal=nominal),
     )
     config = preset(job["preset"], job["form"])
@@ -295,21 +299,30 @@ def _plots(rows: list[dict[str, Any]], out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--nominal", type=int, default=60, help="plant draws at nominal conditions")
-    ap.add_argument("--sweep", type=int, default=60, help="plant draws with error sources")
+    ap.add_argument("--nominal", type=int, default=150, help="plant draws at nominal conditions")
+    ap.add_argument("--sweep", type=int, default=250, help="plant draws with error sources")
     ap.add_argument(
         "--calibrated",
         type=int,
-        default=20,
+        default=50,
         help="plant draws with ±3 %% differential valve error, uncal. and calibrated",
     )
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--substep",
+        type=float,
+        default=2e-4,
+        help="plant integration step during a check, s (0: the plant's own 0.1 ms); 0.2 ms "
+        "gives the same estimates to 1 µm (docs/adapter.md) at 60 %% of the cost",
+    )
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="bench/out")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = _jobs(args.nominal, args.sweep, args.seed, args.calibrated)
+    for j in jobs:
+        j["substep_s"] = args.substep if args.substep > 0 else None
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as ex:
         rows = list(ex.map(_one, jobs, chunksize=4))
@@ -351,13 +364,22 @@ def main(argv: list[str] | None = None) -> int:
             f"{s['max_force_n']:>10.1f} {s['max_disp_m'] * 1e6:>9.2f} {s['coverage']:>8.2f}"
         )
     sim_s = sum(r["sim_s"] for r in rows)
+    n_cal = 3 * sum(1 for j in jobs if j.get("calibrate"))
     print(
-        f"{len(rows)} checks, {sim_s:.0f} s simulated, wall {wall:.1f} s on {args.workers} workers"
+        f"{len(rows)} checks (+{n_cal} calibration checks), {sim_s:.0f} s simulated, "
+        f"wall {wall:.1f} s on {args.workers} workers"
     )
     _plots(rows, out)
     (out / "accuracy.json").write_text(
         json.dumps(
-            {"targets": TARGETS, "wall_s": wall, "checks": len(rows), "stats": stats, "rows": rows},
+            {
+                "targets": TARGETS,
+                "wall_s": wall,
+                "checks": len(rows),
+                "calibration_checks": n_cal,
+                "stats": stats,
+                "rows": rows,
+            },
             indent=1,
             default=str,
         )
