@@ -15,6 +15,7 @@ one; they are typed :data:`Cond` (``Any``) because they never mix with values.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -27,44 +28,54 @@ X = TypeVar("X", float, FloatArray)
 Cond = Any  # bool (scalar back end) or NDArray[np.bool_] (vector back end)
 
 
-class Ops(Generic[X]):
-    """The operations whose spelling differs between floats and arrays."""
+class Ops(ABC, Generic[X]):
+    """The operations whose spelling differs between floats and arrays (an interface:
+    :class:`ScalarOps` and the vector back end implement every method)."""
 
+    @abstractmethod
     def where(self, c: Cond, a: X | float, b: X | float) -> X:
         """``a`` where ``c`` holds, else ``b`` (both are evaluated)."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def sqrt(self, a: X) -> X:
         """Square root of a non-negative value."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def exp(self, a: X) -> X:
         """Exponential."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def clip(self, a: X, lo: float, hi: float) -> X:
         """``min(max(a, lo), hi)``."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def maximum(self, a: X, b: X) -> X:
         """Element-wise maximum."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def minimum(self, a: X, b: X) -> X:
         """Element-wise minimum."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def sign(self, a: X) -> X:
         """Sign, with ``sign(0) = 0`` (seed eq. 7)."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def logical_not(self, c: Cond) -> Cond:
         """Negation of a condition (``~`` is wrong for Python bools)."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def all_zero(self, a: X) -> bool:
         """True if every element is exactly 0 (lets a caller skip work whose result is 0)."""
-        raise NotImplementedError
+        ...
 
 
 class ScalarOps(Ops[float]):
