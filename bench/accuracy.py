@@ -220,6 +220,13 @@ def _jobs(n_nom: int, n_sweep: int, seed: int, n_cal: int = 0) -> list[dict[str,
     return jobs
 
 
+def _cost(job: dict[str, Any]) -> float:
+    """Relative wall time of a job, for scheduling."""
+    if job.get("calibrate"):
+        return 4.0
+    return 1.6 if job["preset"] == "tuned" else 1.0
+
+
 def _stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in rows if r["error_m"] is not None]
     e = np.abs(np.array([r["error_m"] for r in ok])) if ok else np.array([np.nan])
@@ -324,8 +331,11 @@ def main(argv: list[str] | None = None) -> int:
     for j in jobs:
         j["substep_s"] = args.substep if args.substep > 0 else None
     t0 = time.perf_counter()
+    # longest jobs first (calibrated draws run four checks), one at a time: no idle tail
+    order = sorted(range(len(jobs)), key=lambda i: -_cost(jobs[i]))
     with ProcessPoolExecutor(max_workers=args.workers) as ex:
-        rows = list(ex.map(_one, jobs, chunksize=4))
+        done = list(ex.map(_one, [jobs[i] for i in order], chunksize=1))
+    rows = [done[order.index(i)] for i in range(len(jobs))]
     wall = time.perf_counter() - t0
     groups = {
         "nominal eq50 (tuned)": [
