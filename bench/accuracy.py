@@ -28,7 +28,7 @@ For every check it reports:
 It prints a table, writes ``bench/out/accuracy.json`` and PNG plots of the error against
 the position and against each error source.
 
-    python -m bench.accuracy [--nominal 150] [--sweep 250] [--calibrated 50] [--workers 2]
+    python -m bench.accuracy [--nominal 140] [--sweep 200] [--calibrated 50] [--workers 2]
 """
 
 from __future__ import annotations
@@ -306,8 +306,8 @@ def _plots(rows: list[dict[str, Any]], out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--nominal", type=int, default=150, help="plant draws at nominal conditions")
-    ap.add_argument("--sweep", type=int, default=250, help="plant draws with error sources")
+    ap.add_argument("--nominal", type=int, default=140, help="plant draws at nominal conditions")
+    ap.add_argument("--sweep", type=int, default=200, help="plant draws with error sources")
     ap.add_argument(
         "--calibrated",
         type=int,

@@ -120,7 +120,7 @@ class CheckConfig:
     settle_periods: int = 2
     """Periods averaged after convergence for the final estimate."""
     restore: bool = True
-    restore_rate_pa_s: float = 4.0e5
+    restore_rate_pa_s: float = 8.0e5
     systematic_uncertainty_m: float = 1.5e-4
     """Model-error floor of the 95 % interval (valve table, thermal model), m."""
     valid_for_periods: float = 20.0
