@@ -462,11 +462,23 @@ class CheckStore:
         offset = result.get("offset_m") if outcome == "ok" and kind == "homing" else None
         offset_f = float(offset) if isinstance(offset, (int, float)) else None
         with self._tx() as db:
-            cur = db.execute(
-                "UPDATE checks SET state = 'finished', outcome = ?, reason = ?, started_at = ?, "
-                "started_ts = ?, ended_at = ?, ended_ts = ?, offset_m = ?, result_json = ?, "
-                "trace_z = ?, trace_points = ?, trace_source_points = ? WHERE check_id = ?",
+            # one upsert: a check recorded at its start keeps its aid, kind and record version
+            db.execute(
+                "INSERT INTO checks (check_id, aid, kind, state, outcome, reason, "
+                "started_at, started_ts, ended_at, ended_ts, offset_m, result_json, "
+                "trace_z, trace_points, trace_source_points, record_version) "
+                "VALUES (?, ?, ?, 'finished', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) "
+                "ON CONFLICT(check_id) DO UPDATE SET state = 'finished', "
+                "outcome = excluded.outcome, reason = excluded.reason, "
+                "started_at = excluded.started_at, started_ts = excluded.started_ts, "
+                "ended_at = excluded.ended_at, ended_ts = excluded.ended_ts, "
+                "offset_m = excluded.offset_m, result_json = excluded.result_json, "
+                "trace_z = excluded.trace_z, trace_points = excluded.trace_points, "
+                "trace_source_points = excluded.trace_source_points",
                 (
+                    check_id,
+                    aid,
+                    kind,
                     outcome,
                     str(result.get("reason") or ""),
                     iso_utc(started_ts),
@@ -478,33 +490,9 @@ class CheckStore:
                     blob,
                     points,
                     source,
-                    check_id,
+                    RECORD_VERSION,
                 ),
             )
-            if cur.rowcount == 0:
-                db.execute(
-                    "INSERT INTO checks (check_id, aid, kind, state, outcome, reason, "
-                    "started_at, started_ts, ended_at, ended_ts, offset_m, result_json, "
-                    "trace_z, trace_points, trace_source_points, record_version) "
-                    "VALUES (?, ?, ?, 'finished', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (
-                        check_id,
-                        aid,
-                        kind,
-                        outcome,
-                        str(result.get("reason") or ""),
-                        iso_utc(started_ts),
-                        started_ts,
-                        iso_utc(ended_ts),
-                        ended_ts,
-                        offset_f,
-                        json.dumps(body),
-                        blob,
-                        points,
-                        source,
-                        RECORD_VERSION,
-                    ),
-                )
         self.prune(aid)
         return self.get(check_id)
 
@@ -738,14 +726,4 @@ class CheckStore:
             args.append(version)
         with self._lock:
             row = self._conn.execute(sql + " ORDER BY version DESC LIMIT 1", args).fetchone()
-        if row is None:
-            return None
-        return CalibrationRecord(
-            aid=row["aid"],
-            kind=row["kind"],
-            version=row["version"],
-            created_at=row["created_at"],
-            source_check_id=row["source_check_id"],
-            data=json.loads(row["data_json"]),
-            record_version=row["record_version"],
-        )
+        return None if row is None else self._calibration_row(row)

@@ -185,6 +185,7 @@ class PycnometerEstimator:
         self._n_upd = 0
         self._t = 0.0
         self._lock_y: float | None = None
+        self._p_last = (0.0, 0.0)
         self.last: ObserverStep | None = None
 
     # -- the estimator interface used by the check ---------------------------------
@@ -213,6 +214,7 @@ class PycnometerEstimator:
         """Begin integrating: the pressures at the start of the excitation."""
         self._started = True
         self._p0 = (p_p, p_n)
+        self._p_last = (p_p, p_n)
         self._m = [0.0, 0.0]
 
     def update(self, dt: float, p_p: float, p_n: float) -> float:
@@ -252,18 +254,24 @@ class PycnometerEstimator:
         a[2] = f * a[2] + r1[1] * r1[1] + r2[1] * r2[1]
         b[0] = f * b[0] + r2[0] * y2
         b[1] = f * b[1] + r2[1] * y2
-        pa, pb = self._pa, self._pb
-        pa[0] += r1[0] * r1[0] + r2[0] * r2[0]
-        pa[1] += r1[0] * r1[1] + r2[0] * r2[1]
-        pa[2] += r1[1] * r1[1] + r2[1] * r2[1]
-        pb[0] += r2[0] * y2
-        pb[1] += r2[1] * y2
+        if st.lockin_omega_rad_s <= 0.0:  # per-period batches of the time-domain fit
+            self._accumulate_batch(r1, r2, y2)
         if self._lock_y is None and abs(self._m[0]) + abs(self._m[1]) > st.min_mass_kg:
             x = _solve2(a, b)
             if x is not None:
                 self._c_hat = x[0] * self._c_nom
                 self._y = self._clip((x[1] * self._vsum - self._vp0) / self.model.s)
         return self._y
+
+    def _accumulate_batch(
+        self, r1: tuple[float, float], r2: tuple[float, float], y2: float
+    ) -> None:
+        pa, pb = self._pa, self._pb
+        pa[0] += r1[0] * r1[0] + r2[0] * r2[0]
+        pa[1] += r1[0] * r1[1] + r2[0] * r2[1]
+        pa[2] += r1[1] * r1[1] + r2[1] * r2[1]
+        pb[0] += r2[0] * y2
+        pb[1] += r2[1] * y2
 
     def _lockin(self, dt: float, mp: float, mn: float, dpp: float, dpn: float) -> float | None:
         """Sliding one-period lock-in estimate (None until a period has been seen)."""
@@ -304,7 +312,7 @@ class PycnometerEstimator:
             # step per call; ŷ moves little between calls)
             vp = self._vp0 + self.model.s * self._y
             vn = self._vsum - vp
-            p_p, p_n = getattr(self, "_p_last", (3e5, 3e5))
+            p_p, p_n = self._p_last
             mp_ = mp_ * self._thermal(vp, p_p, w)
             mn_ = mn_ * self._thermal(vn, p_n, w)
         cn = self._c_nom

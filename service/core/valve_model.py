@@ -431,6 +431,19 @@ class ValveModel:
             hi = np.where(active & ~go, mid, hi)
         return lo, hi
 
+    def _prepare_array(
+        self, x: ArrayLike, p: ArrayLike, what: str
+    ) -> tuple[tuple[int, ...], FloatArray, NDArray[np.intp], FloatArray]:
+        """Broadcast ``x`` with ``p``, check ``x`` finite, locate the pressures."""
+        xb, pb = np.broadcast_arrays(
+            np.asarray(x, dtype=np.float64), np.asarray(p, dtype=np.float64)
+        )
+        xf = xb.ravel()
+        if not np.all(np.isfinite(xf)):
+            raise SampleError(f"{what} must be finite")
+        j, w = self._locate_array(pb.ravel())
+        return xb.shape, xf, j, w
+
     def flow_array(self, u: ArrayLike, p: ArrayLike) -> FloatArray:
         """Vectorised :meth:`flow`; ``u`` and ``p`` broadcast together, kg/s.
 
@@ -439,14 +452,7 @@ class ValveModel:
         SampleError
             If any value is not finite or a pressure is ≤ 0.
         """
-        ub, pb = np.broadcast_arrays(
-            np.asarray(u, dtype=np.float64), np.asarray(p, dtype=np.float64)
-        )
-        shape = ub.shape
-        uf = ub.ravel()
-        if not np.all(np.isfinite(uf)):
-            raise SampleError("valve commands must be finite")
-        j, w = self._locate_array(pb.ravel())
+        shape, uf, j, w = self._prepare_array(u, p, "valve commands")
         ug = self._u_arr
         i = np.clip(np.searchsorted(ug, uf, side="right") - 1, 0, self._nu - 2)
         a = (uf - ug[i]) * np.asarray(self._inv_du)[i]
@@ -469,14 +475,7 @@ class ValveModel:
         SampleError
             If any value is not finite or a pressure is ≤ 0.
         """
-        qb, pb = np.broadcast_arrays(
-            np.asarray(q_wanted, dtype=np.float64), np.asarray(p, dtype=np.float64)
-        )
-        shape = qb.shape
-        qf = qb.ravel()
-        if not np.all(np.isfinite(qf)):
-            raise SampleError("wanted mass flows must be finite")
-        j, w = self._locate_array(pb.ravel())
+        shape, qf, j, w = self._prepare_array(q_wanted, p, "wanted mass flows")
         ug = self._u_arr
         last = self._nu - 1
         tol = self._tol
