@@ -42,8 +42,8 @@ import numpy as np
 import zenoh
 
 from service.diag_service import DiagService
+from service.protocol.zenoh_config import ZenohOptions, build_config
 from service.service_settings import ServiceSettings
-from service.transport.zenoh_config import ZenohOptions, build_config
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(__file__).resolve().parent / "out"

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from service.transport.zenoh_config import add_zenoh_arguments, build_config, options_from_args
+from service.protocol.zenoh_config import add_zenoh_arguments, build_config, options_from_args
 
 from .sim.adapter_core import LinkSettings
 from .zenoh_adapter import ActuatorSpec, AdapterSettings, PlantAdapter

@@ -61,8 +61,8 @@ from service.protocol import (
     encode_position,
     encode_window,
 )
-from service.transport.handles import undeclare
-from service.transport.keys import PlantKeys, validate_aid
+from service.protocol.handles import undeclare
+from service.protocol.keys import PlantKeys, validate_aid
 
 from .sim.adapter_core import Event, LinkSettings, SimActuator, WindowPolicy
 from .sim.characterise import describe

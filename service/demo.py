@@ -117,9 +117,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from service.api.facade import DiagServiceFacade
     from service.api.server import HttpServer
     from service.diag_service import CheckRefused, DiagService
+    from service.protocol.zenoh_config import ZenohOptions, build_config
     from service.service_settings import ServiceSettings
     from service.settings import StandstillSettings
-    from service.transport.zenoh_config import ZenohOptions, build_config
 
     if not args.verbose:
         logging.getLogger().setLevel(logging.WARNING)  # the table is the demo's output

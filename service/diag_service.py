@@ -67,10 +67,10 @@ from .core.errors import ParameterError
 from .core.params import ActuatorParams, actuator_from_description
 from .core.types import CheckKind, Outcome
 from .protocol import DropCounter, encode
+from .protocol.handles import undeclare
+from .protocol.keys import AID_RE
 from .runner import run_check
 from .service_settings import ServiceSettings
-from .transport.handles import undeclare
-from .transport.keys import AID_RE
 from .transport.zenoh_link import LinkError, ZenohLink, fetch_description
 
 __all__ = [
@@ -250,7 +250,7 @@ class DiagService:
     Parameters
     ----------
     zenoh_config : zenoh.Config
-        Session configuration (see :mod:`service.transport.zenoh_config`).
+        Session configuration (see :mod:`service.protocol.zenoh_config`).
     settings : ServiceSettings, optional
         Prefixes, served actuators, overrides, check defaults.
     check_config : CheckConfig, optional

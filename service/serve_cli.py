@@ -27,8 +27,8 @@ from types import FrameType
 from typing import Any
 
 from .diag_service import CheckRefused, DiagService
+from .protocol.zenoh_config import add_zenoh_arguments, build_config, options_from_args
 from .service_settings import load_settings
-from .transport.zenoh_config import add_zenoh_arguments, build_config, options_from_args
 
 __all__ = ["add_serve_parser", "cmd_serve"]
 

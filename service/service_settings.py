@@ -55,7 +55,7 @@ from service.core.check import CheckConfig
 from service.core.presets import preset
 from service.runner import RunSettings
 
-from .transport.keys import DiagKeys, PlantKeys, validate_aid, validate_selector
+from .protocol.keys import DiagKeys, PlantKeys, validate_aid, validate_selector
 
 __all__ = [
     "ServiceSettings",

@@ -18,11 +18,11 @@ from plant_adapter.sim.inprocess import SimLink
 from service.core.presets import preset
 from service.core.types import PositionSample, PressureSample, ValveCommand, WindowState
 from service.link import ActuatorLink, BatchingLink, Event
+from service.protocol.keys import DiagKeys, PlantKeys, validate_prefix, validate_selector
+from service.protocol.zenoh_config import ZenohOptions, build_config, options_from_args
 from service.runner import RunSettings, run_check
 from service.serve_cli import add_serve_parser
 from service.service_settings import deep_merge, settings_from_mapping
-from service.transport.keys import DiagKeys, PlantKeys, validate_prefix, validate_selector
-from service.transport.zenoh_config import ZenohOptions, build_config, options_from_args
 
 
 def test_keys_follow_the_protocol_and_the_prefixes() -> None:

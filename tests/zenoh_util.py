@@ -17,7 +17,7 @@ from typing import Any
 
 import zenoh
 
-from service.transport.zenoh_config import ZenohOptions, build_config
+from service.protocol.zenoh_config import ZenohOptions, build_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -30,7 +30,7 @@ from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 from ..core.params import ActuatorParams
-from ..transport.handles import undeclare
+from ..protocol.handles import undeclare
 
 if TYPE_CHECKING:
     import zenoh

@@ -57,10 +57,12 @@ class PositionSample:
 
 @dataclass(frozen=True, slots=True)
 class WindowState:
-    """``plant/<aid>/window``."""
+    """``plant/<aid>/window``; ``load_n`` (v1.1, optional) is the external axial force on the
+    piston that the plant's controller knows, N, positive towards +y (None: not declared)."""
 
     t: float
     granted: bool
+    load_n: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -53,9 +53,8 @@ from service.protocol import (
     encode_valves,
     encode_window_request,
 )
-
-from .handles import undeclare
-from .keys import PlantKeys, validate_aid
+from service.protocol.handles import undeclare
+from service.protocol.keys import PlantKeys, validate_aid
 
 __all__ = ["ZenohLink", "LinkError", "fetch_description", "MAX_SAMPLE_BYTES"]
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import threading
 import time
 from collections import Counter
@@ -18,9 +17,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from .core.errors import SampleError
-from .core.params import AID_PATTERN
-from .core.types import PositionSample, PressureSample, ValveCommand, WindowState
+from ..core.errors import SampleError
+from ..core.types import PositionSample, PressureSample, ValveCommand, WindowState
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -42,19 +40,16 @@ __all__ = [
     "WindowRequest",
     "Release",
     "DropCounter",
-    "valid_aid",
 ]
 
 PROTOCOL_VERSION = 1
+"""The description's ``protocol`` field; v1.1 only adds optional fields."""
+MAX_LOAD_N = 1.0e6
+"""An external axial force beyond 1 MN is outside any pneumatic actuator's range."""
 MAX_PRESSURE_PA = 5.0e6
 """Absolute pressures above 50 bar are outside any pneumatic actuator's range."""
 MAX_POSITION_M = 10.0
-_AID = re.compile(AID_PATTERN)
 log = logging.getLogger(__name__)
-
-
-def valid_aid(aid: str) -> bool:
-    return bool(_AID.match(aid))
 
 
 def decode_json(payload: bytes | bytearray | memoryview | str) -> dict[str, Any]:
@@ -131,7 +126,9 @@ def decode_window(payload: bytes | str) -> WindowState:
     g = o.get("granted")
     if not isinstance(g, bool):
         raise SampleError("field 'granted' must be a boolean")
-    return WindowState(t=_num(o, "t", 0.0), granted=g)
+    load = o.get("load_n")
+    load_n = None if load is None else _num(o, "load_n", -MAX_LOAD_N, MAX_LOAD_N)
+    return WindowState(t=_num(o, "t", 0.0), granted=g, load_n=load_n)
 
 
 def decode_valves(payload: bytes | str) -> ValveCommand:
@@ -189,7 +186,9 @@ def encode_position(s: PositionSample) -> bytes:
 
 
 def encode_window(s: WindowState) -> bytes:
-    return encode({"t": s.t, "granted": s.granted})
+    if s.load_n is None:
+        return encode({"t": s.t, "granted": s.granted})
+    return encode({"t": s.t, "granted": s.granted, "load_n": s.load_n})
 
 
 def encode_valves(c: ValveCommand) -> bytes:
