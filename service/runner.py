@@ -147,7 +147,7 @@ def run_check(
             elif isinstance(ev, PositionSample):
                 check.on_position(ev)
             elif isinstance(ev, WindowState):
-                check.on_window(ev.granted)
+                check.on_window(ev.granted, ev.load_n)
         report = check.report()
         if backlog is not None:
             report.counters["commands_superseded"] = superseded

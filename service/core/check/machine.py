@@ -5,198 +5,52 @@ Samples go in (:meth:`StandstillCheck.on_pressure`, :meth:`on_position`,
 no I/O. The phases::
 
     BASELINE ─▶ PRESSURISE ─▶ EXCITE ─▶ RESTORE ─▶ DONE
-        └──────────┴────────────┴──────────┴──────▶ ABORTED (with a reason)
+        │            └───────────┴──▶ RESTORE (aborting) ─▶ ABORTED
+        └───────────────────────────────────────────────────▶ ABORTED
 
 * BASELINE: hold the chamber masses (zero flow through the inverse valve
-  model) and record F0, p_T0 and the position sensor's value.
+  model) and record F0, p_T0 and the position sensor's value; then the force
+  margin ``static_friction_min_n − |F0 + load_n|`` (:mod:`.guards`): below
+  ``min_margin_n`` the check is refused.
 * PRESSURISE: ramp p_T^d from p_T0 to A0 (paper: straight to eq. 57).
 * EXCITE: p_T^d = A0 + A sin(ωt) (eq. 57) until converged (or for a fixed time).
 * RESTORE: ramp p_T^d back to p_T0 with the force held at F0, then finish.
 
-Standstill guards, checked on every sample: |F − F0| below
-``force_abort_fraction · static_friction_min_n`` (eq. 23), no motion on the
-position sensor, no gap in the plant clock longer than ``max_gap_s``, no run of
-bad samples, observability (eq. 41) not lost for longer than
-``observability_timeout_s``, the window still granted, the check within its
-time budget. Any breach ends the check as ABORTED; the runner then releases.
+Standstill guards, checked on every sample: |F − F0| below a fraction of the
+margin (eq. 23 generalised), no motion on the position sensor, no gap in the
+plant clock longer than ``max_gap_s``, no run of bad samples, observability
+(eq. 41) not lost for longer than ``observability_timeout_s``, the window
+still granted, the check within its time budget.
+
+An abort while the data still flows (force, motion, observability, timeout,
+overload, cancel) runs the **controlled restore** first: the outcome is
+decided (ABORTED), p_T^d ramps from the measured p_T back to p_T0 with the
+force held at F0 and ŷ frozen, within ``abort_restore_max_s``; then the check
+is finished and the runner releases. When the data is gone (a gap, stale or
+bad samples, the window revoked) it is finished at once.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
-from typing import Any, Literal
 
-from .differentiator import Differentiator, LevantDifferentiator, LinearDifferentiator
-from .ekf import EKFEstimator, EKFSettings
-from .estimator import PycnometerEstimator, PycnometerSettings
-from .observer import (
-    ExcitationSettings,
-    Normalisation,
-    ObserverGains,
-    PaperObserver,
-    ZeroSpeedModel,
-    control_law,
-)
-from .params import ActuatorParams
-from .types import CheckKind, Outcome, Phase, PositionSample, PressureSample, ValveCommand
-from .valve_model import ValveModel
+from ..differentiator import Differentiator, LevantDifferentiator, LinearDifferentiator
+from ..ekf import EKFEstimator
+from ..estimator import PycnometerEstimator
+from ..observer import Normalisation, PaperObserver, ZeroSpeedModel, control_law
+from ..params import ActuatorParams
+from ..types import CheckKind, Outcome, Phase, PositionSample, PressureSample, ValveCommand
+from ..valve_model import ValveModel
+from .config import CheckConfig
+from .guards import force_margin, force_trip, governor_speed, limit_pressurisation
+from .report import PHASE_CODES, TRACE_FIELDS, CheckReport
+from .trajectory import half_cosine, ramp_duration, sine
 
-__all__ = ["CheckConfig", "GuardSettings", "StandstillCheck", "CheckReport", "TRACE_FIELDS"]
+__all__ = ["StandstillCheck"]
 
-TRACE_FIELDS = (
-    "t",
-    "p_p",
-    "p_n",
-    "force_n",
-    "p_t",
-    "p_t_d",
-    "y_hat",
-    "criterion_n",
-    "dforce_dt",
-    "dpt_dt",
-    "u_p",
-    "u_n",
-    "position",
-    "phase",
-)
-PHASE_CODES = {p: i for i, p in enumerate(Phase)}
-
-
-@dataclass(frozen=True)
-class GuardSettings:
-    """Standstill guards (all in plant time)."""
-
-    force_abort_fraction: float = 0.9
-    """Abort when |F − F0| exceeds this fraction of ``static_friction_min_n`` (eq. 23)."""
-    governor_start_fraction: float = 0.35
-    """Slow the excitation down linearly from this fraction of the bound ..."""
-    governor_stop_fraction: float = 0.7
-    """... to a standstill of the trajectory at this fraction (None-like if >= abort)."""
-    governor: bool = True
-    motion_threshold_m: float = 5e-6
-    """Abort when the position sensor moves more than this from its baseline value."""
-    max_gap_s: float = 0.05
-    """Abort when the plant clock jumps by more than this between two pressure samples."""
-    max_bad_samples: int = 20
-    """Abort after this many consecutive malformed / non-finite / out-of-range samples."""
-    position_timeout_s: float = 0.5
-    """Abort when the position sensor has been silent this long."""
-    observability_min_rate_pa_s: float = 1.0e5
-    """Unobservable (eq. 41) while B2·√|q̂_A² − q̂_T²| is below this rate, Pa/s: the
-    excitation then moves p_T slower than the sensor noise can resolve."""
-    max_pressurisation_rate_pa_s: float = 2.0e6
-    """Safety limiter on q̂_T: |B2·q̂_T| may not exceed this rate, scaled down linearly to
-    0 as |F − F0| approaches ``force_abort_fraction`` of the bound (active with ``enforce``)."""
-    force_horizon_s: float = 0.005
-    """The force guard looks ahead: it trips on |F − F0| + |dF/dt|·horizon."""
-    observability_timeout_s: float = 0.5
-    """Abort when unobservable this long while the observer should be converging."""
-    timeout_s: float = 15.0
-    """Abort when the check has run this long (plant time) without finishing."""
-    enforce: bool = True
-    """False only for experiments that must see what an unguarded law does (benchmarks)."""
-
-
-@dataclass(frozen=True)
-class CheckConfig:
-    """Everything a check needs besides the actuator description."""
-
-    estimator: Literal["paper", "pycnometer", "ekf"] = "paper"
-    """The paper's observer (eq. 50/58, ``gains.form``), the project's pycnometer, or the
-    EKF baseline."""
-    pycnometer: PycnometerSettings = field(default_factory=PycnometerSettings)
-    ekf: EKFSettings = field(default_factory=EKFSettings)
-    gains: ObserverGains = field(default_factory=ObserverGains)
-    excitation: ExcitationSettings = field(default_factory=ExcitationSettings)
-    guards: GuardSettings = field(default_factory=GuardSettings)
-    baseline_s: float = 0.1
-    min_excite_s: float = 0.5
-    max_excite_s: float = 8.0
-    stop_on_convergence: bool = True
-    convergence_band_m: float = 2e-4
-    """Converged when ŷ stays within this band (max − min) over one excitation period."""
-    settle_periods: int = 2
-    """Periods averaged after convergence for the final estimate."""
-    restore: bool = True
-    restore_rate_pa_s: float = 8.0e5
-    systematic_uncertainty_m: float = 1.5e-4
-    """Model-error floor of the 95 % interval (valve table, thermal model), m."""
-    valid_for_periods: float = 20.0
-    """Valve command deadline in sample periods."""
-    differentiator: Literal["levant", "linear"] = "levant"
-    """The paper's sliding-mode differentiator, or a linear second-order one."""
-    differentiator_margin: float = 3.0
-    """Safety factor on the Lipschitz bounds of the Levant differentiator."""
-    linear_cutoff_hz: float = 30.0
-    """Bandwidth of the linear differentiator."""
-    y0: float = 0.0
-    """Initial estimate (absolute, m); the paper starts from 0."""
-    tolerance_m: float = 5e-4
-    """Self-check: residual beyond uncertainty + this is a fault."""
-
-    def with_(self, **changes: Any) -> CheckConfig:
-        return replace(self, **changes)
-
-
-@dataclass
-class CheckReport:
-    """What a finished (or aborted) check found."""
-
-    check_id: str
-    aid: str
-    kind: CheckKind
-    outcome: Outcome
-    reason: str
-    y_hat_m: float | None
-    uncertainty_m: float | None
-    sensor_kind: str
-    sensor_value_m: float | None
-    offset_m: float | None
-    residual_m: float | None
-    max_abs_force_n: float
-    max_displacement_m: float
-    duration_s: float
-    converged_at_s: float | None
-    counters: dict[str, int]
-    trace: dict[str, list[float]]
-
-    @classmethod
-    def aborted(
-        cls, check_id: str, aid: str, kind: CheckKind, sensor_kind: str, reason: str
-    ) -> CheckReport:
-        """A check that ended before it drove the valves (no window, bad description, ...)."""
-        return cls(
-            check_id=check_id,
-            aid=aid,
-            kind=kind,
-            outcome=Outcome.ABORTED,
-            reason=reason,
-            y_hat_m=None,
-            uncertainty_m=None,
-            sensor_kind=sensor_kind,
-            sensor_value_m=None,
-            offset_m=None,
-            residual_m=None,
-            max_abs_force_n=0.0,
-            max_displacement_m=0.0,
-            duration_s=0.0,
-            converged_at_s=None,
-            counters={},
-            trace={},
-        )
-
-    def summary(self) -> dict[str, Any]:
-        d = {k: v for k, v in self.__dict__.items() if k != "trace"}
-        d["outcome"] = self.outcome.value
-        return d
-
-
-def _ramp(p0: float, p1: float, rate: float) -> tuple[float, float]:
-    """(duration, peak-rate) of a half-cosine ramp from p0 to p1 with peak slope ``rate``."""
-    dur = math.pi * abs(p1 - p0) / (2.0 * rate)
-    return dur, rate
+_RESTORE_SETTLE_S = 0.05
+"""The restore holds p_T0 this long after its ramp before the check finishes."""
 
 
 class StandstillCheck:
@@ -215,23 +69,29 @@ class StandstillCheck:
         self.kind = kind
         self.model = ZeroSpeedModel.from_params(params)
         self.norm = Normalisation.for_excitation(self.model, config.excitation)
-        self.observer = PaperObserver(self.model, config.gains, self.norm, y0=config.y0)
-        self.pycnometer: PycnometerEstimator | EKFEstimator | None = None
+        self.observer: PaperObserver | None = None
+        self.estimator: PycnometerEstimator | EKFEstimator | None = None
+        """The active estimator unless it is the paper's observer (``observer``)."""
         if config.estimator == "ekf":
-            self.pycnometer = EKFEstimator(self.model, config.ekf, y0=config.y0)
+            self.estimator = EKFEstimator(self.model, config.ekf, y0=config.y0)
         elif config.estimator == "pycnometer":
-            self.pycnometer = PycnometerEstimator(
+            self.estimator = PycnometerEstimator(
                 self.model,
                 config.pycnometer,
                 y0=config.y0,
                 temperature_k=params.gas.supply_temperature_k,
             )
+        else:
+            self.observer = PaperObserver(self.model, config.gains, self.norm, y0=config.y0)
         self._q_prev = (0.0, 0.0)
         self._period_index = 0
         self._batch_from = -1
         self._cmd_seqs: deque[int] = deque(maxlen=2)
         self.valve_p = ValveModel(params.valve_p)
         self.valve_n = ValveModel(params.valve_n)
+        self._area = params.cylinder.piston_area_m2
+        self._top = 2.0 * params.supply_pressure_pa
+        self._valid_for = config.valid_for_periods / params.sample_rate_hz
         ex = config.excitation
         fs = params.sample_rate_hz
         dt = 1.0 / fs
@@ -253,6 +113,7 @@ class StandstillCheck:
         self.phase = Phase.BASELINE
         self.outcome: Outcome | None = None
         self.reason = ""
+        self.refused = False
         self.counters = {
             "samples": 0,
             "dropped_nonfinite": 0,
@@ -262,6 +123,7 @@ class StandstillCheck:
             "commands": 0,
             "governor_samples": 0,
             "limited_samples": 0,
+            "superseded": 0,
         }
         self.trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS}
         self._t0: float | None = None
@@ -273,30 +135,49 @@ class StandstillCheck:
         self._base_pos: list[float] = []
         self.f0 = 0.0
         self.p_t0 = 0.0
+        self.load_n: float | None = None
+        self.margin = params.cylinder.static_friction_min_n
+        """Force margin of the guards (the whole bound until the baseline has F0)."""
         self.pos0: float | None = None
         self.position: float | None = None
         self._last_pos_t: float | None = None
         self.max_abs_df = 0.0
         self.max_disp = 0.0
         self._tau = 0.0  # trajectory time (slowed by the governor)
-        self._phase_t0 = 0.0
         self._ramp_dur = 0.0
         self._unobs_since: float | None = None
         self._hist: deque[tuple[float, float]] = deque()
         self.converged_at: float | None = None
         self._settle_end: float | None = None
         self._settle_vals: list[float] = []
-        self._excite_end_tau: float | None = None
         self.y_final: float | None = None
         self.u95: float | None = None
         self._started_excite_t = 0.0
         self._exit_at_tau: float | None = None
         self._crit_avg = 0.0
+        # restore (after success, or after an abort while the data still flows)
+        self._restore_tau0 = 0.0
+        self._restore_t0 = 0.0
+        self._restore_from = 0.0
+        self._restore_dur = 0.0
+        self._restore_rate = config.restore_rate_pa_s
+        self._aborting = False
+        self._abort_t: float | None = None
+        self._y_frozen: float | None = None
+        self.restore_info: dict[str, object] = {}
+        self._live: tuple[float, float, float, float, float, str] | None = None
+        self._force = 0.0
+        self._p_t = 0.0
 
     # ------------------------------------------------------------------ inputs
     @property
     def finished(self) -> bool:
         return self.phase in (Phase.DONE, Phase.ABORTED)
+
+    @property
+    def aborting(self) -> bool:
+        """The outcome is decided (aborted) and the controlled restore is running."""
+        return self._aborting
 
     @property
     def elapsed_s(self) -> float:
@@ -318,47 +199,90 @@ class StandstillCheck:
             and not self.finished
             and sample.t - self._last_t > g.max_gap_s
         ):
-            self.abort(f"stale: no pressure sample for {(sample.t - self._last_t) * 1e3:.0f} ms")
+            self.abort(
+                f"stale: no pressure sample for {(sample.t - self._last_t) * 1e3:.0f} ms",
+                restore=False,
+            )
             return
-        if self.pos0 is not None and self.phase not in (Phase.DONE, Phase.ABORTED):
+        if self.pos0 is not None and not self.finished:
             disp = abs(v - self.pos0)
             self.max_disp = max(self.max_disp, disp)
             if g.enforce and disp > g.motion_threshold_m:
                 self.abort(f"motion: the position sensor moved {disp * 1e6:.1f} µm")
 
-    def on_window(self, granted: bool) -> None:
-        if not granted and not self.finished:
-            self.abort("window revoked by the plant")
+    def on_window(self, granted: bool, load_n: float | None = None) -> None:
+        """A window message: the grant state and the plant's declared load (v1.1)."""
+        if not granted:
+            if not self.finished:
+                self.abort("window revoked by the plant", restore=False)
+            return
+        if self.phase is Phase.BASELINE and load_n is not None:
+            self.load_n = load_n
 
     def command_superseded(self, cmd: ValveCommand) -> None:
         """The runner replaced ``cmd`` by a newer command before sending it (it fell behind
         the samples); the valves kept the previous command, so the estimator must too."""
-        self.counters["superseded"] = self.counters.get("superseded", 0) + 1
-        if (
-            self.pycnometer is not None
-            and len(self._cmd_seqs) == 2
-            and self._cmd_seqs[0] == cmd.seq
-        ):
-            self.pycnometer.supersede_previous()
+        self.counters["superseded"] += 1
+        est = self.estimator
+        if est is not None and len(self._cmd_seqs) == 2 and self._cmd_seqs[0] == cmd.seq:
+            est.supersede_previous()
 
-    def abort(self, reason: str) -> None:
+    def abort(self, reason: str, restore: bool | None = None) -> None:
+        """End the check as ABORTED with ``reason``.
+
+        Parameters
+        ----------
+        reason : str
+            Why, in words.
+        restore : bool, optional
+            Run the controlled restore first (the data still flows). None: when the
+            configuration allows it and the check has driven the chambers away from
+            their window-start state. False: finish at once (the data is gone).
+        """
         if self.finished:
             return
-        self.phase = Phase.ABORTED
+        if self._aborting:
+            # a second breach while restoring: stop driving at once
+            self.phase = Phase.ABORTED
+            self.reason = f"{self.reason}; restore stopped: {reason}"
+            self.restore_info.update(completed=False, stopped_by=reason)
+            return
         self.outcome = Outcome.ABORTED
         self.reason = reason
+        drove = self.phase in (Phase.PRESSURISE, Phase.EXCITE, Phase.RESTORE)
+        if restore is None:
+            restore = self.config.abort_restore and self.config.guards.enforce
+        if drove and restore and self._last_t is not None:
+            self._aborting = True
+            self._abort_t = self._last_t
+            self._y_frozen = self._clamped_y(self.y_hat)
+            self._start_restore(self._p_t, self.config.abort_restore_rate_pa_s)
+            self.restore_info = {"kind": "controlled", "completed": False}
+            return
+        self.phase = Phase.ABORTED
+        self.restore_info = (
+            {"kind": "immediate", "completed": False} if drove else {"kind": "not_needed"}
+        )
+
+    def _clamped_y(self, y: float) -> float:
+        h = self.params.cylinder.half_stroke_m
+        return min(max(y, -h), h)
 
     def _valid(self, s: PressureSample) -> bool:
-        ok_num = all(isinstance(x, float) and math.isfinite(x) for x in (s.t, s.p_p, s.p_n))
-        if not ok_num:
+        t, p_p, p_n = s.t, s.p_p, s.p_n
+        isf, fin = isinstance, math.isfinite
+        if not (
+            isf(t, float) and isf(p_p, float) and isf(p_n, float)
+            and fin(t) and fin(p_p) and fin(p_n)
+        ):
             self.counters["dropped_nonfinite"] += 1
             return False
-        top = 2.0 * self.params.supply_pressure_pa
-        if not (0.0 < s.p_p < top and 0.0 < s.p_n < top):
+        top = self._top
+        if not (0.0 < p_p < top and 0.0 < p_n < top):
             self.counters["dropped_out_of_range"] += 1
             return False
         if self._last_t is not None and (
-            s.t <= self._last_t or (self._last_seq is not None and s.seq <= self._last_seq)
+            t <= self._last_t or (self._last_seq is not None and s.seq <= self._last_seq)
         ):
             self.counters["dropped_out_of_order"] += 1
             return False
@@ -371,7 +295,7 @@ class StandstillCheck:
         if not self._valid(s):
             self._bad_run += 1
             if self._bad_run > self.config.guards.max_bad_samples:
-                self.abort(f"{self._bad_run} consecutive bad pressure samples")
+                self.abort(f"{self._bad_run} consecutive bad pressure samples", restore=False)
             return None
         self._bad_run = 0
         g = self.config.guards
@@ -382,26 +306,27 @@ class StandstillCheck:
                 self.counters["lost_samples"] += s.seq - self._last_seq - 1
             if dt > g.max_gap_s:
                 self._last_t, self._last_seq = s.t, s.seq
-                self.abort(f"stale: {dt * 1e3:.0f} ms gap in the pressure samples")
+                self.abort(f"stale: {dt * 1e3:.0f} ms gap in the pressure samples", restore=False)
                 return None
         else:
             self._t0 = s.t
         self._last_t, self._last_seq = s.t, s.seq
         self.counters["samples"] += 1
-        if self._t0 is not None and s.t - self._t0 > g.timeout_s:
+        if self._t0 is not None and s.t - self._t0 > g.timeout_s and not self._aborting:
             self.abort(f"timeout: not finished after {g.timeout_s:.1f} s")
-            return None
+            if self.finished:
+                return None
         if (
             self._last_pos_t is not None
             and s.t - self._last_pos_t > g.position_timeout_s
             and g.enforce
         ) or (self._last_pos_t is None and self.elapsed_s > g.position_timeout_s):
-            self.abort("stale: no position sample for too long")
+            self.abort("stale: no position sample for too long", restore=False)
             return None
 
-        c = self.params.cylinder
-        force = c.piston_area_m2 * (s.p_p - s.p_n)  # eq. 4
+        force = self._area * (s.p_p - s.p_n)  # eq. 4
         p_t = 0.5 * (s.p_p + s.p_n)  # eq. 13
+        self._force, self._p_t = force, p_t
         if dt == 0.0:
             self.diff_f.reset(force, s.t)
             self.diff_pt.reset(p_t, s.t)
@@ -414,23 +339,24 @@ class StandstillCheck:
             return self._baseline(s, force, p_t, dforce, dpt)
 
         z1 = force - self.f0
-        self.max_abs_df = max(self.max_abs_df, abs(z1))
-        bound = c.static_friction_min_n
-        predicted = abs(z1) + abs(dforce) * g.force_horizon_s
-        if g.enforce and predicted > g.force_abort_fraction * bound:
-            self.abort(
-                f"force: |F - F0| = {abs(z1):.0f} N, heading for {predicted:.0f} N within "
-                f"{g.force_horizon_s * 1e3:.0f} ms, beyond {g.force_abort_fraction:.0%} of the "
-                f"stiction bound {bound:.0f} N"
-            )
-            return None
+        az1 = abs(z1)
+        if az1 > self.max_abs_df:
+            self.max_abs_df = az1
+        margin = self.margin
+        if g.enforce:
+            fraction = g.restore_force_fraction if self._aborting else g.force_abort_fraction
+            why = force_trip(z1, dforce, margin, g, fraction)
+            if why is not None:
+                self.abort(why)
+                if self.finished:
+                    return None
+                z1 = force - self.f0
 
         # Trajectory time advances at rate `speed` (the excitation governor slows it).
         speed = 1.0
         if g.governor:
-            lo, hi = g.governor_start_fraction * bound, g.governor_stop_fraction * bound
-            if abs(z1) > lo:
-                speed = max(0.0, 1.0 - (abs(z1) - lo) / max(hi - lo, 1e-9))
+            speed = governor_speed(z1, margin, g)
+            if speed < 1.0:
                 self.counters["governor_samples"] += 1
         self._tau += speed * dt
         p_d, dp_d = self._trajectory()
@@ -438,14 +364,16 @@ class StandstillCheck:
         z2 = p_t - p_d
 
         # Estimate ŷ from what the previous commands produced (frozen once final).
-        if self.phase is Phase.RESTORE and self.y_final is not None:
-            y_hat, crit, crit_n = self.y_final, 0.0, 0.0
-        elif self.pycnometer is not None:
-            y_hat = self.pycnometer.update(dt, s.p_p, s.p_n)
+        est = self.estimator
+        if self.phase is Phase.RESTORE:
+            y_hat, crit, crit_n = self.y_hat, 0.0, 0.0
+        elif est is not None:
+            y_hat = est.update(dt, s.p_p, s.p_n)
             qa_prev, qt_prev = self._q_prev
             crit = qa_prev * qa_prev - qt_prev * qt_prev
             crit_n = crit / self.norm.flow_kg_s**2
         else:
+            assert self.observer is not None
             step = self.observer.update(dt, dforce, dpt, z1, z2, dp_d)  # eq. 50 / 58
             y_hat, crit, crit_n = step.y_hat, step.criterion, step.criterion_n
         if self.phase in (Phase.PRESSURISE, Phase.EXCITE):
@@ -459,19 +387,33 @@ class StandstillCheck:
         if g.enforce:
             # Safety limiter: while ŷ may be wrong, pressurising leaks into the force
             # (eq. 26); throttle q̂_T as the force margin shrinks.
-            room = max(0.0, 1.0 - abs(z1) / (g.force_abort_fraction * bound))
-            q_lim = g.max_pressurisation_rate_pa_s * room / self.model.b2
-            if abs(q_t) > q_lim:
-                q_t = math.copysign(q_lim, q_t)
+            q_t, limited = limit_pressurisation(q_t, z1, margin, g, self.model.b2)
+            if limited:
                 self.counters["limited_samples"] += 1
-        self.observer.push_flows(q_a, q_t)
+        if self.observer is not None:
+            self.observer.push_flows(q_a, q_t)
         self._q_prev = (q_a, q_t)
         cmd = self._command(s, q_a, q_t)
         self._record(s, force, p_t, p_d, y_hat, crit_n, dforce, dpt, cmd)
-        self._advance_phase(s.t, y_hat)
-        if self.phase is Phase.DONE:
+        self._advance_phase(s.t, y_hat, p_t, z1)
+        if self.finished:
             return None
         return cmd
+
+    def live(self) -> tuple[float, float, float, float, float, str] | None:
+        """(t, ŷ, normalised criterion, F, p_T, phase) of the latest recorded sample."""
+        tr = self.trace
+        ts = tr["t"]
+        if not ts:
+            return None
+        return (
+            ts[-1],
+            tr["y_hat"][-1],
+            tr["criterion_n"][-1],
+            tr["force_n"][-1],
+            tr["p_t"][-1],
+            self.phase.value,
+        )
 
     # ----------------------------------------------------------------- phases
     def _baseline(
@@ -491,17 +433,33 @@ class StandstillCheck:
             self.f0 = sum(self._base_f) / n
             self.p_t0 = sum(self._base_pt) / n
             self.pos0 = sum(self._base_pos) / len(self._base_pos)
-            if self.pycnometer is not None:
-                self.pycnometer.start(s.p_p, s.p_n)
+            g = self.config.guards
+            f_s = self.params.cylinder.static_friction_min_n
+            self.margin = force_margin(f_s, self.f0, self.load_n)
+            if g.enforce and self.margin < g.min_margin_n:
+                load = (
+                    f"{self.load_n:+.0f} N declared"
+                    if self.load_n is not None
+                    else "none declared (friction carries all of F0)"
+                )
+                self.refused = True
+                self.abort(
+                    f"refused: force margin {self.margin:.0f} N is below the "
+                    f"{g.min_margin_n:.0f} N a useful excitation needs (static friction "
+                    f"{f_s:.0f} N, F0 = {self.f0:+.0f} N, load {load})",
+                    restore=False,
+                )
+                return None
+            if self.estimator is not None:
+                self.estimator.start(s.p_p, s.p_n)
             ex = self.config.excitation
-            self._phase_t0 = s.t
             self._tau = 0.0
             if ex.ramp_rate_pa_s is None:
                 self._ramp_dur = 0.0
                 self.phase = Phase.EXCITE
                 self._started_excite_t = s.t
             else:
-                self._ramp_dur, _ = _ramp(self.p_t0, ex.a0_pa, ex.ramp_rate_pa_s)
+                self._ramp_dur = ramp_duration(self.p_t0, ex.a0_pa, ex.ramp_rate_pa_s)
                 self.phase = Phase.PRESSURISE
         return cmd
 
@@ -510,30 +468,12 @@ class StandstillCheck:
         ex = self.config.excitation
         tau = self._tau
         if self.phase is Phase.PRESSURISE:
-            if self._ramp_dur <= 0.0:
-                return ex.a0_pa, 0.0
-            x = min(tau / self._ramp_dur, 1.0)
-            dp = ex.a0_pa - self.p_t0
-            return (
-                self.p_t0 + dp * 0.5 * (1.0 - math.cos(math.pi * x)),
-                dp * 0.5 * math.pi / self._ramp_dur * math.sin(math.pi * x),
-            )
+            return half_cosine(self.p_t0, ex.a0_pa, self._ramp_dur, tau)
         if self.phase is Phase.EXCITE:
-            te = tau - self._ramp_dur
-            w = ex.omega_rad_s
-            return ex.a0_pa + ex.amplitude_pa * math.sin(w * te), ex.amplitude_pa * w * math.cos(
-                w * te
-            )
+            return sine(ex.a0_pa, ex.amplitude_pa, ex.omega_rad_s, tau - self._ramp_dur)
         if self.phase is Phase.RESTORE:
-            te = tau - (self._excite_end_tau or tau)
-            dur = self._restore_dur
-            if dur <= 0.0:
-                return self.p_t0, 0.0
-            x = min(te / dur, 1.0)
-            dp = self.p_t0 - ex.a0_pa
-            return (
-                ex.a0_pa + dp * 0.5 * (1.0 - math.cos(math.pi * x)),
-                dp * 0.5 * math.pi / dur * math.sin(math.pi * x),
+            return half_cosine(
+                self._restore_from, self.p_t0, self._restore_dur, tau - self._restore_tau0
             )
         return self.p_t0, 0.0
 
@@ -551,7 +491,7 @@ class StandstillCheck:
         else:
             self._unobs_since = None
 
-    def _advance_phase(self, t: float, y_hat: float) -> None:
+    def _advance_phase(self, t: float, y_hat: float, p_t: float, z1: float) -> None:
         cfg, ex = self.config, self.config.excitation
         if self.phase is Phase.PRESSURISE and self._tau >= self._ramp_dur:
             self.phase = Phase.EXCITE
@@ -563,17 +503,18 @@ class StandstillCheck:
             while self._hist and self._hist[0][0] < t - period:
                 self._hist.popleft()
             idx = int((self._tau - self._ramp_dur) / period)
+            est = self.estimator
             if idx > self._period_index:
                 self._period_index = idx
-                if self.pycnometer is not None:
-                    self.pycnometer.end_period()
+                if isinstance(est, PycnometerEstimator):
+                    est.end_period()
                     if self._batch_from == idx:
-                        self.pycnometer.discard_periods()  # batches start after convergence
+                        est.discard_periods()  # batches start after convergence
             if self.converged_at is None and excite_t >= cfg.min_excite_s:
                 ys = [y for _, y in self._hist]
                 if max(ys) - min(ys) <= cfg.convergence_band_m:
                     self.converged_at = t
-                    if self.pycnometer is not None:
+                    if isinstance(est, PycnometerEstimator):
                         # whole periods only: from the next boundary, settle_periods of them
                         self._batch_from = idx + 1
                         t_next = (idx + 1) * period - (self._tau - self._ramp_dur)
@@ -598,15 +539,41 @@ class StandstillCheck:
                 te = self._tau - self._ramp_dur
                 self._exit_at_tau = self._ramp_dur + math.ceil(te / period) * period
             if self._exit_at_tau is not None and self._tau >= self._exit_at_tau:
-                self._start_restore()
+                if cfg.restore:
+                    self._start_restore(ex.a0_pa, cfg.restore_rate_pa_s)
+                    self.restore_info = {"kind": "controlled", "completed": False}
+                else:
+                    self.phase = Phase.DONE
+                    self._finalise()
         elif self.phase is Phase.RESTORE:
-            if self._tau - (self._excite_end_tau or 0.0) >= self._restore_dur + 0.05:
-                self.phase = Phase.DONE
-                self._finalise()
+            done = self._tau - self._restore_tau0 >= self._restore_dur + _RESTORE_SETTLE_S
+            over = (
+                self._aborting
+                and self._abort_t is not None
+                and t - self._abort_t > cfg.abort_restore_max_s
+            )
+            if done or over:
+                self.restore_info.update(
+                    completed=bool(done),
+                    duration_s=t - self._restore_t0,
+                    p_t_error_pa=p_t - self.p_t0,
+                    force_error_n=z1,
+                )
+                if self._aborting:
+                    self.phase = Phase.ABORTED
+                    if not done:
+                        self.reason += (
+                            f"; restore cut at its {cfg.abort_restore_max_s:.1f} s bound "
+                            f"(p_T {(p_t - self.p_t0) / 1e5:+.2f} bar from the start)"
+                        )
+                else:
+                    self.phase = Phase.DONE
+                    self._finalise()
 
     def _finish_estimate(self) -> None:
-        if self.pycnometer is not None:
-            iv = self.pycnometer.interval()
+        est = self.estimator
+        if isinstance(est, PycnometerEstimator):
+            iv = est.interval()
             if iv is not None:
                 self.y_final, self.u95 = iv
                 return
@@ -615,18 +582,13 @@ class StandstillCheck:
         spread = (max(vals) - min(vals)) / 2.0 if len(vals) > 1 else 0.0
         self.u95 = math.hypot(spread, self.config.systematic_uncertainty_m)
 
-    def _start_restore(self) -> None:
-        self._excite_end_tau = self._exit_at_tau if self._exit_at_tau is not None else self._tau
-        if self.config.restore:
-            a0 = self.config.excitation.a0_pa
-            # Restore starts from wherever the sine is; ramp from its current value.
-            self._restore_dur, _ = _ramp(a0, self.p_t0, self.config.restore_rate_pa_s)
-            self.phase = Phase.RESTORE
-        else:
-            self.phase = Phase.DONE
-            self._finalise()
-
-    _restore_dur = 0.0
+    def _start_restore(self, p_from: float, rate: float) -> None:
+        """Ramp p_T^d from ``p_from`` back to p_T0 (the force held at F0)."""
+        self._restore_tau0 = self._tau
+        self._restore_t0 = self._last_t if self._last_t is not None else 0.0
+        self._restore_from = p_from
+        self._restore_dur = ramp_duration(p_from, self.p_t0, rate)
+        self.phase = Phase.RESTORE
 
     def _finalise(self) -> None:
         self.outcome = Outcome.OK  # refined by evaluation against the sensor
@@ -644,32 +606,34 @@ class StandstillCheck:
             q_n = (m.v0 - m.s * y_c) * (q_t - q_a) / (2.0 * m.v0)
         u_p = self.valve_p.command(q_p, s.p_p)
         u_n = self.valve_n.command(q_n, s.p_n)
-        if self.pycnometer is not None:
+        est = self.estimator
+        if est is not None:
             # the flows the table says these (possibly saturated) commands give
-            self.pycnometer.push_flows(self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n))
+            est.push_flows(self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n))
         self.counters["commands"] += 1
         self._cmd_seqs.append(s.seq)
-        return ValveCommand(
-            t=s.t,
-            seq=s.seq,
-            u_p=u_p,
-            u_n=u_n,
-            valid_for_s=self.config.valid_for_periods / self.params.sample_rate_hz,
-        )
+        return ValveCommand(t=s.t, seq=s.seq, u_p=u_p, u_n=u_n, valid_for_s=self._valid_for)
 
     @property
     def y_hat(self) -> float:
         """The active estimate ŷ (absolute, m)."""
-        if self.phase is Phase.RESTORE and self.y_final is not None:
-            return self.y_final
-        return self.pycnometer.y_hat if self.pycnometer is not None else self.observer.y_hat
+        if self.phase is Phase.RESTORE or self.phase is Phase.ABORTED:
+            if self.y_final is not None:
+                return self.y_final
+            if self._y_frozen is not None:
+                return self._y_frozen
+        if self.estimator is not None:
+            return self.estimator.y_hat
+        assert self.observer is not None
+        return self.observer.y_hat
 
     @property
     def y_hat_centred(self) -> float:
-        if self.phase is Phase.RESTORE and self.y_final is not None:
-            return self.y_final - self.model.y_c
-        if self.pycnometer is not None:
-            return self.pycnometer.y_hat_centred
+        if self.phase is Phase.RESTORE:
+            return self.y_hat - self.model.y_c
+        if self.estimator is not None:
+            return self.estimator.y_hat_centred
+        assert self.observer is not None
         return self.observer.y_hat_centred
 
     def _record(
@@ -707,6 +671,9 @@ class StandstillCheck:
         reason = self.reason if outcome is Outcome.ABORTED else ""
         if self.outcome is None:
             reason = "check did not finish"
+        elif not self.finished:
+            reason = self.reason or "check did not finish"
+            outcome = Outcome.ABORTED
         y_hat = self.y_final
         u95 = self.u95
         offset = residual = None
@@ -725,6 +692,10 @@ class StandstillCheck:
                         f"residual {residual * 1e3:+.3f} mm beyond ±{limit * 1e3:.3f} mm "
                         "(uncertainty + tolerance)"
                     )
+        drove = bool(self.trace["t"]) and self.counters["commands"] > 0
+        restore = dict(self.restore_info) if self.restore_info else (
+            {"kind": "immediate", "completed": False} if drove else {"kind": "not_needed"}
+        )
         return CheckReport(
             check_id=self.check_id,
             aid=self.params.aid,
@@ -745,4 +716,9 @@ class StandstillCheck:
             else None,
             counters=dict(self.counters),
             trace=self.trace,
+            refused=self.refused,
+            f0_n=self.f0 if self.pos0 is not None else None,
+            load_n=self.load_n,
+            margin_n=self.margin if self.pos0 is not None else None,
+            restore=restore,
         )

@@ -1,0 +1,108 @@
+"""Check settings: the guards and everything else a check needs besides the description."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+from ..ekf import EKFSettings
+from ..estimator import PycnometerSettings
+from ..observer import ExcitationSettings, ObserverGains
+
+__all__ = ["GuardSettings", "CheckConfig"]
+
+
+@dataclass(frozen=True)
+class GuardSettings:
+    """Standstill guards (all in plant time).
+
+    The force guards act on the **margin** (PROTOCOL.md v1.1, paper eq. 23 generalised):
+    friction already carries the part of the window-start force F0 that no external
+    load balances, so ``|F − F0|`` may use only
+    ``margin = static_friction_min_n − |F0 + load_n|``.
+    """
+
+    force_abort_fraction: float = 0.9
+    """Abort when |F − F0| (predicted over ``force_horizon_s``) exceeds this fraction of
+    the margin."""
+    governor_start_fraction: float = 0.35
+    """Slow the excitation down linearly from this fraction of the margin ..."""
+    governor_stop_fraction: float = 0.7
+    """... to a standstill of the trajectory at this fraction."""
+    governor: bool = True
+    min_margin_n: float = 40.0
+    """Refuse the check when the margin is below this: too little room for a useful
+    excitation (the project's check needs ≈ 40 N of force ripple at most, ``docs``)."""
+    restore_force_fraction: float = 0.97
+    """During the controlled restore after an abort, stop driving (release at once) when
+    |F − F0| exceeds this fraction of the margin."""
+    motion_threshold_m: float = 5e-6
+    """Abort when the position sensor moves more than this from its baseline value."""
+    max_gap_s: float = 0.05
+    """Abort when the plant clock jumps by more than this between two pressure samples."""
+    max_bad_samples: int = 20
+    """Abort after this many consecutive malformed / non-finite / out-of-range samples."""
+    position_timeout_s: float = 0.5
+    """Abort when the position sensor has been silent this long."""
+    observability_min_rate_pa_s: float = 1.0e5
+    """Unobservable (eq. 41) while B2·√|q̂_A² − q̂_T²| is below this rate, Pa/s: the
+    excitation then moves p_T slower than the sensor noise can resolve."""
+    max_pressurisation_rate_pa_s: float = 2.0e6
+    """Safety limiter on q̂_T: |B2·q̂_T| may not exceed this rate, scaled down linearly to
+    0 as |F − F0| approaches ``force_abort_fraction`` of the margin (with ``enforce``)."""
+    force_horizon_s: float = 0.005
+    """The force guard looks ahead: it trips on |F − F0| + |dF/dt|·horizon."""
+    observability_timeout_s: float = 0.5
+    """Abort when unobservable this long while the observer should be converging."""
+    timeout_s: float = 15.0
+    """Abort when the check has run this long (plant time) without finishing."""
+    enforce: bool = True
+    """False only for experiments that must see what an unguarded law does (benchmarks)."""
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    """Everything a check needs besides the actuator description."""
+
+    estimator: Literal["paper", "pycnometer", "ekf"] = "paper"
+    """The paper's observer (eq. 50/58, ``gains.form``), the project's pycnometer, or the
+    EKF baseline."""
+    pycnometer: PycnometerSettings = field(default_factory=PycnometerSettings)
+    ekf: EKFSettings = field(default_factory=EKFSettings)
+    gains: ObserverGains = field(default_factory=ObserverGains)
+    excitation: ExcitationSettings = field(default_factory=ExcitationSettings)
+    guards: GuardSettings = field(default_factory=GuardSettings)
+    baseline_s: float = 0.1
+    min_excite_s: float = 0.5
+    max_excite_s: float = 8.0
+    stop_on_convergence: bool = True
+    convergence_band_m: float = 2e-4
+    """Converged when ŷ stays within this band (max − min) over one excitation period."""
+    settle_periods: int = 2
+    """Periods averaged after convergence for the final estimate."""
+    restore: bool = True
+    restore_rate_pa_s: float = 8.0e5
+    abort_restore: bool = True
+    """On an abort while the data still flows, first bring p_T back to the window's start
+    with the force held at F0 (the controlled restore), then release."""
+    abort_restore_rate_pa_s: float = 6.0e5
+    """Peak rate of the restore ramp after an abort."""
+    abort_restore_max_s: float = 2.0
+    """Time bound of the restore after an abort (plant time); then release regardless."""
+    systematic_uncertainty_m: float = 1.5e-4
+    """Model-error floor of the 95 % interval (valve table, thermal model), m."""
+    valid_for_periods: float = 20.0
+    """Valve command deadline in sample periods."""
+    differentiator: Literal["levant", "linear"] = "levant"
+    """The paper's sliding-mode differentiator, or a linear second-order one."""
+    differentiator_margin: float = 3.0
+    """Safety factor on the Lipschitz bounds of the Levant differentiator."""
+    linear_cutoff_hz: float = 30.0
+    """Bandwidth of the linear differentiator."""
+    y0: float = 0.0
+    """Initial estimate (absolute, m); the paper starts from 0."""
+    tolerance_m: float = 5e-4
+    """Self-check: residual beyond uncertainty + this is a fault."""
+
+    def with_(self, **changes: Any) -> CheckConfig:
+        return replace(self, **changes)
