@@ -1,8 +1,8 @@
 """Tests of service.core.differentiator on analytic signals (seeded, < 10 s).
 
 Reference signal: the paper's mean-pressure trajectory p_T = 3e5 + 0.5e5·sin(6πt) Pa
-(eq. 57), sampled at 1 kHz; its derivative amplitude is Aω ≈ 9.42e5 Pa/s, its
-|p̈_T| ≤ Aω² ≈ 1.78e7 Pa/s² and |p_T'''| ≤ Aω³ ≈ 3.35e8 Pa/s³.
+(eq. 57), sampled at 1 kHz; its derivative amplitude is Aω ≈ 9.42e5 Pa/s and its
+|p̈_T| ≤ Aω² ≈ 1.78e7 Pa/s².
 """
 
 from __future__ import annotations
@@ -22,13 +22,8 @@ from service.core.differentiator import (
     DifferentiatorState,
     LevantDifferentiator,
     LinearDifferentiator,
-    chamber_pressure_rate_bound,
-    force_rate_bound,
-    sinusoid_derivative_bound,
-    slew_limited_second_derivative_bound,
 )
 from service.core.errors import ParameterError, SampleError
-from service.core.params import GasParams
 
 Array = NDArray[np.floating[Any]]
 
@@ -38,7 +33,6 @@ OMEGA = 6.0 * math.pi
 TAU = 1e-3
 D1_AMP = AMP * OMEGA  # 9.42e5 Pa/s
 D2_MAX = AMP * OMEGA**2  # 1.78e7 Pa/s²
-D3_MAX = AMP * OMEGA**3  # 3.35e8 Pa/s³
 
 
 def p_t(t: Array) -> tuple[Array, Array, Array]:
@@ -66,29 +60,12 @@ def run(d: Differentiator, f: Array, t: Array, d0: float | None = None) -> tuple
     return z0, z1
 
 
-def run2(d: LevantDifferentiator, f: Array, t: Array, d0: float, dd0: float) -> Array:
-    """Second-derivative estimates of an order-2 differentiator."""
-    d.reset(float(f[0]), float(t[0]), d0, dd0)
-    z2 = np.empty(f.size)
-    z2[0] = dd0
-    for k, (x, tk) in enumerate(zip(f[1:].tolist(), t[1:].tolist(), strict=True), start=1):
-        d.update(x, tk)
-        s = d.second_derivative
-        assert s is not None
-        z2[k] = s
-    return z2
-
-
 def levant1() -> LevantDifferentiator:
-    return LevantDifferentiator.from_bounds(sinusoid_derivative_bound(AMP, OMEGA, 2))
-
-
-def levant2() -> LevantDifferentiator:
-    return LevantDifferentiator.from_bounds_order2(sinusoid_derivative_bound(AMP, OMEGA, 3))
+    return LevantDifferentiator.from_bounds(D2_MAX)  # |p̈_T| ≤ Aω²
 
 
 # --------------------------------------------------------------------------- sine
-def test_levant_order1_sine_noise_free() -> None:
+def test_levant_sine_noise_free() -> None:
     t = np.arange(2000) * TAU
     f, df, _ = p_t(t)
     z0, z1 = run(levant1(), f, t, d0=float(df[0]))
@@ -98,20 +75,6 @@ def test_levant_order1_sine_noise_free() -> None:
     assert err.max() <= 0.5 * D2_MAX * TAU * 1.001
     assert err.max() / D1_AMP < 0.0095  # < 0.95 % of Aω = 9.42e5 Pa/s
     assert np.abs(z0 - f)[m].max() < 1e-6  # the value is exact once σ = 0 is reached
-
-
-def test_levant_order2_sine_noise_free() -> None:
-    t = np.arange(2000) * TAU
-    f, df, ddf = p_t(t)
-    d = levant2()
-    z2 = run2(d, f, t, float(df[0]), float(ddf[0]))
-    _, z1 = run(levant2(), f, t, d0=float(df[0]))
-    m = t >= 0.5
-    # Parabola through the last three samples: |z1 − f'| ≲ |f'''| τ²/3 = 112 Pa/s,
-    # |z2 − f''| ≲ |f'''| τ = 3.35e5 Pa/s² (1.9 % of Aω² = 1.78e7).
-    assert np.abs(z1 - df)[m].max() <= D3_MAX * TAU**2 / 3.0 * 1.01
-    assert np.abs(z1 - df)[m].max() / D1_AMP < 1.2e-4
-    assert np.abs(z2 - ddf)[m].max() <= D3_MAX * TAU * 1.01
 
 
 def test_linear_sine_matches_continuous_filter() -> None:
@@ -129,17 +92,15 @@ def test_linear_sine_matches_continuous_filter() -> None:
 
 
 # --------------------------------------------------------------------------- ramp
-@pytest.mark.parametrize("order", [1, 2])
-def test_levant_ramp_exact_after_finite_time(order: int) -> None:
+def test_levant_ramp_exact_after_finite_time() -> None:
     slope = 2.0e5
     t = np.arange(300) * TAU
     f = A0 + slope * t
-    d = levant1() if order == 1 else levant2()
-    _, z1 = run(d, f, t, d0=0.0)  # starts with the wrong slope 0
+    _, z1 = run(levant1(), f, t, d0=0.0)  # starts with the wrong slope 0
     bad = np.flatnonzero(np.abs(z1 - slope) > 1e-6 * slope)
     settle = t[bad[-1] + 1]
-    # Finite-time: exact slope (to 1e-6) from 7 ms on (order 1) / 47 ms (order 2).
-    assert settle <= (0.008 if order == 1 else 0.048)
+    # Finite-time: exact slope (to 1e-6) from 7 ms on.
+    assert settle <= 0.008
     assert np.abs(z1[bad[-1] + 1 :] - slope).max() <= 1e-6 * slope
 
 
@@ -149,7 +110,7 @@ def test_linear_ramp_slope_exact_but_only_asymptotically() -> None:
     f = A0 + slope * t
     d = LinearDifferentiator.from_bandwidth(50.0)
     z0, z1 = run(d, f, t)
-    # After 8 ms (when order-1 Levant is exact) the linear filter is still 13 % off ...
+    # After 8 ms (when Levant is exact) the linear filter is still 13 % off ...
     assert abs(z1[8] - slope) > 0.12 * slope
     # ... and exact only asymptotically; its value lags by 2ζ/ωc · slope = 900 Pa.
     assert abs(z1[-1] - slope) < 1e-6 * slope
@@ -182,40 +143,30 @@ def test_levant_noise_gaussian_within_theory() -> None:
     _, z1 = run(d1, noisy, t, d0=float(df[0]))
     e1 = (z1 - df)[m]
     acc1 = d1.accuracy(3.0 * sigma, TAU)
-    # order 1, L = 3.55e7: measured max 2.15e5, rms 7.2e4 Pa/s (23 % / 7.7 % of Aω);
+    # L = 3.55e7: measured max 2.15e5, rms 7.2e4 Pa/s (23 % / 7.7 % of Aω);
     # Levant-type bound 2.2·√(L·3σ) + 0.5·L·τ = 4.1e5 Pa/s.
     assert acc1.derivative_error == pytest.approx(4.11e5, rel=0.01)
     assert np.abs(e1).max() < 0.6 * acc1.derivative_error
     assert float(np.sqrt(np.mean(e1**2))) < 8.0e4
-    d2 = levant2()
-    _, z2 = run(d2, noisy, t, d0=float(df[0]))
-    e2 = (z2 - df)[m]
-    acc2 = d2.accuracy(3.0 * sigma, TAU)
-    # order 2, L = 6.70e8: measured max 9.5e4, rms 3.6e4 Pa/s (10 % / 3.8 % of Aω);
-    # bound 3.5·L^{1/3}(3σ)^{2/3} + 0.4·L·τ² = 2.9e5 Pa/s.
-    assert acc2.derivative_error == pytest.approx(2.86e5, rel=0.01)
-    assert np.abs(e2).max() < 0.4 * acc2.derivative_error
-    assert float(np.sqrt(np.mean(e2**2))) < 4.0e4
 
 
-@pytest.mark.parametrize("order", [1, 2])
-def test_levant_bounded_noise_scales_like_theory(order: int) -> None:
-    """Uniform noise in [−ε, ε]: the error stays below accuracy() and grows like ε^{n/(n+1)}."""
-    rng = np.random.default_rng(7 + order)
+def test_levant_bounded_noise_scales_like_theory() -> None:
+    """Uniform noise in [−ε, ε]: the error stays below accuracy() and grows like √ε."""
+    rng = np.random.default_rng(8)
     t = np.arange(2500) * TAU
     f, df, _ = p_t(t)
     u = rng.uniform(-1.0, 1.0, t.size)
     m = t >= 1.0
     worst = []
     for eps in (100.0, 1000.0):
-        d = levant1() if order == 1 else levant2()
+        d = levant1()
         _, z1 = run(d, f + eps * u, t, d0=float(df[0]))
         e = float(np.abs(z1 - df)[m].max())
         assert e < d.accuracy(eps, TAU).derivative_error
         worst.append(e)
-    # Ten times the noise: √10 = 3.2 (order 1) or 10^{2/3} = 4.6 (order 2) times the error.
+    # Ten times the noise: √10 = 3.2 times the error.
     ratio = worst[1] / worst[0]
-    expected = 10.0 ** (order / (order + 1))
+    expected = 10.0**0.5
     assert 0.6 * expected < ratio < 1.3 * expected
 
 
@@ -267,7 +218,7 @@ def test_irregular_sampling_and_lost_samples() -> None:
     assert steps.max() > 0.011  # the long gap is there
     m = t >= 0.5
     gap = (t > 1.2) & (t < 1.25)
-    # Order 1: outside the gap the error keeps the dead-beat bound |p̈|·τ_k/2 of its own
+    # Levant: outside the gap the error keeps the dead-beat bound |p̈|·τ_k/2 of its own
     # step (measured max 2.3e4 Pa/s, 2.5 % of Aω); right after the 11.6 ms gap it is the
     # chord error 6.8e4 Pa/s, back under 1e4 three samples later.
     _, z1 = run(levant1(), f, t, d0=float(df[0]))
@@ -275,28 +226,21 @@ def test_irregular_sampling_and_lost_samples() -> None:
     assert np.all(err[m & ~gap] <= 0.5 * D2_MAX * np.maximum(steps, np.roll(steps, 1))[m & ~gap])
     assert err[m & ~gap].max() < 0.03 * D1_AMP
     assert err[gap].max() < 0.08 * D1_AMP
-    # Order 2: 1.7e3 outside the gap (0.2 % of Aω), 8.6e3 just after it.
-    _, z2 = run(levant2(), f, t, d0=float(df[0]))
-    err2 = np.abs(z2 - df)
-    assert err2[m & ~gap].max() < 0.002 * D1_AMP
-    assert err2[gap].max() < 0.01 * D1_AMP
     # Linear: same phase-lag error as with regular sampling (8.0e4 Pa/s), not worse.
     _, z3 = run(LinearDifferentiator.from_bandwidth(50.0), f, t)
     assert np.abs(z3 - df)[t >= 1.0].max() < 8.1e4
 
 
-@pytest.mark.parametrize("order", [1, 2])
-def test_large_random_steps_stay_bounded(order: int) -> None:
+def test_large_random_steps_stay_bounded() -> None:
     """Steps drawn in [1, 10] ms (100 to 1000 Hz), 300 Pa uniform noise: no blow-up."""
-    rng = np.random.default_rng(21 + order)
+    rng = np.random.default_rng(22)
     t = np.concatenate(([0.0], np.cumsum(rng.uniform(1e-3, 1e-2, 1500))))
     f, df, _ = p_t(t)
-    d = levant1() if order == 1 else levant2()
-    _, z1 = run(d, f + rng.uniform(-300.0, 300.0, t.size), t, d0=float(df[0]))
+    _, z1 = run(levant1(), f + rng.uniform(-300.0, 300.0, t.size), t, d0=float(df[0]))
     err = np.abs(z1 - df)[t > 2.0]
-    # measured: 0.19 Aω (order 1), 0.11 Aω (order 2): interpolation errors of the long
-    # steps (|p̈|·τ/2 = 0.16 Aω for τ = 10 ms).
-    assert err.max() < (0.25 if order == 1 else 0.15) * D1_AMP
+    # measured: 0.19 Aω, the interpolation errors of the long steps (|p̈|·τ/2 = 0.16 Aω
+    # for τ = 10 ms).
+    assert err.max() < 0.25 * D1_AMP
 
 
 def test_irregular_sampling_with_noise() -> None:
@@ -320,7 +264,7 @@ def test_step_in_slope_levant_vs_linear() -> None:
     noise-free, Levant is exact (1e-6) 34 ms after the kink while the linear filter is
     still 0.07 % off then and needs 63 ms; with 300 Pa noise the linear filter is
     *better* here: mean |error| over the 100 ms after the kink 6.1e4 (linear) vs
-    1.4e5 Pa/s (Levant order 1), and
+    1.4e5 Pa/s (Levant), and
     2.2e4 vs 3.7e4 Pa/s in steady state. Levant's noise error grows as √(L ε) and this
     L is set by the sine's curvature, not by the slope step.
     """
@@ -353,26 +297,11 @@ def test_step_in_slope_levant_vs_linear() -> None:
     assert 5.0e4 < np.mean(trans_f) < 7.0e4
 
 
-def test_order2_beats_linear_on_noisy_sine() -> None:
-    """On the noisy p_T sine itself, order-2 Levant has 0.6x the linear filter's max error."""
-    t = np.arange(3000) * TAU
-    f, df, _ = p_t(t)
-    ml, mf = [], []
-    for seed in range(3):
-        noisy = f + np.random.default_rng(seed).normal(0.0, 300.0, t.size)
-        _, zl = run(levant2(), noisy, t, d0=float(df[0]))
-        _, zf = run(LinearDifferentiator.from_bandwidth(50.0), noisy, t)
-        ml.append(np.abs(zl - df)[1000:].max())
-        mf.append(np.abs(zf - df)[1000:].max())
-    # measured: 9.2e4 (Levant-2) vs 1.5e5 Pa/s (linear 50 Hz).
-    assert np.mean(ml) < 0.7 * np.mean(mf)
-
-
 # --------------------------------------------------------------------------- reset / errors
 @pytest.mark.parametrize(
     "make",
-    [levant1, levant2, lambda: LinearDifferentiator.from_bandwidth(40.0)],
-    ids=["levant1", "levant2", "linear"],
+    [levant1, lambda: LinearDifferentiator.from_bandwidth(40.0)],
+    ids=["levant", "linear"],
 )
 def test_reset_and_initialisation(make: Callable[[], Differentiator]) -> None:
     d = make()
@@ -399,8 +328,8 @@ def test_reset_and_initialisation(make: Callable[[], Differentiator]) -> None:
 
 @pytest.mark.parametrize(
     "make",
-    [levant1, levant2, lambda: LinearDifferentiator.from_bandwidth(40.0)],
-    ids=["levant1", "levant2", "linear"],
+    [levant1, lambda: LinearDifferentiator.from_bandwidth(40.0)],
+    ids=["levant", "linear"],
 )
 def test_bad_samples_raise_and_leave_state(make: Callable[[], Differentiator]) -> None:
     d = make()
@@ -431,14 +360,10 @@ def test_bad_samples_raise_and_leave_state(make: Callable[[], Differentiator]) -
 # --------------------------------------------------------------------------- gains
 def test_from_bounds_gains_and_accuracy() -> None:
     d = LevantDifferentiator.from_bounds(D2_MAX, noise_amplitude=900.0, sample_period=TAU)
-    assert d.order == 1 and d.lambdas == LEVANT_LAMBDAS[1] == (1.1, 1.5)
+    assert d.lambdas == LEVANT_LAMBDAS == (1.1, 1.5)
     assert d.lipschitz == pytest.approx(2.0 * D2_MAX)
-    assert d.second_derivative is None
     d3 = LevantDifferentiator.from_bounds(D2_MAX, safety_factor=3.0)
     assert d3.lipschitz == pytest.approx(3.0 * D2_MAX)
-    d2 = LevantDifferentiator.from_bounds_order2(D3_MAX)
-    assert d2.order == 2 and d2.lambdas == (1.1, 2.12, 2.0)
-    assert d2.lipschitz == pytest.approx(2.0 * D3_MAX)
     # accuracy() defaults to the nominal noise and period given to from_bounds.
     assert d.accuracy() == d.accuracy(900.0, TAU)
     assert d.accuracy().derivative_error == pytest.approx(
@@ -446,17 +371,15 @@ def test_from_bounds_gains_and_accuracy() -> None:
     )
     acc = d.accuracy(0.0, TAU)  # noise-free: only the sampling term 0.5·L·τ
     assert acc.derivative_error == pytest.approx(0.5 * 2.0 * D2_MAX * TAU)
-    assert acc.second_derivative_error is None
-    acc2 = d2.accuracy(900.0, TAU)
-    assert acc2.second_derivative_error is not None and acc2.second_derivative_error > 0
+    assert acc.value_error == pytest.approx(0.2 * 2.0 * D2_MAX * TAU**2)
     for bad in (
         lambda: LevantDifferentiator.from_bounds(-1.0),
         lambda: LevantDifferentiator.from_bounds(math.nan),
         lambda: LevantDifferentiator.from_bounds(1.0, safety_factor=0.5),
         lambda: LevantDifferentiator.from_bounds(1.0, noise_amplitude=-1.0),
         lambda: LevantDifferentiator.from_bounds(1.0, sample_period=0.0),
-        lambda: LevantDifferentiator(1.0, order=3),
         lambda: LevantDifferentiator(1.0, lambdas=(1.1,)),
+        lambda: LevantDifferentiator(1.0, lambdas=(1.1, 2.12, 2.0)),
         lambda: LevantDifferentiator(1.0, lambdas=(1.1, -1.0)),
         lambda: LinearDifferentiator(0.0),
         lambda: LinearDifferentiator.from_bandwidth(10.0, damping=-1.0),
@@ -464,48 +387,6 @@ def test_from_bounds_gains_and_accuracy() -> None:
     ):
         with pytest.raises(ParameterError):
             bad()
-
-
-@pytest.mark.parametrize("lam", [(1.1, 2.12, 2.0), (1.1, 1.0, 3.0)])
-def test_order2_implicit_solver(lam: tuple[float, float, float]) -> None:
-    """The cubic ρ³ + λ2ρ² + λ1ρ + λ0 = W is solved to round-off for W from λ0⁺ to 1e15.
-
-    (1.1, 1.0, 3.0) has λ1 < λ2²/3, so for small W the cubic has three real roots and the
-    trigonometric branch must pick the positive one.
-    """
-    from service.core.differentiator import _cubic_root
-
-    for big_w in (1.1 + 1e-7, 1.2, 2.0, 10.0, 1e3, 1e9, 1e15):
-        rho = _cubic_root(lam, big_w)
-        assert rho >= 0.0
-        residual = ((rho + lam[2]) * rho + lam[1]) * rho + lam[0] - big_w
-        assert abs(residual) <= 1e-14 * big_w
-    # And a differentiator with that set still tracks a ramp.
-    t = np.arange(400) * TAU
-    d = LevantDifferentiator(1.0e7, order=2, lambdas=lam)
-    _, z1 = run(d, A0 + 1.0e5 * t, t, d0=0.0)
-    assert abs(z1[-1] - 1.0e5) < 0.02 * 1.0e5
-
-
-def test_lipschitz_helpers() -> None:
-    assert sinusoid_derivative_bound(AMP, OMEGA, 2) == pytest.approx(1.7765e7, rel=1e-4)
-    assert sinusoid_derivative_bound(-AMP, OMEGA, 3) == pytest.approx(3.349e8, rel=1e-3)
-    krt = GasParams().krt  # 1.2·287·293.15 = 1.0096e5 J/kg
-    dp = chamber_pressure_rate_bound(0.02, 2.0e-4, krt)
-    assert dp == pytest.approx(1.0096e7, rel=1e-3)  # Pa/s
-    s_p, s_n = 7.854e-3, 7.238e-3  # 100/28 mm bore/rod
-    fdot = force_rate_bound(s_p, s_n, dp, dp)
-    assert fdot == pytest.approx(1.524e5, rel=1e-3)  # N/s
-    lf = slew_limited_second_derivative_bound(fdot, 1.0 / (2.0 * math.pi * 100.0))
-    assert lf == pytest.approx(9.58e7, rel=1e-3)  # N/s²: the worst-case ceiling
-    # The standstill regime (|F| ≲ 70 N at the 3 Hz injection) needs 4e3 times less.
-    assert sinusoid_derivative_bound(70.0, OMEGA, 2) == pytest.approx(2.487e4, rel=1e-3)
-    with pytest.raises(ParameterError):
-        sinusoid_derivative_bound(1.0, OMEGA, 0)
-    with pytest.raises(ParameterError):
-        chamber_pressure_rate_bound(0.01, 0.0, krt)
-    with pytest.raises(ParameterError):
-        slew_limited_second_derivative_bound(1.0, 0.0)
 
 
 # --------------------------------------------------------------------------- cost
@@ -526,8 +407,92 @@ def _cost_us(d: Differentiator, jitter: bool) -> float:
 
 
 def test_cost_per_update() -> None:
-    """Budget 5 µs per update; measured ~0.7 (Levant-1), 1.6 (Levant-2), 0.6-1.5 µs (linear)."""
+    """Budget 5 µs per update; measured ~0.4 (Levant), 0.3-1.5 µs (linear)."""
     assert _cost_us(levant1(), jitter=True) < 5.0
-    assert _cost_us(levant2(), jitter=True) < 5.0
     assert _cost_us(LinearDifferentiator.from_bandwidth(50.0), jitter=False) < 5.0
     assert _cost_us(LinearDifferentiator.from_bandwidth(50.0), jitter=True) < 5.0
+
+
+# --------------------------------------------------------------------------- equivalence
+class _SlowLevant:
+    """The update of the first implementation (before the per-sample path was trimmed),
+    kept as the reference: the fast one must give the same numbers, bit for bit."""
+
+    def __init__(self, lip: float) -> None:
+        self.lip, self.lam = lip, (1.1, 1.5)
+        self.k0 = self.lam[0] * lip
+        self.z0 = self.z1 = self.t = math.nan
+
+    def update(self, f: float, t: float) -> float:
+        if math.isnan(self.t):
+            self.z0, self.z1, self.t = f, 0.0, t
+            return self.z1
+        tau = t - self.t
+        z1 = self.z1
+        w = self.z0 + tau * z1 - f
+        c = tau * tau * self.k0
+        if -c <= w <= c:
+            s = w / c
+            sigma = 0.0
+        else:
+            h2 = tau * tau * self.lip
+            x = abs(w) / h2 - self.lam[0]
+            rho = 2.0 * x / (self.lam[1] + math.sqrt(self.lam[1] * self.lam[1] + 4.0 * x))
+            s = 1.0 if w > 0.0 else -1.0
+            sigma = s * rho * rho * h2
+        self.z1 = z1 - tau * self.k0 * s
+        self.z0 = f + sigma
+        self.t = t
+        return self.z1
+
+
+class _SlowLinear:
+    """Reference update of the linear filter (first implementation, same coefficients)."""
+
+    def __init__(self, fast: LinearDifferentiator) -> None:
+        self.coefficients = fast._coefficients  # the closed-form Φ, Γ, Λ are not at issue
+        self.x1 = self.x2 = self.f = self.t = math.nan
+        self.tau_c = -1.0
+        self.coef: tuple[float, ...] = ()
+
+    def update(self, f: float, t: float) -> float:
+        if math.isnan(self.t):
+            self.x1, self.x2, self.f, self.t = f, 0.0, f, t
+            return self.x2
+        tau = t - self.t
+        if abs(tau - self.tau_c) > 1e-9 * tau:
+            self.coef = self.coefficients(tau)
+            self.tau_c = tau
+        p11, p12, p21, p22, g1, g2, l1, l2 = self.coef
+        x1, x2, fp = self.x1, self.x2, self.f
+        df = f - fp
+        self.x1 = p11 * x1 + p12 * x2 + g1 * fp + l1 * df
+        self.x2 = p21 * x1 + p22 * x2 + g2 * fp + l2 * df
+        self.f, self.t = f, t
+        return self.x2
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_fast_updates_equal_the_reference(seed: int) -> None:
+    """Seeded jittered, lossy, noisy p_T and force-like signals with steps, 2 ns to 0.2 s
+    time steps and repeated τ: the per-sample paths give exactly the reference numbers."""
+    rng = np.random.default_rng(seed)
+    n = 4000
+    steps = np.where(rng.random(n) < 0.6, TAU, rng.choice([2e-9, 1e-4, 2e-3, 0.05, 0.2], n))
+    t = np.cumsum(steps * (1.0 + rng.uniform(-0.2, 0.2, n) * (rng.random(n) < 0.3)))
+    f = A0 + AMP * np.sin(OMEGA * t) + rng.normal(0.0, 300.0, n) + 2e4 * (t > t[n // 2])
+    ts, fs = t.tolist(), f.tolist()
+    for fast, slow in (
+        (levant1(), _SlowLevant(2.0 * D2_MAX)),
+        (LevantDifferentiator(5.0e3), _SlowLevant(5.0e3)),  # mostly outside σ = 0
+    ):
+        assert [fast.update(x, tk) for x, tk in zip(fs, ts, strict=True)] == [
+            slow.update(x, tk) for x, tk in zip(fs, ts, strict=True)
+        ]
+        assert fast.value == slow.z0
+    lin = LinearDifferentiator.from_bandwidth(30.0)
+    ref = _SlowLinear(lin)
+    assert [lin.update(x, tk) for x, tk in zip(fs, ts, strict=True)] == [
+        ref.update(x, tk) for x, tk in zip(fs, ts, strict=True)
+    ]
+    assert lin.value == ref.x1

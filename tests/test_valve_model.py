@@ -9,6 +9,7 @@ package is deliberately not imported.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from typing import Any
@@ -406,3 +407,88 @@ def test_cost_per_call(iso_model: ValveModel) -> None:
         best_f = min(best_f, (t2 - t1) / n * 1e6)
     assert best_c < 15.0
     assert best_f < 15.0
+
+
+# --------------------------------------------------------------------------- equivalence
+def _ref_locate(m: ValveModel, p: float) -> tuple[list[float], list[float], float]:
+    """The first implementation's scalar path (a bisection per call, no caches), on the
+    model's own precomputed columns: the reference the fast path must equal bit for bit."""
+    pp = m._p
+    if p <= pp[0]:
+        j, w = 0, 0.0
+    elif p >= pp[-1]:
+        j, w = len(pp) - 1, 0.0
+    else:
+        j = bisect.bisect_right(pp, p) - 1
+        w = (p - pp[j]) * m._inv_dp[j]
+    return m._cols[j], m._dcols[j], w
+
+
+def _ref_flow(m: ValveModel, u: float, p: float) -> float:
+    c0, d, w = _ref_locate(m, p)
+    uu = m._u
+    if u <= uu[0]:
+        return c0[0] + w * d[0]
+    if u >= uu[-1]:
+        return c0[-1] + w * d[-1]
+    i = bisect.bisect_right(uu, u) - 1
+    a = (u - uu[i]) * m._inv_du[i]
+    q0 = c0[i] + w * d[i]
+    q1 = c0[i + 1] + w * d[i + 1]
+    return q0 + a * (q1 - q0)
+
+
+def _ref_command(m: ValveModel, q: float, p: float) -> float:
+    c0, d, w = _ref_locate(m, p)
+    uu, last, tol = m._u, len(m._u) - 1, m.flat_tolerance_kg_s
+    q_lo, q_hi = c0[0] + w * d[0], c0[last] + w * d[last]
+    if q > q_hi + tol:
+        return uu[last]
+    if q < q_lo - tol:
+        return uu[0]
+    if tol == 0.0 and q_lo < q < q_hi:
+        lo, hi = 0, last
+        while hi - lo > 1:
+            mid = (lo + hi) >> 1
+            if c0[mid] + w * d[mid] < q:
+                lo = mid
+            else:
+                hi = mid
+        qa, qb = c0[lo] + w * d[lo], c0[hi] + w * d[hi]
+        if q < qb:
+            return uu[lo] + (q - qa) / (qb - qa) * (uu[hi] - uu[lo])
+    ua, ub = m.command_interval(q, p)  # flat band (or q on a node): unchanged code
+    un = m.u_neutral
+    if un <= ua or ub <= ua:
+        return ua
+    return ub if un >= ub else un
+
+
+@pytest.mark.parametrize("tol", [0.0, 2e-5])
+def test_fast_scalar_path_equals_the_reference(tol: float) -> None:
+    """As a check calls them (command, then the flow of that command at the same pressure,
+    slowly moving flows and pressures) and at random: the numbers of the first
+    implementation exactly, also on exact flat levels and nodes."""
+    rng = np.random.default_rng(17)
+    for params in (iso_table(), band_table(band_hi_p=0.1), band_table((4.2, 5.6), 4.5)):
+        m = ValveModel(params, flat_tolerance_kg_s=tol)
+        n = 4000
+        walk_q = 0.012 * np.sin(np.cumsum(rng.normal(0.0, 0.02, n)))
+        walk_p = 4e5 + 2.5e5 * np.sin(np.cumsum(rng.normal(0.0, 0.01, n)))
+        jump_q = rng.uniform(-0.03, 0.03, n)
+        jump_p = rng.uniform(0.9e5, 7.5e5, n)
+        u_lv = [5.0, 0.0, 10.0] * 30  # neutral (a flat band) and both saturations
+        levels = [_ref_flow(m, u, p) for u, p in zip(u_lv, jump_p[:90].tolist(), strict=True)]
+        # each level also right after a flow just above it (the search then starts at
+        # the band's edge, where the exact level must still get the band's answer)
+        above = [q + 1e-9 for q in levels]
+        pairs = [x for pair in zip(above, levels, strict=True) for x in pair]
+        qs = np.concatenate((walk_q, jump_q, levels, pairs)).tolist()
+        ps = np.concatenate((walk_p, jump_p, jump_p[:90], np.repeat(jump_p[:90], 2))).tolist()
+        for q, p in zip(qs, ps, strict=True):
+            u = m.command(q, p)
+            assert u == _ref_command(m, q, p)
+            assert m.flow(u, p) == _ref_flow(m, u, p)
+        us = rng.uniform(-1.0, 11.0, n).tolist()
+        for u, p in zip(us, ps, strict=False):
+            assert m.flow(u, p) == _ref_flow(m, u, p)

@@ -113,6 +113,9 @@ class ValveModel:
         "_un",
         "_np",
         "_nu",
+        "_last",
+        "_loc",
+        "_hint",
     )
 
     def __init__(self, valve: ValveParams, *, flat_tolerance_kg_s: float = 0.0) -> None:
@@ -159,6 +162,16 @@ class ValveModel:
         self._un = float(valve.u_neutral_v)
         self._np = p_tab.size
         self._nu = u_grid.size
+        self._last = u_grid.size - 1
+        # Per-call caches (speed only, never results): the column of the last pressure
+        # (nan: none yet) and the segment of the last exact inverse.
+        self._loc: tuple[float, float, list[float], list[float]] = (
+            math.nan,
+            0.0,
+            self._cols[0],
+            self._dcols[0],
+        )
+        self._hint = 0
 
     # ------------------------------------------------------------------ properties
     @property
@@ -197,6 +210,26 @@ class ValveModel:
         return self._u_arr
 
     # ------------------------------------------------------------------ scalar path
+    def _column(self, p: float) -> tuple[float, float, list[float], list[float]]:
+        """``(p, w, Q_j, ΔQ_j)`` at pressure p: the column ``Q_j + w·ΔQ_j`` of eq. (bilinear
+        map above) with ``w ∈ [0, 1)``, p clamped to the table range; cached as the last.
+
+        The check asks for a command and then for the flow of that command at the same
+        pressure, so the second call finds the column here without a search.
+        """
+        if not (p > 0.0 and p - p == 0.0):  # p - p is nan for ±inf
+            raise SampleError(f"chamber pressure must be a finite absolute pressure > 0, got {p!r}")
+        pp = self._p
+        if p <= pp[0]:
+            loc = (p, 0.0, self._cols[0], self._dcols[0])
+        elif p >= pp[-1]:
+            loc = (p, 0.0, self._cols[-1], self._dcols[-1])
+        else:
+            j = bisect_right(pp, p) - 1
+            loc = (p, (p - pp[j]) * self._inv_dp[j], self._cols[j], self._dcols[j])
+        self._loc = loc
+        return loc
+
     def _locate(self, p: float) -> tuple[int, float]:
         """Pressure column j and weight w in [0, 1); p clamped to the table range."""
         if not (p > 0.0 and math.isfinite(p)):
@@ -224,12 +257,13 @@ class ValveModel:
         SampleError
             If ``u`` or ``p`` is not finite, or ``p ≤ 0``.
         """
-        if not math.isfinite(u):
+        if u - u != 0.0:  # nan or ±inf
             raise SampleError(f"valve command must be finite, got {u!r}")
-        j, w = self._locate(p)
+        loc = self._loc
+        if p != loc[0]:
+            loc = self._column(p)
+        _, w, c0, d = loc
         uu = self._u
-        c0 = self._cols[j]
-        d = self._dcols[j]
         if u <= uu[0]:
             return c0[0] + w * d[0]
         if u >= uu[-1]:
@@ -237,7 +271,8 @@ class ValveModel:
         i = bisect_right(uu, u) - 1
         a = (u - uu[i]) * self._inv_du[i]
         q0 = c0[i] + w * d[i]
-        q1 = c0[i + 1] + w * d[i + 1]
+        i += 1
+        q1 = c0[i] + w * d[i]
         return q0 + a * (q1 - q0)
 
     def flow_range(self, p: float) -> tuple[float, float]:
@@ -290,35 +325,49 @@ class ValveModel:
         ------
         SampleError
             If ``q_wanted`` or ``p`` is not finite, or ``p ≤ 0``.
+
+        Notes
+        -----
+        On a strictly increasing part (``tol = 0``) the answer is the linear inverse on the
+        segment ``i`` with ``q_i(p) < q* ≤ q_{i+1}(p)``: on a non-decreasing column that
+        segment is unique, so it is first looked for where the previous call found it (the
+        commands of a check move little between samples) and only then bisected.
         """
-        if not math.isfinite(q_wanted):
+        if q_wanted - q_wanted != 0.0:  # nan or ±inf
             raise SampleError(f"wanted mass flow must be finite, got {q_wanted!r}")
-        j, w = self._locate(p)
-        c0 = self._cols[j]
-        d = self._dcols[j]
-        uu = self._u
-        last = self._nu - 1
+        loc = self._loc
+        if p != loc[0]:
+            loc = self._column(p)
+        _, w, c0, d = loc
+        last = self._last
         tol = self._tol
         q_lo = c0[0] + w * d[0]
         q_hi = c0[last] + w * d[last]
         if q_wanted > q_hi + tol:
-            return uu[last]
+            return self._u[last]
         if q_wanted < q_lo - tol:
-            return uu[0]
+            return self._u[0]
         if tol == 0.0 and q_lo < q_wanted < q_hi:
-            # Fast path: bracket q_i < q* ≤ q_{i+1}; unless q* hits the upper node
-            # exactly, the solution is unique and lies in that segment.
-            lo, hi = 0, last
-            while hi - lo > 1:
-                mid = (lo + hi) >> 1
-                if c0[mid] + w * d[mid] < q_wanted:
-                    lo = mid
-                else:
-                    hi = mid
+            # The segment lo with q_lo < q* ≤ q_hi, hi = lo + 1: the previous one, or bisect.
+            lo = self._hint
+            hi = lo + 1
             qa = c0[lo] + w * d[lo]
             qb = c0[hi] + w * d[hi]
+            if not qa < q_wanted <= qb:
+                lo, hi = 0, last
+                while hi - lo > 1:
+                    mid = (lo + hi) >> 1
+                    if c0[mid] + w * d[mid] < q_wanted:
+                        lo = mid
+                    else:
+                        hi = mid
+                qa = c0[lo] + w * d[lo]
+                qb = c0[hi] + w * d[hi]
+                self._hint = lo
             if q_wanted < qb:
-                return uu[lo] + (q_wanted - qa) / (qb - qa) * (uu[hi] - uu[lo])
+                uu = self._u
+                ua = uu[lo]
+                return ua + (q_wanted - qa) / (qb - qa) * (uu[hi] - ua)
         ua, ub = self._interval(c0, d, w, q_wanted - tol, q_wanted + tol)
         un = self._un
         if un <= ua or ub <= ua:  # (ub < ua only by round-off on a steep segment)
