@@ -26,7 +26,7 @@ FORBIDDEN = {
 
 def test_core_sources_import_nothing_forbidden() -> None:
     offenders = []
-    for path in sorted(CORE.glob("*.py")):
+    for path in sorted(CORE.rglob("*.py")):
         tree = ast.parse(path.read_text(), filename=str(path))
         for node in ast.walk(tree):
             names: list[str] = []

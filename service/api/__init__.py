@@ -1,10 +1,8 @@
-"""The REST API and dashboard of the diagnostics service (FastAPI).
+"""The REST API and dashboard of the diagnostics service (FastAPI): HTTP only.
 
-:func:`create_app` builds the app around any :class:`ServiceFacade`; the Zenoh
-service is adapted to it by :class:`~service.api.facade.DiagServiceFacade`.
+:func:`create_app` builds the app in front of any :class:`~service.port.ServicePort`.
 """
 
 from .app import create_app
-from .facade import ServiceFacade
 
-__all__ = ["create_app", "ServiceFacade"]
+__all__ = ["create_app"]

@@ -8,13 +8,10 @@ from typing import Annotated
 from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from ..scheduler import Scheduler
-from ..settings import StandstillSettings
-from ..store import CheckStore
+from ..port import HistoryReader, ServicePort
+from ..settings import Settings
 from .auth import TokenRegistry
-from .background import Recorder, ScheduleDriver
 from .errors import ApiError
-from .facade import ServiceFacade
 from .metrics import HttpCounter
 
 __all__ = ["AppContext", "CtxDep", "ReadAccess", "WriteAccess", "get_ctx"]
@@ -24,20 +21,22 @@ __all__ = ["AppContext", "CtxDep", "ReadAccess", "WriteAccess", "get_ctx"]
 class AppContext:
     """Everything a request may need; one per app, on ``app.state.ctx``."""
 
-    settings: StandstillSettings
-    facade: ServiceFacade
+    settings: Settings
+    port: ServicePort
     tokens: TokenRegistry
-    recorder: Recorder
-    store: CheckStore | None = None
-    scheduler: Scheduler | None = None
-    driver: ScheduleDriver | None = None
     http: HttpCounter = field(default_factory=HttpCounter)
 
-    def require_store(self) -> CheckStore:
-        """The open store, or a 503 while the app is starting or stopping."""
-        if self.store is None:
+    @property
+    def store(self) -> HistoryReader | None:
+        """The check history, or None while it is not open."""
+        return self.port.history
+
+    def require_store(self) -> HistoryReader:
+        """The open history, or a 503."""
+        store = self.port.history
+        if store is None:
             raise ApiError(503, "store_unavailable", "the check history is not open")
-        return self.store
+        return store
 
 
 def get_ctx(request: Request) -> AppContext:
@@ -61,7 +60,7 @@ def _read_access(
     ctx: CtxDep,
     _creds: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)],
 ) -> None:
-    if ctx.settings.read_auth:
+    if ctx.settings.http.read_auth:
         ctx.tokens.authorise(request.headers.get("authorization"), "read")
 
 

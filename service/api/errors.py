@@ -1,7 +1,7 @@
 """One error body for every refusal: ``{"error": {"code", "message", "details"}}``.
 
-Handlers cover the API's own :class:`ApiError`, the service's
-:class:`~service.api.facade.FacadeError` (mapped by type), request validation
+Handlers cover the API's own :class:`ApiError`, the service's refusals
+(:mod:`service.core.errors`, mapped by type to a status and the API's code), request validation
 (422 ``validation_error`` with pydantic's error list as details), Starlette's
 HTTP errors (404 ``not_found`` for unknown routes, 405 ``method_not_allowed``)
 and anything unexpected (500 ``internal_error``, logged, no traceback sent).
@@ -20,12 +20,13 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from .facade import (
-    ActuatorNotPresent,
-    CheckAlreadyRunning,
+from ..core.errors import (
+    ActuatorAbsent,
+    CheckBusy,
     CheckNotApplicable,
-    FacadeError,
+    CheckRefused,
     ServiceUnavailable,
+    StandstillError,
     UnknownActuator,
     UnknownCheck,
 )
@@ -34,22 +35,35 @@ __all__ = [
     "ApiError",
     "ErrorBody",
     "ErrorResponse",
-    "FACADE_STATUS",
+    "REFUSAL_STATUS",
+    "refusal_status",
     "error_responses",
     "install_error_handlers",
 ]
 
 log = logging.getLogger(__name__)
 
-FACADE_STATUS: dict[type[FacadeError], int] = {
-    UnknownActuator: 404,
-    UnknownCheck: 404,
-    ActuatorNotPresent: 503,
-    ServiceUnavailable: 503,
-    CheckAlreadyRunning: 409,
-    CheckNotApplicable: 422,
+REFUSAL_STATUS: dict[type[StandstillError], tuple[int, str | None]] = {
+    UnknownActuator: (404, "actuator_not_found"),
+    UnknownCheck: (404, "check_not_found"),
+    ActuatorAbsent: (503, "actuator_not_present"),
+    ServiceUnavailable: (503, None),
+    CheckBusy: (409, "check_already_running"),
+    CheckNotApplicable: (422, None),
 }
-"""HTTP status of each service refusal."""
+"""HTTP status and API code of each service refusal (None: the refusal's own code)."""
+
+
+def refusal_status(exc: StandstillError) -> tuple[int, str]:
+    """(status, code) of a service refusal; 422 with its own code for the others."""
+    for t, (status, code) in REFUSAL_STATUS.items():
+        if isinstance(exc, t):
+            own = getattr(exc, "code", None)
+            return status, code or (own if isinstance(own, str) else "service_unavailable")
+    own = getattr(exc, "code", None)
+    return (422 if isinstance(exc, CheckRefused) else 500), (
+        own if isinstance(own, str) else "internal_error"
+    )
 
 _HTTP_CODES = {
     400: "bad_request",
@@ -139,13 +153,13 @@ def install_error_handlers(app: FastAPI) -> None:
             _body(exc.code, exc.message, exc.details), exc.status, headers=exc.headers
         )
 
-    async def facade_error(_: Request, exc: Exception) -> JSONResponse:
-        assert isinstance(exc, FacadeError)
-        status = next((s for t, s in FACADE_STATUS.items() if isinstance(exc, t)), 500)
+    async def refusal(_: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StandstillError)
+        status, code = refusal_status(exc)
         headers = {"Retry-After": "10"} if status == 503 else None
-        return JSONResponse(
-            _body(exc.code, exc.message, exc.details or None), status, headers=headers
-        )
+        details = getattr(exc, "details", None) or None
+        message = getattr(exc, "message", str(exc))
+        return JSONResponse(_body(code, message, details), status, headers=headers)
 
     async def validation_error(_: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)
@@ -168,7 +182,7 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse(_body("internal_error", f"internal error: {type(exc).__name__}"), 500)
 
     app.add_exception_handler(ApiError, api_error)
-    app.add_exception_handler(FacadeError, facade_error)
+    app.add_exception_handler(StandstillError, refusal)
     app.add_exception_handler(RequestValidationError, validation_error)
     app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(Exception, unexpected)

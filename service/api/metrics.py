@@ -4,10 +4,13 @@ Metrics:
 
 * ``standstill_checks_total{kind,outcome}`` counter — checks finished since start;
 * ``standstill_checks_stored{outcome}`` gauge — rows in the history database;
-* ``standstill_active_checks`` gauge — checks queued or running;
+* ``standstill_active_checks`` gauge — checks in the real-time loop;
+* ``standstill_queued_checks`` gauge — checks waiting for room;
 * ``standstill_actuators_present`` gauge — adapters with a liveliness token;
 * ``standstill_dropped_payloads_total{key,reason}`` counter — PROTOCOL.md drops;
-* ``standstill_loop_latency_seconds`` histogram — sample in → command out;
+* ``standstill_loop_utilisation`` gauge — busy fraction of the real-time loop;
+* ``standstill_loop_cost_seconds_per_sample`` gauge — loop time per pressure sample;
+* ``standstill_loop_lateness_p99_seconds`` gauge — sample lateness against the plant clock;
 * ``standstill_checks_unrecorded_total`` counter — results the store missed;
 * ``standstill_http_requests_total{method,route,status}`` counter.
 """
@@ -19,7 +22,7 @@ import threading
 from collections import Counter
 from collections.abc import Iterable, Mapping
 
-from .facade import LatencyStats, ServiceMetrics
+from ..port import PortMetrics
 
 __all__ = ["CONTENT_TYPE", "HttpCounter", "render_metrics"]
 
@@ -75,31 +78,23 @@ class HttpCounter:
             return sorted(self._counts.items())
 
 
-def _histogram(w: _Writer, name: str, stats: LatencyStats) -> None:
-    for bound, count in zip(stats.buckets_s, stats.cumulative_counts, strict=True):
-        w.sample(f"{name}_bucket", count, {"le": _num(bound)})
-    w.sample(f"{name}_bucket", stats.count, {"le": "+Inf"})
-    w.sample(f"{name}_sum", stats.sum_s)
-    w.sample(f"{name}_count", stats.count)
-
-
 def render_metrics(
-    service: ServiceMetrics,
-    finished: Mapping[tuple[str, str], int],
+    service: PortMetrics,
     stored: Mapping[str, int],
-    unrecorded: int,
     http: Iterable[tuple[tuple[str, str, str], int]],
 ) -> str:
     """The whole exposition text."""
     w = _Writer()
     w.family("standstill_checks_total", "counter", "Checks finished since start.")
-    for (kind, outcome), n in sorted(finished.items()):
+    for (kind, outcome), n in sorted(service.finished.items()):
         w.sample("standstill_checks_total", n, {"kind": kind, "outcome": outcome})
     w.family("standstill_checks_stored", "gauge", "Checks in the history database.")
     for outcome, n in sorted(stored.items()):
         w.sample("standstill_checks_stored", n, {"outcome": outcome})
-    w.family("standstill_active_checks", "gauge", "Checks queued or running.")
+    w.family("standstill_active_checks", "gauge", "Checks in the real-time loop.")
     w.sample("standstill_active_checks", service.active_checks)
+    w.family("standstill_queued_checks", "gauge", "Checks waiting for room in the loop.")
+    w.sample("standstill_queued_checks", service.queued_checks)
     w.family("standstill_actuators_present", "gauge", "Actuators whose adapter is present.")
     w.sample("standstill_actuators_present", service.actuators_present)
     w.family(
@@ -108,17 +103,26 @@ def render_metrics(
     for key_reason, n in sorted(service.dropped_payloads.items()):
         key, _, reason = key_reason.partition("|")
         w.sample("standstill_dropped_payloads_total", n, {"key": key, "reason": reason})
-    if service.loop_latency is not None:
-        w.family(
-            "standstill_loop_latency_seconds",
-            "histogram",
-            "Control loop latency, pressure sample received to valve command sent.",
-        )
-        _histogram(w, "standstill_loop_latency_seconds", service.loop_latency)
+    for name, value, text in (
+        ("standstill_loop_utilisation", service.loop_utilisation, "Busy fraction of the loop."),
+        (
+            "standstill_loop_cost_seconds_per_sample",
+            service.loop_cost_s_per_sample,
+            "Loop time per pressure sample.",
+        ),
+        (
+            "standstill_loop_lateness_p99_seconds",
+            service.loop_lateness_p99_s,
+            "99th percentile of sample lateness against the plant clock.",
+        ),
+    ):
+        if value is not None:
+            w.family(name, "gauge", text)
+            w.sample(name, value)
     w.family(
         "standstill_checks_unrecorded_total", "counter", "Check events the store did not record."
     )
-    w.sample("standstill_checks_unrecorded_total", unrecorded)
+    w.sample("standstill_checks_unrecorded_total", service.unrecorded)
     w.family("standstill_http_requests_total", "counter", "HTTP requests served.")
     for (method, route, status), n in http:
         w.sample(

@@ -110,6 +110,11 @@ class ResultOut(BaseModel):
     duration_s: float | None = None
     started_at: str | None = None
     ended_at: str | None = None
+    calibrated: bool = Field(default=False, description="A calibration was in force.")
+    calibration_version: int | None = None
+    refused: bool = Field(
+        default=False, description="Ended without exciting: it could not be run safely."
+    )
 
 
 class ActuatorOut(BaseModel):
@@ -181,7 +186,10 @@ class CheckAccepted(BaseModel):
     check_id: str
     aid: str
     kind: str
-    state: Literal["queued"] = "queued"
+    state: Literal["queued", "running", "finished"] = "queued"
+    position: int | None = Field(
+        default=None, description="Place in the admission queue (0 is next); None once running."
+    )
     url: str
     links: CheckLinks
 
@@ -194,8 +202,12 @@ class CheckOut(BaseModel):
     kind: str
     state: Literal["queued", "running", "finished"]
     phase: str | None = Field(default=None, description="While running: baseline, excite, ...")
+    position: int | None = Field(
+        default=None, description="While queued: place in the admission queue (0 is next)."
+    )
     outcome: Literal["ok", "fault", "aborted"] | None = None
     reason: str = ""
+    queued_at: str | None = None
     started_at: str
     ended_at: str | None = None
     result: ResultOut | None = None

@@ -7,16 +7,19 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from ..core.check import TRACE_FIELDS
-from ..store import CheckRecord, trace_table
+from ..core.errors import UnknownActuator
+from ..core.results import CheckResult
+from ..engine.store import CheckRecord, trace_table
+from ..port import ActuatorView, CheckView
 from .deps import AppContext
 from .errors import ApiError
-from .facade import ActuatorStatus, CheckStatus, UnknownActuator
 from .schemas import ActuatorOut, CheckLinks, CheckOut, HealthOut, ResultOut
 
 __all__ = [
     "API_PREFIX",
     "check_links",
-    "check_from_status",
+    "check_from_view",
+    "result_out",
     "check_from_record",
     "find_check",
     "actuator_out",
@@ -49,18 +52,25 @@ def _result(result: Mapping[str, Any] | None) -> ResultOut | None:
     return ResultOut.model_validate(clean)
 
 
-def check_from_status(s: CheckStatus, trace_points: int = 0) -> CheckOut:
+def result_out(result: CheckResult | None) -> ResultOut | None:
+    """The wire model of a typed result."""
+    return _result(result.to_json()) if result is not None else None
+
+
+def check_from_view(s: CheckView, trace_points: int = 0) -> CheckOut:
     """A check the service holds."""
-    res = _result(s.result)
+    res = result_out(s.result)
     return CheckOut(
         check_id=s.check_id,
         aid=s.aid,
         kind=s.kind,
         state=s.state,
         phase=s.phase,
+        position=s.position,
         outcome=res.outcome if res is not None else None,
         reason=res.reason if res is not None else "",
-        started_at=s.started_at,
+        queued_at=s.queued_at,
+        started_at=s.started_at or s.queued_at,
         ended_at=s.ended_at,
         result=res,
         trace_points=trace_points,
@@ -87,23 +97,24 @@ def check_from_record(r: CheckRecord) -> CheckOut:
 
 def find_check(ctx: AppContext, check_id: str) -> CheckOut:
     """The service's view while it runs, the store's once finished; 404 if neither."""
-    live = ctx.facade.get_check(check_id)
-    rec = ctx.store.get(check_id) if ctx.store is not None else None
+    live = ctx.port.get_check(check_id)
+    store = ctx.store
+    rec = store.get(check_id) if store is not None else None
     if live is not None and (live.state != "finished" or rec is None or rec.state != "finished"):
-        return check_from_status(live, rec.trace_points if rec is not None else 0)
+        return check_from_view(live, rec.trace_points if rec is not None else 0)
     if rec is not None:
         return check_from_record(rec)
     raise ApiError(404, "check_not_found", f"no check {check_id!r}", {"check_id": check_id})
 
 
-def _status_or_none(ctx: AppContext, aid: str) -> ActuatorStatus | None:
+def _status_or_none(ctx: AppContext, aid: str) -> ActuatorView | None:
     try:
-        return ctx.facade.get_actuator(aid)
+        return ctx.port.get_actuator(aid)
     except UnknownActuator:
         return None
 
 
-def known_actuator(ctx: AppContext, aid: str) -> ActuatorStatus | None:
+def known_actuator(ctx: AppContext, aid: str) -> ActuatorView | None:
     """The service's status of ``aid``, None if only the history knows it; 404 if neither."""
     st = _status_or_none(ctx, aid)
     if st is not None:
@@ -114,14 +125,17 @@ def known_actuator(ctx: AppContext, aid: str) -> ActuatorStatus | None:
     raise ApiError(404, "actuator_not_found", f"no actuator {aid!r}", {"aid": aid})
 
 
-def actuator_out(ctx: AppContext, aid: str, st: ActuatorStatus | None) -> ActuatorOut:
+def actuator_out(ctx: AppContext, aid: str, st: ActuatorView | None) -> ActuatorOut:
     """An actuator, its last result completed from the history if the service has none."""
-    last: Mapping[str, Any] | None = st.last_result if st is not None else None
-    if last is None and ctx.store is not None:
-        rec = ctx.store.latest(aid)
+    last: Mapping[str, Any] | None = (
+        st.last_result.to_json() if st is not None and st.last_result is not None else None
+    )
+    store = ctx.store
+    if last is None and store is not None:
+        rec = store.latest(aid)
         last = rec.result if rec is not None else None
     if st is not None:
-        health = HealthOut.of(st.health, st.health_reason, st.active_check_id)
+        health = HealthOut.of(st.health.status, st.health.reason, st.health.check_id)
     else:
         health = HealthOut.of("FAILURE", "adapter not present (known from the history only)")
     base = f"{API_PREFIX}/actuators/{aid}"
@@ -150,7 +164,7 @@ def ordered_fields(trace: Mapping[str, Sequence[float]]) -> list[str]:
 
 
 def json_trace(trace: Mapping[str, Sequence[float]]) -> dict[str, list[float | None]]:
-    """The trace's table (:func:`~service.store.trace_table`), NaN/inf as None."""
+    """The trace's table (:func:`~service.engine.store.trace_table`), NaN/inf as None."""
     table = trace_table(trace)
     return {
         k: [float(x) if math.isfinite(x) else None for x in table[k]] for k in ordered_fields(table)

@@ -210,6 +210,19 @@ class DiagKeys:
         """``diag/<aid>/health``."""
         return self._k(aid, "health")
 
+    def state(self, aid: str) -> str:
+        """``diag/<aid>/state`` (extension): the actuator's check queued, running or finished."""
+        return self._k(aid, "state")
+
+    def api(self, instance: str, op: str) -> str:
+        """Queryable ``diag/service/<instance>/api/<op>`` (extension): the service's own
+        API for its REST process and for other instances."""
+        return f"{self.prefix}/service/{validate_aid(instance)}/api/{op}"
+
+    def api_all(self, instance: str) -> str:
+        """Every API queryable of ``instance``."""
+        return f"{self.prefix}/service/{validate_aid(instance)}/api/**"
+
     def result_latest(self, aid: str) -> str:
         """Queryable ``diag/<aid>/result/latest``."""
         return self._k(aid, "result/latest")

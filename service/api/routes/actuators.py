@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Body, Path, Query, Response
 
-from ...store import parse_iso
+from ...engine.store import parse_iso
 from ..deps import CtxDep, ReadAccess, WriteAccess
 from ..errors import ApiError, error_responses
 from ..schemas import (
@@ -88,10 +88,11 @@ def history_page(
 )
 def list_actuators(ctx: CtxDep) -> ActuatorList:
     """Every actuator the service has seen, and those its history knows."""
-    seen = {a.aid: a for a in ctx.facade.list_actuators()}
+    seen = {a.aid: a for a in ctx.port.list_actuators()}
     items = [actuator_out(ctx, aid, st) for aid, st in sorted(seen.items())]
-    if ctx.store is not None:
-        extra = [aid for aid in ctx.store.actuators() if aid not in seen]
+    store = ctx.store
+    if store is not None:
+        extra = [aid for aid in store.actuators() if aid not in seen]
         items += [actuator_out(ctx, aid, None) for aid in extra]
     return ActuatorList(items=items, count=len(items))
 
@@ -161,10 +162,18 @@ def start_check(
     409 if a check of this actuator is queued or running, 503 if its adapter is
     not present, 404 if the actuator is unknown, 422 if the kind does not suit it.
     """
-    check_id = ctx.facade.start_check(aid, body.kind)
-    links = check_links(check_id)
+    view = ctx.port.start_check(aid, body.kind)
+    links = check_links(view.check_id)
     response.headers["Location"] = links.self
-    return CheckAccepted(check_id=check_id, aid=aid, kind=body.kind, url=links.self, links=links)
+    return CheckAccepted(
+        check_id=view.check_id,
+        aid=aid,
+        kind=body.kind,
+        state=view.state,
+        position=view.position,
+        url=links.self,
+        links=links,
+    )
 
 
 @router.get(

@@ -14,16 +14,12 @@ revert stores a copy of the version before it, or "none".
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from ...core.calibration import CalibrationPoint, calibrate, calibrate_absolute
-from ...core.errors import ParameterError
-from ...core.params import CylinderParams
-from ...store import CalibrationRecord
+from ...engine.store import CalibrationRecord
 from ..deps import CtxDep, ReadAccess, WriteAccess
 from ..errors import ApiError, error_responses
 from .actuators import AidPath
@@ -31,7 +27,6 @@ from .actuators import AidPath
 __all__ = ["router"]
 
 router = APIRouter(prefix="/actuators", tags=["calibrations"], dependencies=[ReadAccess])
-KIND = "pycnometer"
 
 
 class CalibrationIn(BaseModel):
@@ -84,20 +79,14 @@ def _out(rec: CalibrationRecord, active: bool) -> CalibrationOut:
     )
 
 
-def _cylinder(ctx: CtxDep, aid: str) -> CylinderParams:
-    params = ctx.facade.actuator_params(aid)
-    if params is None:
-        raise ApiError(503, "actuator_not_described", f"no description of {aid} yet")
-    return params.cylinder
-
-
 @router.get(
     "/{aid}/calibrations",
     response_model=CalibrationList,
     summary="Every calibration version of an actuator, newest (in force) first",
 )
 def list_calibrations(ctx: CtxDep, aid: AidPath) -> CalibrationList:
-    recs = ctx.require_store().calibrations(aid, KIND)
+    ctx.require_store()
+    recs = ctx.port.calibrations(aid)
     return CalibrationList(aid=aid, items=[_out(r, i == 0) for i, r in enumerate(recs)])
 
 
@@ -129,40 +118,10 @@ def fit_calibration(
         ),
     ],
 ) -> CalibrationOut:
-    store = ctx.require_store()
-    points = []
-    for cid in body.check_ids:
-        rec = store.get(cid)
-        if rec is None or rec.aid != aid:
-            raise ApiError(404, "unknown_check", f"no check {cid} of {aid}")
-        r = rec.result or {}
-        if r.get("outcome") != "ok":
-            raise ApiError(422, "check_not_usable", f"check {cid} did not end ok")
-        if r.get("calibration_version") is not None:
-            raise ApiError(
-                422,
-                "check_calibrated",
-                f"check {cid} ran with calibration v{r['calibration_version']}; fit from "
-                "uncalibrated checks (revert first)",
-            )
-        y, u, e = r.get("y_hat_m"), r.get("uncertainty_m"), r.get("sensor_value_m")
-        if not all(isinstance(v, (int, float)) for v in (y, u, e)):
-            raise ApiError(422, "check_not_usable", f"check {cid} lacks an estimate")
-        points.append(CalibrationPoint(float(y), float(u), float(e)))  # type: ignore[arg-type]
-    cyl = _cylinder(ctx, aid)
-    try:
-        if body.reference_m is not None:
-            if len(points) != 1:
-                raise ParameterError("an absolute reference takes exactly one check")
-            p = points[0]
-            cal = calibrate_absolute(CalibrationPoint(p.y_hat_m, p.u95_m, body.reference_m), cyl)
-        else:
-            cal = calibrate(points, cyl, fit_dead_volume=body.fit_dead_volume)
-    except ParameterError as exc:
-        raise ApiError(422, "calibration_refused", str(exc)) from None
-    data = {"calibration": asdict(cal), "source_check_ids": body.check_ids}
-    added = store.add_calibration(aid, KIND, data, source_check_id=body.check_ids[0])
-    ctx.facade.set_calibration(aid, added.version, asdict(cal))
+    ctx.require_store()
+    if ctx.port.actuator_params(aid) is None:
+        raise ApiError(503, "actuator_not_described", f"no description of {aid} yet")
+    added = ctx.port.fit_calibration(aid, body.check_ids, body.reference_m, body.fit_dead_volume)
     response.headers["Location"] = f"/api/v1/actuators/{aid}/calibrations"
     return _out(added, True)
 
@@ -176,14 +135,6 @@ def fit_calibration(
     summary="Put the version before the current one back in force (as a new version)",
 )
 def revert_calibration(ctx: CtxDep, aid: AidPath) -> CalibrationOut:
-    store = ctx.require_store()
-    recs = store.calibrations(aid, KIND)
-    if not recs:
-        raise ApiError(404, "no_calibration", f"{aid} has no calibration to revert")
-    prev = recs[1].data if len(recs) > 1 else {"calibration": None, "source_check_ids": []}
-    data = {**prev, "reverted_from": recs[0].version}
-    rec = store.add_calibration(aid, KIND, data)
-    ctx.facade.set_calibration(
-        aid, rec.version if data.get("calibration") else None, data.get("calibration")
-    )
+    ctx.require_store()
+    rec = ctx.port.revert_calibration(aid)
     return _out(rec, True)

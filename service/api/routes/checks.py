@@ -19,11 +19,13 @@ from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
 from ...core.check import CheckReport
+from ...core.errors import UnknownCheck
+from ...core.results import CheckResult
 from ...core.types import Outcome
-from ...store import downsample_trace, trace_table
+from ...engine.store import downsample_trace, trace_table
+from ...port import LiveSample
 from ..deps import AppContext, CtxDep, ReadAccess
 from ..errors import ApiError, error_responses
-from ..facade import LiveSample, UnknownCheck
 from ..schemas import CheckOut, CheckPageOut, TraceOut
 from ..views import find_check, json_trace, ordered_fields
 from .actuators import history_page
@@ -43,10 +45,8 @@ _SSE_PING_S = 15.0
 def _trace_of(ctx: AppContext, check_id: str) -> tuple[Mapping[str, Sequence[float]], str]:
     """(trace, source): the full one while the service holds it, else the stored one."""
     find_check(ctx, check_id)  # 404 if unknown
-    full = ctx.facade.get_trace(check_id)
-    if full:
-        return full, "memory"
-    stored = ctx.store.trace(check_id) if ctx.store is not None else None
+    store = ctx.store
+    stored = store.trace(check_id) if store is not None else None
     if stored:
         return stored, "store"
     raise ApiError(404, "no_trace", f"check {check_id!r} has no trace", {"check_id": check_id})
@@ -148,7 +148,7 @@ def get_trace(
 ) -> TraceOut:
     """The check's trace as JSON columns (the dashboard redraws its plots from it)."""
     trace, source = _trace_of(ctx, check_id)
-    limit = ctx.settings.trace_max_points if max_points is None else max_points
+    limit = ctx.settings.store.trace_max_points if max_points is None else max_points
     if limit:
         trace = downsample_trace(trace, max(limit, 2))
     body = json_trace(trace)
@@ -265,17 +265,17 @@ async def live(ctx: CtxDep, check_id: CheckIdPath, request: Request) -> Streamin
         buf.append(s)
         poke()
 
-    def on_end(result: Mapping[str, Any]) -> None:
-        ended.append(result)
+    def on_end(result: CheckResult) -> None:
+        ended.append(result.to_json())
         poke()
 
     unsubscribe = None
     if chk.state != "finished":
         try:
-            unsubscribe = ctx.facade.subscribe_live(check_id, on_sample, on_end)
+            unsubscribe = ctx.port.subscribe_live(check_id, on_sample, on_end)
         except UnknownCheck:
             chk = await asyncio.to_thread(find_check, ctx, check_id)
-    period = 1.0 / ctx.settings.live_rate_hz
+    period = 1.0 / ctx.settings.http.sse_batch_hz
 
     async def stream() -> AsyncIterator[bytes]:
         try:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
 
-from ...store import iso_utc
+from ...engine.store import iso_utc
 from ..deps import CtxDep, ReadAccess
 from ..errors import error_responses
 from ..metrics import CONTENT_TYPE, render_metrics
@@ -32,13 +32,11 @@ def healthz() -> LivenessOut:
 )
 def readyz(ctx: CtxDep) -> JSONResponse:
     """Readiness: the service is connected and the history is open (503 otherwise)."""
-    r = ctx.facade.readiness()
+    r = ctx.port.readiness()
     reasons = list(r.reasons)
-    if ctx.store is None:
+    if ctx.store is None and "the check history is not open" not in reasons:
         reasons.append("the check history is not open")
-    body = ReadinessOut(
-        ready=r.ready and ctx.store is not None, reasons=reasons, details=dict(r.details)
-    )
+    body = ReadinessOut(ready=not reasons, reasons=reasons, details=dict(r.details))
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if body.ready else 503)
 
 
@@ -56,9 +54,9 @@ def readyz(ctx: CtxDep) -> JSONResponse:
 )
 def metrics(ctx: CtxDep) -> Response:
     """Counters and gauges in the Prometheus text format."""
-    stored = ctx.store.count_by_outcome() if ctx.store is not None else {}
-    finished, unrecorded = ctx.recorder.counts()
-    text = render_metrics(ctx.facade.metrics(), finished, stored, unrecorded, ctx.http.items())
+    store = ctx.store
+    stored = store.count_by_outcome() if store is not None else {}
+    text = render_metrics(ctx.port.metrics(), stored, ctx.http.items())
     return Response(text, media_type=CONTENT_TYPE)
 
 
@@ -67,7 +65,8 @@ def metrics(ctx: CtxDep) -> Response:
 )
 def get_schedule(ctx: CtxDep) -> ScheduleOut:
     """The planned checks of the actuators present (empty without schedule rules)."""
-    if ctx.driver is None:
+    plan = ctx.port.schedule_plan()
+    if plan is None:
         return ScheduleOut(items=[])
     return ScheduleOut(
         items=[
@@ -79,6 +78,6 @@ def get_schedule(ctx: CtxDep) -> ScheduleOut:
                 attempt=p.attempt,
                 in_flight=p.in_flight,
             )
-            for p in ctx.driver.plan()
+            for p in plan
         ]
     )

@@ -7,14 +7,14 @@ It runs:
   - ``cyl-healthy``, a healthy absolute sensor;
   - ``cyl-drifted``, an absolute sensor 1.5 mm off;
   - ``cyl-busy``, whose plant controller keeps the window busy;
-* the diagnostics service, in this process: one peer-to-peer Zenoh session on loopback,
-  with multicast scouting off;
+* the diagnostics service (:func:`service.engine.service.build_service`): one
+  peer-to-peer Zenoh session on loopback, with multicast scouting off;
 * the REST API and the dashboard on http://127.0.0.1:8080, with the check history in
   SQLite under ``--data``.
 
-Then it homes ``cyl-home`` at start-up and self-checks the others, one after another,
-printing progress and a table of the results. It leaves everything up until Ctrl-C
-(``--exit`` stops after the table).
+Then it homes ``cyl-home`` at start-up and self-checks the others, all at once (the
+engine runs them together), printing progress and a table of the results. It leaves
+everything up until Ctrl-C (``--exit`` stops after the table).
 """
 
 from __future__ import annotations
@@ -113,13 +113,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     from plant_adapter.sim.characterise import describe
     from plant_adapter.sim.config import reference_bench
-    from service.api.app import create_app
-    from service.api.facade import DiagServiceFacade
-    from service.api.server import HttpServer
-    from service.diag_service import CheckRefused, DiagService
-    from service.protocol.zenoh_config import ZenohOptions, build_config
-    from service.service_settings import ServiceSettings
-    from service.settings import StandstillSettings
+
+    from ..api.app import create_app
+    from ..api.server import HttpServer
+    from ..core.errors import CheckRefused
+    from ..engine.local_port import LocalPort
+    from ..engine.service import build_service
+    from ..settings import Settings
 
     if not args.verbose:
         logging.getLogger().setLevel(logging.WARNING)  # the table is the demo's output
@@ -153,24 +153,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
         stop.set()
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    rc = 0
     try:
-        zconf = build_config(
-            ZenohOptions(
-                mode="peer",
-                connect=[endpoint],
-                listen=["tcp/127.0.0.1:0"],
-                no_multicast_scouting=True,
-            )
-        )
-        settings = StandstillSettings(
-            port=http_port, tokens=[SecretStr(token)], db_path=data / "standstill.sqlite3"
+        settings = Settings.model_validate(
+            {
+                "instance": "demo",
+                "zenoh": {"mode": "peer", "connect": [endpoint], "listen": ["tcp/127.0.0.1:0"]},
+                "http": {"port": http_port, "tokens": [SecretStr(token)]},
+                "store": {"path": data / "standstill.sqlite3"},
+            }
         )
         with contextlib.ExitStack() as stack:
-            svc = stack.enter_context(DiagService(zconf, ServiceSettings()))
-            facade = stack.enter_context(DiagServiceFacade(svc))
+            svc = stack.enter_context(build_service(settings))
             http = stack.enter_context(
-                HttpServer(create_app(settings, facade), "127.0.0.1", http_port)
+                HttpServer(create_app(settings, LocalPort(svc)), "127.0.0.1", http_port)
             )
             print(f"dashboard and REST API: {http.url}/   (token for starting checks: {token})")
             for aid, _ in PLAN:
@@ -178,17 +173,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     print(f"actuator {aid} did not appear; see {data / 'plant.log'}")
                     return 1
             print("all 4 actuators present; running the start-up homing and the self-checks")
-            results: list[dict[str, Any]] = []
+            started: list[tuple[str, str, str, float]] = []
             for aid, kind in PLAN:
-                if stop.is_set():
-                    break
                 try:
-                    cid = svc.start_check(aid, kind)
+                    started.append((aid, kind, svc.start_check(aid, kind), time.monotonic()))
                 except CheckRefused as exc:
-                    print(f"  {aid:<12} {kind:<10} refused: {exc}")
-                    continue
+                    print(f"  {aid:<12} {kind:<10} refused: {exc.message}")
+            results = []
+            for aid, kind, cid, t0 in started:
                 print(f"  {aid:<12} {kind:<10} check {cid} ...", end="", flush=True)
-                t0 = time.monotonic()
                 res = None
                 while res is None and not stop.is_set():
                     res = svc.wait_result(cid, timeout_s=1.0)
@@ -196,7 +189,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                         print(".", end="", flush=True)
                 if res is None:
                     break
-                print(f" {res['outcome']} in {time.monotonic() - t0:.1f} s")
+                print(f" {res.outcome.value} after {time.monotonic() - t0:.1f} s")
                 results.append(res)
             print()
             hdr = (
@@ -206,14 +199,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(hdr)
             print("-" * len(hdr))
             for r in results:
-                comp = r.get("offset_m") if r.get("offset_m") is not None else r.get("residual_m")
-                est = _mm(r.get("y_hat_m"))
-                if r.get("uncertainty_m") is not None:
-                    est += f"±{float(r['uncertainty_m']) * 1e3:.3f}"
+                comp = r.offset_m if r.offset_m is not None else r.residual_m
+                est = _mm(r.y_hat_m)
+                if r.uncertainty_m is not None:
+                    est += f"±{r.uncertainty_m * 1e3:.3f}"
                 print(
-                    f"{r['aid']:<12} {r['kind']:<10} {r['outcome']:<8} {est:>16} "
-                    f"{_mm(comp):>16} {float(r.get('max_abs_force_n') or 0):>10.1f}  "
-                    f"{r.get('reason') or ''}"
+                    f"{r.aid:<12} {r.kind:<10} {r.outcome.value:<8} {est:>16} "
+                    f"{_mm(comp):>16} {r.max_abs_force_n or 0.0:>10.1f}  {r.reason}"
                 )
             print()
             if args.exit:
@@ -228,4 +220,4 @@ def cmd_demo(args: argparse.Namespace) -> int:
             plant.wait(timeout=10)
         except subprocess.TimeoutExpired:
             plant.kill()
-    return rc
+    return 0

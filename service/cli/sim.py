@@ -1,11 +1,14 @@
-"""The ``standstill`` command line."""
+"""In-process commands on the simulated plant: ``standstill check --sim`` and ``sim-demo``.
+
+This is one of the two rooms allowed to compose the service's core with the
+simulator (the other is ``demo``): the check runs through
+:func:`service.runner.run_check` on an in-process :class:`~plant_adapter.sim.inprocess.SimLink`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
-import logging
-import sys
 import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -13,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from service.core.types import CheckKind
 
-__all__ = ["main"]
+__all__ = ["add_sim_parsers", "cmd_check", "cmd_sim_demo"]
 
 
 def _fmt_mm(v: float | None) -> str:
@@ -41,7 +44,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     )
     cfg = replace(cfg, sensors=sensors)
     link = SimLink(cfg, y0=args.y_mm * 1e-3, seed=args.seed)
-    config = preset(args.settings, args.form)
+    config = preset(args.preset, args.form)
     kind: CheckKind = "homing" if args.sensor == "incremental" else "self_check"
     truth: list[float] = []
     report = run_check(
@@ -55,7 +58,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     summary["true_y_m"] = link.true_y
     if report.y_hat_m is not None:
         summary["error_m"] = report.y_hat_m - link.true_y
-    print(f"check {report.check_id} ({kind}, {args.form}, {args.settings} settings)")
+    print(f"check {report.check_id} ({kind}, {args.form}, {args.preset} preset)")
     print(f"  outcome        {report.outcome.value} {report.reason}")
     print(f"  true position  {_fmt_mm(link.true_y)}")
     print(f"  estimate       {_fmt_mm(report.y_hat_m)} ± {_fmt_mm(report.uncertainty_m)}")
@@ -88,7 +91,7 @@ def _recorder(link: Any, truth: list[float]) -> Any:
     return step
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
+def cmd_sim_demo(args: argparse.Namespace) -> int:
     """Homing and self-checks on three simulated actuators, in-process."""
     from dataclasses import replace
 
@@ -125,7 +128,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         truth: list[float] = []
         rep = run_check(
             link,
-            preset(args.settings, args.form),
+            preset(args.preset, args.form),
             kind,
             check_id=uuid.uuid4().hex[:12],
             on_step=_recorder(link, truth),
@@ -145,13 +148,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    ap = argparse.ArgumentParser(prog="standstill", description=__doc__)
-    sub = ap.add_subparsers(dest="cmd", required=True)
 
+def add_sim_parsers(sub: Any) -> None:
+    """Register ``check`` and ``sim-demo``."""
     c = sub.add_parser("check", help="run one check (in-process on the simulated bench with --sim)")
     c.add_argument(
         "--sim", action="store_true", help="use the simulated reference bench in-process"
@@ -163,7 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     c.add_argument("--bias-mm", type=float, default=0.0, help="absolute sensor bias (fault)")
     c.add_argument("--form", choices=["eq50", "eq58"], default="eq58")
-    c.add_argument("--settings", choices=["paper", "tuned", "project"], default="project")
+    c.add_argument(
+        "--preset", choices=["paper", "tuned", "project", "ekf"], default="project",
+        help="check configuration (service.core.presets)",
+    )
     c.add_argument("--seed", type=int, default=1)
     c.add_argument("--plot", default="out/check.png", help="write a PNG of the check ('' for none)")
     c.add_argument("--json", default="", help="write the result as JSON")
@@ -173,27 +175,10 @@ def main(argv: list[str] | None = None) -> int:
         "sim-demo", help="homing and self-checks on simulated actuators, in-process (fast)"
     )
     d.add_argument("--form", choices=["eq50", "eq58"], default="eq58")
-    d.add_argument("--settings", choices=["paper", "tuned", "project"], default="project")
+    d.add_argument(
+        "--preset", choices=["paper", "tuned", "project", "ekf"], default="project",
+        help="check configuration (service.core.presets)",
+    )
     d.add_argument("--seed", type=int, default=1)
     d.add_argument("--out", default="out/demo", help="directory for the plots")
-    d.set_defaults(func=cmd_demo)
-
-    from plant_adapter.cli import add_plant_parser  # noqa: E402 - networked sub-commands
-    from service.characterise_cli import add_characterise_parser  # noqa: E402
-    from service.demo import add_demo_parser  # noqa: E402
-    from service.serve_cli import add_serve_parser  # noqa: E402
-
-    add_serve_parser(sub)
-    add_demo_parser(sub)
-    add_characterise_parser(sub)
-    add_plant_parser(sub)
-
-    args = ap.parse_args(argv)
-    if getattr(args, "plot", None):
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-    rc: int = args.func(args)
-    return rc
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    d.set_defaults(func=cmd_sim_demo)

@@ -1,0 +1,217 @@
+"""Typed results: one :class:`CheckResult` from the check to the store, Zenoh, REST and the
+dashboard, and the device health of NAMUR NE 107 / OPC UA DI.
+
+:meth:`CheckResult.to_json` is PROTOCOL.md's result object (plus the project's
+extension fields); :meth:`CheckResult.from_json` reads it back (from the store
+or from another instance), tolerating fields it does not know.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from datetime import UTC, datetime
+from typing import Any, Literal, cast, get_args
+
+from .check.report import CheckReport
+from .types import CheckKind, Outcome
+
+__all__ = [
+    "HealthStatus",
+    "HEALTH_NAMES",
+    "Health",
+    "CheckResult",
+    "CheckState",
+    "iso_utc",
+]
+
+HealthStatus = Literal["NORMAL", "FAILURE", "CHECK_FUNCTION", "OFF_SPEC", "MAINTENANCE_REQUIRED"]
+"""OPC UA ``DeviceHealthEnumeration`` names, one to one with NAMUR NE 107."""
+HEALTH_NAMES: tuple[HealthStatus, ...] = get_args(HealthStatus)
+CheckState = Literal["queued", "running", "finished"]
+
+
+def iso_utc(t: datetime) -> str:
+    """UTC ISO 8601 with milliseconds and a ``Z``."""
+    return t.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _finite(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+@dataclass(frozen=True)
+class Health:
+    """One actuator's device health (``diag/<aid>/health``)."""
+
+    status: HealthStatus
+    reason: str
+    check_id: str | None = None
+
+    def to_json(self, aid: str, now: datetime | None = None) -> dict[str, Any]:
+        """The PROTOCOL.md payload (plus ``aid`` and ``time``)."""
+        return {
+            "status": self.status,
+            "reason": self.reason,
+            "check_id": self.check_id,
+            "aid": aid,
+            "time": iso_utc(now or datetime.now(UTC)),
+        }
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """What a check found, as everyone downstream of the check sees it.
+
+    The PROTOCOL.md fields first, then the project's extensions.
+    """
+
+    check_id: str
+    aid: str
+    kind: CheckKind
+    outcome: Outcome
+    reason: str
+    y_hat_m: float | None
+    uncertainty_m: float | None
+    sensor_kind: str
+    sensor_value_m: float | None
+    offset_m: float | None
+    residual_m: float | None
+    max_abs_force_n: float | None
+    max_displacement_m: float | None
+    duration_s: float | None
+    started_at: str
+    ended_at: str
+    # extensions
+    converged_at_s: float | None = None
+    refused: bool = False
+    """Ended without exciting: it could not be run safely or at all."""
+    f0_n: float | None = None
+    load_n: float | None = None
+    margin_n: float | None = None
+    restore: Mapping[str, Any] = field(default_factory=dict)
+    calibrated: bool = False
+    calibration_version: int | None = None
+    service: str | None = None
+    """The instance that ran the check."""
+    counters: Mapping[str, int] = field(default_factory=dict)
+    dropped: Mapping[str, int] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome is Outcome.OK
+
+    @classmethod
+    def from_report(
+        cls,
+        report: CheckReport,
+        started_at: datetime,
+        ended_at: datetime,
+        **extensions: Any,
+    ) -> CheckResult:
+        """The result of a core :class:`~service.core.check.CheckReport`.
+
+        Non-finite numbers become None; homing gives ``offset_m``, a self-check
+        ``residual_m``, never both.
+        """
+        incremental = report.sensor_kind == "incremental"
+        res = cls(
+            check_id=report.check_id,
+            aid=report.aid,
+            kind=report.kind,
+            outcome=report.outcome,
+            reason=report.reason,
+            y_hat_m=_finite(report.y_hat_m),
+            uncertainty_m=_finite(report.uncertainty_m),
+            sensor_kind=report.sensor_kind,
+            sensor_value_m=_finite(report.sensor_value_m),
+            offset_m=_finite(report.offset_m) if incremental else None,
+            residual_m=None if incremental else _finite(report.residual_m),
+            max_abs_force_n=_finite(report.max_abs_force_n),
+            max_displacement_m=_finite(report.max_displacement_m),
+            duration_s=_finite(report.duration_s),
+            started_at=iso_utc(started_at),
+            ended_at=iso_utc(ended_at),
+            converged_at_s=_finite(report.converged_at_s),
+            refused=report.refused,
+            f0_n=_finite(report.f0_n),
+            load_n=_finite(report.load_n),
+            margin_n=_finite(report.margin_n),
+            restore={k: (_finite(v) if isinstance(v, float) else v)
+                     for k, v in report.restore.items()},
+            counters=dict(report.counters),
+        )
+        return replace(res, **extensions) if extensions else res
+
+    def to_json(self) -> dict[str, Any]:
+        """PROTOCOL.md's result object with the extension fields; JSON-ready."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Outcome):
+                v = v.value
+            elif isinstance(v, Mapping):
+                v = dict(v)
+            elif isinstance(v, float) and not math.isfinite(v):
+                v = None
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> CheckResult:
+        """Read a result object back (unknown fields ignored, missing ones defaulted).
+
+        Raises
+        ------
+        ValueError
+            A required field is missing or of the wrong type.
+        """
+        try:
+            outcome = Outcome(str(d["outcome"]))
+            kind = str(d["kind"])
+            if kind not in ("homing", "self_check"):
+                raise ValueError(f"kind {kind!r}")
+            cv = d.get("calibration_version")
+            return cls(
+                check_id=str(d["check_id"]),
+                aid=str(d["aid"]),
+                kind=cast(CheckKind, kind),
+                outcome=outcome,
+                reason=str(d.get("reason") or ""),
+                y_hat_m=_finite(d.get("y_hat_m")),
+                uncertainty_m=_finite(d.get("uncertainty_m")),
+                sensor_kind=str(d.get("sensor_kind") or "?"),
+                sensor_value_m=_finite(d.get("sensor_value_m")),
+                offset_m=_finite(d.get("offset_m")),
+                residual_m=_finite(d.get("residual_m")),
+                max_abs_force_n=_finite(d.get("max_abs_force_n")),
+                max_displacement_m=_finite(d.get("max_displacement_m")),
+                duration_s=_finite(d.get("duration_s")),
+                started_at=str(d.get("started_at") or ""),
+                ended_at=str(d.get("ended_at") or ""),
+                converged_at_s=_finite(d.get("converged_at_s")),
+                refused=bool(d.get("refused", False)),
+                f0_n=_finite(d.get("f0_n")),
+                load_n=_finite(d.get("load_n")),
+                margin_n=_finite(d.get("margin_n")),
+                restore=dict(d.get("restore") or {}),
+                calibrated=bool(d.get("calibrated", cv is not None)),
+                calibration_version=int(cv) if isinstance(cv, int) else None,
+                service=str(d["service"]) if d.get("service") is not None else None,
+                counters={
+                    str(k): int(v)
+                    for k, v in dict(d.get("counters") or {}).items()
+                    if isinstance(v, int)
+                },
+                dropped={
+                    str(k): int(v)
+                    for k, v in dict(d.get("dropped") or {}).items()
+                    if isinstance(v, int)
+                },
+            )
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"not a result object: {exc}") from None

@@ -1,0 +1,219 @@
+""":class:`~service.port.ServicePort` in-process, over a running
+:class:`~service.engine.service.StandstillService` (its live data comes from the event bus,
+with no round trip through Zenoh)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Sequence
+from datetime import datetime
+from typing import Any
+
+from ..core.errors import UnknownActuator, UnknownCheck
+from ..core.params import ActuatorParams
+from ..core.results import CheckResult, iso_utc
+from ..port import (
+    ActuatorView,
+    CheckView,
+    HistoryReader,
+    LiveSample,
+    PortMetrics,
+    Readiness,
+    Unsubscribe,
+)
+from .events import CheckFinished, LiveUpdate
+from .history import History
+from .lifecycle import CheckRecord
+from .registry import ActuatorStatus
+from .schedule import ScheduleDriver
+from .scheduler import PlannedCheck
+from .service import StandstillService
+from .store import CalibrationRecord
+
+__all__ = ["LocalPort", "actuator_view", "check_view"]
+
+log = logging.getLogger(__name__)
+
+
+def _iso(t: datetime | None) -> str | None:
+    return iso_utc(t) if t is not None else None
+
+
+def actuator_view(st: ActuatorStatus, instance: str | None = None) -> ActuatorView:
+    return ActuatorView(
+        aid=st.aid,
+        present=st.present,
+        health=st.health,
+        sensor_kind=st.sensor_kind,
+        active_check_id=st.active_check,
+        last_result=st.latest,
+        description=st.description,
+        service=instance,
+    )
+
+
+def check_view(rec: CheckRecord, position: int | None = None) -> CheckView:
+    return CheckView(
+        check_id=rec.check_id,
+        aid=rec.aid,
+        kind=rec.kind,
+        state=rec.state,
+        queued_at=iso_utc(rec.queued_at),
+        started_at=_iso(rec.started_at),
+        ended_at=_iso(rec.ended_at),
+        phase=rec.phase,
+        position=position,
+        result=rec.result,
+    )
+
+
+class LocalPort:
+    """The service's port in the same process (module docstring)."""
+
+    def __init__(self, svc: StandstillService) -> None:
+        self.svc = svc
+        self.instance = svc.settings.instance
+        self._lock = threading.Lock()
+
+    def _history(self) -> History | None:
+        return next((e for e in self.svc.extensions if isinstance(e, History)), None)
+
+    def _driver(self) -> ScheduleDriver | None:
+        return next((e for e in self.svc.extensions if isinstance(e, ScheduleDriver)), None)
+
+    # --------------------------------------------------------------- live
+    def list_actuators(self) -> Sequence[ActuatorView]:
+        return [actuator_view(st, self.instance) for st in self.svc.actuators().values()]
+
+    def get_actuator(self, aid: str) -> ActuatorView:
+        st = self.svc.registry.status(aid)
+        if st is None:
+            raise UnknownActuator(f"no actuator {aid!r}", aid=aid)
+        return actuator_view(st, self.instance)
+
+    def start_check(self, aid: str, kind: str) -> CheckView:
+        cid = self.svc.start_check(aid, kind, source="rest")
+        view = self.get_check(cid)
+        assert view is not None
+        return view
+
+    def get_check(self, check_id: str) -> CheckView | None:
+        lc = self.svc.lifecycle
+        if lc is None:
+            return None
+        rec = lc.get(check_id)
+        if rec is None:
+            return None
+        return check_view(rec, lc.queue_position(check_id))
+
+    def queue(self) -> Sequence[CheckView]:
+        lc = self.svc.lifecycle
+        if lc is None:
+            return []
+        return [check_view(r, i) for i, r in enumerate(lc.queue())]
+
+    def subscribe_live(
+        self,
+        check_id: str,
+        on_sample: Callable[[LiveSample], None],
+        on_end: Callable[[CheckResult], None],
+    ) -> Unsubscribe:
+        lc = self.svc.lifecycle
+        rec = lc.get(check_id) if lc is not None else None
+        if rec is None:
+            raise UnknownCheck(f"no check {check_id!r} is held")
+        ended = threading.Event()
+
+        def live(ev: LiveUpdate) -> None:
+            if ev.check_id == check_id and not ended.is_set():
+                on_sample(ev.to_json())
+
+        def finished(ev: CheckFinished) -> None:
+            if ev.result.check_id == check_id and not ended.is_set():
+                ended.set()
+                on_end(ev.result)
+
+        bus = self.svc.bus
+        un_live = bus.subscribe("live", live)
+        un_end = bus.subscribe("check_finished", finished)
+        rec = lc.get(check_id) if lc is not None else None
+        if rec is not None and rec.result is not None and not ended.is_set():
+            ended.set()
+            on_end(rec.result)
+
+        def unsubscribe() -> None:
+            un_live()
+            un_end()
+
+        return unsubscribe
+
+    def readiness(self) -> Readiness:
+        reasons: list[str] = []
+        if self.svc.node is None:
+            reasons.append("the service is not started")
+        h = self._history()
+        if h is not None and h.store is None:
+            reasons.append("the check history is not open")
+        details: dict[str, Any] = {"instance": self.instance}
+        if h is not None:
+            details["unrecorded"] = h.counts()[1]
+            if details["unrecorded"]:
+                reasons.append(f"{details['unrecorded']} results could not be recorded")
+        return Readiness(not reasons, reasons, details)
+
+    def metrics(self) -> PortMetrics:
+        m = self.svc.metrics()
+        h = self._history()
+        finished, unrecorded = h.counts() if h is not None else ({}, 0)
+        load = m.load
+        return PortMetrics(
+            active_checks=m.active_checks,
+            queued_checks=m.queued_checks,
+            actuators_present=m.actuators_present,
+            finished=finished or m.finished_total,
+            unrecorded=unrecorded,
+            dropped_payloads=m.dropped_payloads,
+            loop_utilisation=load.utilisation if load is not None else None,
+            loop_cost_s_per_sample=load.cost_s_per_sample if load is not None else None,
+            loop_lateness_p99_s=load.lateness_p99_s if load is not None else None,
+        )
+
+    def actuator_params(self, aid: str) -> ActuatorParams | None:
+        return self.svc.actuator_params(aid)
+
+    # ------------------------------------------------------------ history
+    @property
+    def history(self) -> HistoryReader | None:
+        h = self._history()
+        return h.store if h is not None else None
+
+    def calibrations(self, aid: str) -> list[CalibrationRecord]:
+        h = self._require_history()
+        return h.calibrations(aid)
+
+    def fit_calibration(
+        self,
+        aid: str,
+        check_ids: Sequence[str],
+        reference_m: float | None = None,
+        fit_dead_volume: bool | None = None,
+    ) -> CalibrationRecord:
+        return self._require_history().fit_calibration(
+            aid, check_ids, reference_m, fit_dead_volume
+        )
+
+    def revert_calibration(self, aid: str) -> CalibrationRecord:
+        return self._require_history().revert_calibration(aid)
+
+    def _require_history(self) -> History:
+        h = self._history()
+        if h is None:
+            from ..core.errors import ServiceUnavailable
+
+            raise ServiceUnavailable("the service keeps no history", code="store_unavailable")
+        return h
+
+    def schedule_plan(self) -> list[PlannedCheck] | None:
+        d = self._driver()
+        return d.plan() if d is not None else None
