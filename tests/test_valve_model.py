@@ -479,12 +479,17 @@ def test_fast_scalar_path_equals_the_reference(tol: float) -> None:
         jump_p = rng.uniform(0.9e5, 7.5e5, n)
         u_lv = [5.0, 0.0, 10.0] * 30  # neutral (a flat band) and both saturations
         levels = [_ref_flow(m, u, p) for u, p in zip(u_lv, jump_p[:90].tolist(), strict=True)]
-        # each level also right after a flow just above it (the search then starts at
-        # the band's edge, where the exact level must still get the band's answer)
-        above = [q + 1e-9 for q in levels]
-        pairs = [x for pair in zip(above, levels, strict=True) for x in pair]
-        qs = np.concatenate((walk_q, jump_q, levels, pairs)).tolist()
-        ps = np.concatenate((walk_p, jump_p, jump_p[:90], np.repeat(jump_p[:90], 2))).tolist()
+        # Flows at command nodes, and each such flow and level right after a flow just
+        # above it: the search then starts next to a node, where an exact node flow must
+        # still get the reference's segment (and a flat band the band's answer).
+        u_nodes = rng.choice(m._u[1:-1], 90).tolist()
+        nodes = [_ref_flow(m, u, p) for u, p in zip(u_nodes, jump_p[:90].tolist(), strict=True)]
+        exact = levels + nodes
+        above = [q + 1e-9 for q in exact]
+        pairs = [x for pair in zip(above, exact, strict=True) for x in pair]
+        qs = np.concatenate((walk_q, jump_q, exact, pairs)).tolist()
+        p_exact = np.tile(jump_p[:90], 2)
+        ps = np.concatenate((walk_p, jump_p, p_exact, np.repeat(p_exact, 2))).tolist()
         for q, p in zip(qs, ps, strict=True):
             u = m.command(q, p)
             assert u == _ref_command(m, q, p)

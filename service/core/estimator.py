@@ -143,7 +143,44 @@ class PycnometerSettings:
 
 
 class PycnometerEstimator:
-    """Recursive least squares on the two-chamber pycnometer equations (see module doc)."""
+    r"""Least squares on the two-chamber pycnometer equations (see the module doc).
+
+    Per sample, with the flows ``q_i`` of the command ``flow_delay_samples`` back:
+
+    .. math::
+
+        M_i \mathrel{+}= q_i\,dt, \qquad
+        r_1 = (c_{nom} M_P,\ -V_\Sigma \Delta p_P)\,k, \quad
+        r_2 = (c_{nom} M_N,\ V_\Sigma \Delta p_N)\,k, \quad y_2 = V_\Sigma \Delta p_N\,k
+        \qquad (1)
+
+    (``k = 1/(V_Σ·1e5)`` scales the rows; the unknowns are ``x = (c/c_nom, V_P/V_Σ)``),
+    then the recursive least squares with forgetting ``φ = e^{−dt/τ_f}``
+
+    .. math:: A \leftarrow φA + r_1 r_1^T + r_2 r_2^T, \quad
+              b \leftarrow φb + r_2 y_2, \quad x = A^{-1} b  \qquad (2)
+
+    until the lock-in takes over. The lock-in keeps, over the last excitation period
+    ``T = 2π/ω``, the sliding sums
+
+    .. math:: \hat X = \sum_{t - T < t_k \le t} X_k\, e^{-jωt_k}\, dt_k, \qquad
+              X ∈ \{M_P, M_N, Δp_P, Δp_N\}  \qquad (3)
+
+    (one product added and one dropped per sample: a running sum, re-summed exactly at
+    every period end so that its round-off cannot build up), and solves, with a
+    complex ``c`` (a common thermal and valve lag) and the chamber thermal factors θ,
+
+    .. math:: c\,θ_P \hat M_P = V_P \hat P_P, \qquad
+              c\,θ_N \hat M_N = (V_Σ - V_P)\,\hat P_N  \qquad (4)
+
+    by real least squares in ``(Re c, Im c, V_P)``, every ``lockin_every`` samples and at
+    every period end (the batch of that period, for :meth:`interval`), with
+
+    .. math:: θ(V, p) = \frac{γ jωτ + 1}{γ (jωτ + 1)}, \qquad
+              τ = \frac{p V}{(γ - 1)\, h\, A_{wall}(V)\, T_{gas}}  \qquad (5)
+
+    at the current volume estimate. ``y = (V_P − V_P0)/S``, clipped to the stroke.
+    """
 
     def __init__(
         self,
@@ -154,15 +191,29 @@ class PycnometerEstimator:
     ):
         self.model = model
         self.settings = settings
+        st = settings
         self._temp = temperature_k
-        bore = settings.bore_m or math.sqrt(4.0 * model.s / (math.pi * (1.0 - 0.28**2)))
+        bore = st.bore_m or math.sqrt(4.0 * model.s / (math.pi * (1.0 - 0.28**2)))
         self._perimeter = math.pi * bore
         s = model.s
         # V_P0, V_N0 from the symmetric form: V_P(y) = V0 + S(y - y_c)
         self._vp0 = model.v0 - s * model.y_c
         self._vsum = 2.0 * model.v0
         self._c_nom = 2.0 * model.b2 * model.v0  # k r T of the description
-        self._q_hist = FlowHistory(settings.flow_delay_samples)
+        self._q_hist = FlowHistory(st.flow_delay_samples)
+        # Constants of the per-sample path, eqs. (1)-(5).
+        self._k = 1.0 / (self._vsum * 1.0e5)
+        self._neg_vsum = -self._vsum
+        self._s = s
+        self._half_stroke = model.half_stroke
+        self._w = st.lockin_omega_rad_s
+        self._lockin_on = st.lockin_omega_rad_s > 0.0
+        self._period = 2.0 * math.pi / st.lockin_omega_rad_s if self._lockin_on else math.inf
+        h = st.wall_htc_w_m2k
+        self._thermal_on = h is not None and h > 0.0
+        self._two_s = 2.0 * s
+        self._g1h = (st.gamma - 1.0) * (h or 0.0)
+        self._jw = 1j * st.lockin_omega_rad_s
         self._y0 = y0
         self.reset(y0)
 
@@ -171,21 +222,27 @@ class PycnometerEstimator:
         self._y = y0
         self._started = False
         self._p0 = (0.0, 0.0)
-        self._m = [0.0, 0.0]
+        self._m_p = 0.0
+        self._m_n = 0.0
         self._hp_prev = [0.0, 0.0, 0.0, 0.0]
         self._hp_out = [0.0, 0.0, 0.0, 0.0]
-        self._a = [0.0, 0.0, 0.0]  # normal matrix (a11, a12, a22)
-        self._b = [0.0, 0.0]
+        # normal matrix (a11, a12, a22) and right-hand side of eq. (2)
+        self._a11 = self._a12 = self._a22 = 0.0
+        self._b1 = self._b2 = 0.0
+        self._dt_phi = math.nan  # the dt whose forgetting factor is cached in _phi
+        self._phi = 1.0
         self._c_hat = self._c_nom
         self._q_hist.clear()
         self._periods: list[float] = []
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
-        self._hist: deque[tuple[float, float, float, float, float, float]] = deque()
+        # lock-in window: rows (t_k, M_P e_k, M_N e_k, Δp_P e_k, Δp_N e_k), e_k = e^{-jωt_k} dt_k
+        self._hist: deque[tuple[float, complex, complex, complex, complex]] = deque()
+        self._z_mp = self._z_mn = self._z_pp = self._z_pn = 0j  # their sums, eq. (3)
         self._n_upd = 0
         self._t = 0.0
         self._lock_y: float | None = None
-        self._p_last = (0.0, 0.0)
+        self._dp_last = (0.0, 0.0)  # (Δp_P, Δp_N) of the last sample
         self.last: ObserverStep | None = None
 
     # -- the estimator interface used by the check ---------------------------------
@@ -214,136 +271,170 @@ class PycnometerEstimator:
         """Begin integrating: the pressures at the start of the excitation."""
         self._started = True
         self._p0 = (p_p, p_n)
-        self._p_last = (p_p, p_n)
-        self._m = [0.0, 0.0]
+        self._dp_last = (0.0, 0.0)
+        self._m_p = 0.0
+        self._m_n = 0.0
 
     def update(self, dt: float, p_p: float, p_n: float) -> float:
-        """Take one sample of the chamber pressures (Pa); return ŷ (m)."""
+        """Take one sample of the chamber pressures (Pa); return ŷ (m), eqs. (1)-(4)."""
         if not self._started:
             return self._y
-        st = self.settings
         q_p, q_n = self._q_hist.delayed()
-        self._m[0] += q_p * dt
-        self._m[1] += q_n * dt
-        dpp = p_p - self._p0[0]
-        dpn = p_n - self._p0[1]
-        mp = self._m[0] * st.calibration_ratio
-        mn = self._m[1]
-        if st.highpass_hz > 0.0:
-            alpha = 1.0 / (1.0 + 2.0 * math.pi * st.highpass_hz * dt)
-            raw = (mp, mn, dpp, dpn)
-            prev, out = self._hp_prev, self._hp_out
-            for i in range(4):
-                out[i] = alpha * (out[i] + raw[i] - prev[i])
-                prev[i] = raw[i]
-            mp, mn, dpp, dpn = out
-        # Scaled unknowns x = (c/c_nom, V_P/V_Σ); rows divided by V_Σ·1e5.
-        k = 1.0 / (self._vsum * 1.0e5)
-        r1 = (self._c_nom * mp * k, -self._vsum * dpp * k)
-        r2 = (self._c_nom * mn * k, self._vsum * dpn * k)
-        y2 = self._vsum * dpn * k
+        m_p = self._m_p + q_p * dt
+        m_n = self._m_n + q_n * dt
+        self._m_p = m_p
+        self._m_n = m_n
+        p0p, p0n = self._p0
+        dpp = p_p - p0p
+        dpn = p_n - p0n
+        mp = m_p * self.settings.calibration_ratio
+        mn = m_n
+        if self.settings.highpass_hz > 0.0:
+            mp, mn, dpp, dpn = self._highpass(dt, mp, mn, dpp, dpn)
         self._t += dt
-        if st.lockin_omega_rad_s > 0.0:
+        lock_y = self._lock_y
+        if self._lockin_on:
             y_lock = self._lockin(dt, mp, mn, dpp, dpn)
             if y_lock is not None:
                 self._y = y_lock
-        f = math.exp(-dt / st.forgetting_time_s)
-        a, b = self._a, self._b
-        a[0] = f * a[0] + r1[0] * r1[0] + r2[0] * r2[0]
-        a[1] = f * a[1] + r1[0] * r1[1] + r2[0] * r2[1]
-        a[2] = f * a[2] + r1[1] * r1[1] + r2[1] * r2[1]
-        b[0] = f * b[0] + r2[0] * y2
-        b[1] = f * b[1] + r2[1] * y2
-        if st.lockin_omega_rad_s <= 0.0:  # per-period batches of the time-domain fit
-            self._accumulate_batch(r1, r2, y2)
-        if self._lock_y is None and abs(self._m[0]) + abs(self._m[1]) > st.min_mass_kg:
-            x = _solve2(a, b)
-            if x is not None:
-                self._c_hat = x[0] * self._c_nom
-                self._y = self._clip((x[1] * self._vsum - self._vp0) / self.model.s)
+            lock_y = self._lock_y
+            if lock_y is not None:
+                return self._y  # the running least squares is no longer read
+        # Eq. (1): rows scaled by k = 1/(V_Σ·1e5).
+        k = self._k
+        c_nom = self._c_nom
+        r11 = c_nom * mp * k
+        r12 = self._neg_vsum * dpp * k
+        r21 = c_nom * mn * k
+        r22 = self._vsum * dpn * k  # = y2
+        if dt != self._dt_phi:
+            self._phi = math.exp(-dt / self.settings.forgetting_time_s)
+            self._dt_phi = dt
+        phi = self._phi
+        # Eq. (2).
+        a11 = phi * self._a11 + r11 * r11 + r21 * r21
+        a12 = phi * self._a12 + r11 * r12 + r21 * r22
+        a22 = phi * self._a22 + r12 * r12 + r22 * r22
+        b1 = phi * self._b1 + r21 * r22
+        b2 = phi * self._b2 + r22 * r22
+        self._a11, self._a12, self._a22, self._b1, self._b2 = a11, a12, a22, b1, b2
+        if not self._lockin_on:  # per-period batches of the time-domain fit
+            pa, pb = self._pa, self._pb
+            pa[0] += r11 * r11 + r21 * r21
+            pa[1] += r11 * r12 + r21 * r22
+            pa[2] += r12 * r12 + r22 * r22
+            pb[0] += r21 * r22
+            pb[1] += r22 * r22
+        if lock_y is None and abs(m_p) + abs(m_n) > self.settings.min_mass_kg:
+            det = a11 * a22 - a12 * a12
+            scale = a11 * a22
+            if scale > 0.0 and det > 1e-9 * scale:
+                self._c_hat = (a22 * b1 - a12 * b2) / det * c_nom
+                self._y = self._clip(
+                    ((a11 * b2 - a12 * b1) / det * self._vsum - self._vp0) / self._s
+                )
         return self._y
 
-    def _accumulate_batch(
-        self, r1: tuple[float, float], r2: tuple[float, float], y2: float
-    ) -> None:
-        pa, pb = self._pa, self._pb
-        pa[0] += r1[0] * r1[0] + r2[0] * r2[0]
-        pa[1] += r1[0] * r1[1] + r2[0] * r2[1]
-        pa[2] += r1[1] * r1[1] + r2[1] * r2[1]
-        pb[0] += r2[0] * y2
-        pb[1] += r2[1] * y2
+    def _highpass(
+        self, dt: float, mp: float, mn: float, dpp: float, dpn: float
+    ) -> tuple[float, float, float, float]:
+        """Identical first-order high-pass on (M_P, M_N, Δp_P, Δp_N)."""
+        alpha = 1.0 / (1.0 + 2.0 * math.pi * self.settings.highpass_hz * dt)
+        raw = (mp, mn, dpp, dpn)
+        prev, out = self._hp_prev, self._hp_out
+        for i in range(4):
+            out[i] = alpha * (out[i] + raw[i] - prev[i])
+            prev[i] = raw[i]
+        return out[0], out[1], out[2], out[3]
 
     def _lockin(self, dt: float, mp: float, mn: float, dpp: float, dpn: float) -> float | None:
-        """Sliding one-period lock-in estimate (None until a period has been seen)."""
-        st = self.settings
-        w = st.lockin_omega_rad_s
-        period = 2.0 * math.pi / w
+        """Slide the one-period window of eq. (3) by this sample; the lock-in estimate of
+        eq. (4) (None until a whole period has been seen)."""
         t = self._t
-        self._hist.append((t, dt, mp, mn, dpp, dpn))
-        self._p_last = (self._p0[0] + dpp, self._p0[1] + dpn)
-        while self._hist and self._hist[0][0] <= t - period:
-            self._hist.popleft()
+        wt = self._w * t
+        e = complex(math.cos(wt), -math.sin(wt)) * dt
+        zmp = mp * e
+        zmn = mn * e
+        zpp = dpp * e
+        zpn = dpn * e
+        hist = self._hist
+        hist.append((t, zmp, zmn, zpp, zpn))
+        z_mp = self._z_mp + zmp
+        z_mn = self._z_mn + zmn
+        z_pp = self._z_pp + zpp
+        z_pn = self._z_pn + zpn
+        self._dp_last = (dpp, dpn)
+        period = self._period
+        cut = t - period
+        while hist[0][0] <= cut:  # never the row just added: t > t − T
+            _, omp, omn, opp, opn = hist.popleft()
+            z_mp -= omp
+            z_mn -= omn
+            z_pp -= opp
+            z_pn -= opn
+        self._z_mp, self._z_mn, self._z_pp, self._z_pn = z_mp, z_mn, z_pp, z_pn
         if t < period:
             return None
         self._n_upd += 1
-        if self._lock_y is not None and self._n_upd % st.lockin_every:
+        if self._lock_y is not None and self._n_upd % self.settings.lockin_every:
             return self._lock_y
-        y = self._demodulate(self._hist, w)
+        y = self._demodulate(z_mp, z_mn, z_pp, z_pn)
         if y is not None:
             self._lock_y = y
         return self._lock_y
 
-    def _demodulate(
-        self, rows: deque[tuple[float, float, float, float, float, float]], w: float
-    ) -> float | None:
-        """Complex amplitudes at ω of M_P, M_N, Δp_P, Δp_N and the 3-unknown least squares
-        ``c·M̂_P = V_P·P̂_P``, ``c·M̂_N = (V_Σ − V_P)·P̂_N`` with complex c (thermal lag)."""
-        z = [0j, 0j, 0j, 0j]
-        for t, dt, a, b, c, d in rows:
-            e = complex(math.cos(w * t), -math.sin(w * t)) * dt
-            z[0] += a * e
-            z[1] += b * e
-            z[2] += c * e
-            z[3] += d * e
-        mp_, mn_, pp_, pn_ = z
-        st = self.settings
-        if st.wall_htc_w_m2k is not None and st.wall_htc_w_m2k > 0.0:
-            # chamber-specific thermal factor at the current volume estimate (one fixed-point
-            # step per call; ŷ moves little between calls)
-            vp = self._vp0 + self.model.s * self._y
-            vn = self._vsum - vp
-            p_p, p_n = self._p_last
-            mp_ = mp_ * self._thermal(vp, p_p, w)
-            mn_ = mn_ * self._thermal(vn, p_n, w)
-        cn = self._c_nom
-        # unknowns x = (c_r/cn, c_i/cn, V_P/V_Σ); rows scaled by 1/(V_Σ·|P| scale)
-        vs = self._vsum
-        sc = 1.0 / max(abs(pp_) + abs(pn_), 1e-30) / vs
-        rows_a = [
-            (cn * mp_.real * sc, -cn * mp_.imag * sc, -vs * pp_.real * sc, 0.0),
-            (cn * mp_.imag * sc, cn * mp_.real * sc, -vs * pp_.imag * sc, 0.0),
-            (cn * mn_.real * sc, -cn * mn_.imag * sc, vs * pn_.real * sc, vs * pn_.real * sc),
-            (cn * mn_.imag * sc, cn * mn_.real * sc, vs * pn_.imag * sc, vs * pn_.imag * sc),
-        ]
-        x = _lstsq3(rows_a)
-        if x is None:
-            return None
-        return self._clip((x[2] * vs - self._vp0) / self.model.s)
+    def _resum(self) -> tuple[complex, complex, complex, complex]:
+        """The sums of eq. (3) added up afresh over the window, oldest row first; they
+        replace the running ones (whose round-off would otherwise accumulate)."""
+        z_mp = z_mn = z_pp = z_pn = 0j
+        for _, a, b, c, d in self._hist:
+            z_mp += a
+            z_mn += b
+            z_pp += c
+            z_pn += d
+        self._z_mp, self._z_mn, self._z_pp, self._z_pn = z_mp, z_mn, z_pp, z_pn
+        return z_mp, z_mn, z_pp, z_pn
 
-    def _thermal(self, v: float, p: float, w: float) -> complex:
-        """(γ jωτ + 1)/(jωτ + 1)/γ for a chamber of volume v at pressure p."""
-        st = self.settings
-        s = self.model.s
-        area = 2.0 * s + self._perimeter * v / s
-        h = st.wall_htc_w_m2k or 0.0
-        tau = p * v / ((st.gamma - 1.0) * h * area * self._temp)
-        jwt = 1j * w * tau
-        return (st.gamma * jwt + 1.0) / (jwt + 1.0) / st.gamma
+    def _demodulate(self, mp_: complex, mn_: complex, pp_: complex, pn_: complex) -> float | None:
+        """ŷ from the complex amplitudes (eq. 3) of M_P, M_N, Δp_P, Δp_N: the 3-unknown least
+        squares of eq. (4), ``x = (Re c/c_nom, Im c/c_nom, V_P/V_Σ)``."""
+        vs = self._vsum
+        if self._thermal_on:
+            # chamber-specific thermal factor (eq. 5) at the current volume estimate (one
+            # fixed-point step per call; ŷ moves little between calls)
+            vp = self._vp0 + self._s * self._y
+            vn = vs - vp
+            p0p, p0n = self._p0
+            dpp, dpn = self._dp_last
+            mp_ = mp_ * self._thermal(vp, p0p + dpp)
+            mn_ = mn_ * self._thermal(vn, p0n + dpn)
+        cn = self._c_nom
+        # rows (a1, a2, a3 | b) scaled by 1/(V_Σ·|P| scale):
+        #   (cn Re M_P, −cn Im M_P, −V_Σ Re P_P | 0), (cn Im M_P, cn Re M_P, −V_Σ Im P_P | 0),
+        #   (cn Re M_N, −cn Im M_N,  V_Σ Re P_N | V_Σ Re P_N), (… Im … | V_Σ Im P_N)
+        sc = 1.0 / max(abs(pp_) + abs(pn_), 1e-30) / vs
+        p1, p2, p3 = cn * mp_.real * sc, -cn * mp_.imag * sc, -vs * pp_.real * sc
+        q1, q2, q3 = cn * mp_.imag * sc, cn * mp_.real * sc, -vs * pp_.imag * sc
+        r1, r2, r3 = cn * mn_.real * sc, -cn * mn_.imag * sc, vs * pn_.real * sc
+        s1, s2, s3 = cn * mn_.imag * sc, cn * mn_.real * sc, vs * pn_.imag * sc
+        x3 = _lstsq3_last(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
+        if x3 is None:
+            return None
+        return self._clip((x3 * vs - self._vp0) / self._s)
+
+    def _thermal(self, v: float, p: float) -> complex:
+        """θ of eq. (5) for a chamber of volume v at pressure p."""
+        s = self._s
+        area = self._two_s + self._perimeter * v / s
+        tau = p * v / (self._g1h * area * self._temp)
+        jwt = self._jw * tau
+        gamma = self.settings.gamma
+        return (gamma * jwt + 1.0) / (jwt + 1.0) / gamma
 
     def end_period(self) -> None:
         """Close a batch (one excitation period): store its own estimate."""
-        if self.settings.lockin_omega_rad_s > 0.0 and self._hist:
-            y = self._demodulate(self._hist, self.settings.lockin_omega_rad_s)
+        if self._lockin_on and self._hist:
+            y = self._demodulate(*self._resum())
             if y is not None:
                 self._periods.append(y)
             return
@@ -373,40 +464,49 @@ class PycnometerEstimator:
         return mean, math.hypot(half, floor)
 
     def _clip(self, y: float) -> float:
-        m = self.model
-        return min(max(y, -m.half_stroke), m.half_stroke)
+        """y projected onto the stroke [−l/2, l/2] (as ``min(max(y, −l/2), l/2)``)."""
+        hs = self._half_stroke
+        lo = -hs
+        y = lo if lo > y else y
+        return hs if hs < y else y
 
 
-def _lstsq3(rows: list[tuple[float, float, float, float]]) -> tuple[float, float, float] | None:
-    """Least squares of ``A x = b`` for 3 unknowns; rows are (a1, a2, a3, b)."""
-    n = [[0.0] * 3 for _ in range(3)]
-    v = [0.0, 0.0, 0.0]
-    for a1, a2, a3, bb in rows:
-        r = (a1, a2, a3)
-        for i in range(3):
-            v[i] += r[i] * bb
-            for j in range(3):
-                n[i][j] += r[i] * r[j]
+def _lstsq3_last(
+    p1: float,
+    p2: float,
+    p3: float,
+    q1: float,
+    q2: float,
+    q3: float,
+    r1: float,
+    r2: float,
+    r3: float,
+    s1: float,
+    s2: float,
+    s3: float,
+) -> float | None:
+    """x3 of the least squares ``A x = b`` with the four rows ``(p | 0), (q | 0), (r | r3),
+    (s | s3)`` (the shape of eq. 4), by Cramer's rule on the normal equations; None if they
+    are singular."""
+    n11 = p1 * p1 + q1 * q1 + r1 * r1 + s1 * s1
+    n12 = p1 * p2 + q1 * q2 + r1 * r2 + s1 * s2
+    n13 = p1 * p3 + q1 * q3 + r1 * r3 + s1 * s3
+    n22 = p2 * p2 + q2 * q2 + r2 * r2 + s2 * s2
+    n23 = p2 * p3 + q2 * q3 + r2 * r3 + s2 * s3
+    n33 = p3 * p3 + q3 * q3 + r3 * r3 + s3 * s3
+    v1 = r1 * r3 + s1 * s3
+    v2 = r2 * r3 + s2 * s3
+    v3 = r3 * r3 + s3 * s3
     det = (
-        n[0][0] * (n[1][1] * n[2][2] - n[1][2] * n[2][1])
-        - n[0][1] * (n[1][0] * n[2][2] - n[1][2] * n[2][0])
-        + n[0][2] * (n[1][0] * n[2][1] - n[1][1] * n[2][0])
+        n11 * (n22 * n33 - n23 * n23)
+        - n12 * (n12 * n33 - n23 * n13)
+        + n13 * (n12 * n23 - n22 * n13)
     )
-    scale = n[0][0] * n[1][1] * n[2][2]
+    scale = n11 * n22 * n33
     if scale <= 0.0 or abs(det) <= 1e-12 * scale:
         return None
-
-    def col(k: int) -> float:
-        m = [row[:] for row in n]
-        for i in range(3):
-            m[i][k] = v[i]
-        return (
-            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-        )
-
-    return col(0) / det, col(1) / det, col(2) / det
+    num = n11 * (n22 * v3 - v2 * n23) - n12 * (n12 * v3 - v2 * n13) + v1 * (n12 * n23 - n22 * n13)
+    return num / det
 
 
 def _solve2(a: list[float], b: list[float]) -> tuple[float, float] | None:

@@ -44,7 +44,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from .at_transform import b_coefficients
 from .errors import ParameterError
@@ -200,16 +200,27 @@ def control_law(
     return -gains.c1 * z1 / model.b1, (dpt_d - gains.c2 * z2) / model.b2
 
 
-@dataclass(frozen=True)
-class ObserverStep:
-    """Diagnostics of one observer update (filterpy-style: everything exposed)."""
+class ObserverStep(NamedTuple):
+    """Diagnostics of one observer update (filterpy-style: everything exposed).
+
+    An immutable named tuple: it is built on every sample, and a tuple costs a third of
+    a frozen dataclass to make."""
 
     y_hat: float
+    """ŷ after the update (absolute, m)."""
     w: float
+    """W of eq. 30, (kg/s)⁴ in SI."""
     w_n: float
+    """W_n = W / q_ref⁴ (eq. 31 normalised)."""
     criterion: float
+    """q̂_A² − q̂_T² (eq. 38), (kg/s)²."""
     criterion_n: float
+    """The same in normalised flows."""
     dy_dt: float
+    """dŷ/dt of the update, m/s."""
+
+
+_new_step = tuple.__new__  # ObserverStep(...) without the generated __new__'s extra call
 
 
 class PaperObserver:
@@ -234,6 +245,27 @@ class PaperObserver:
         self._b1n = model.b1 * norm.flow_kg_s / (model.s * norm.pressure_pa)
         self._b2n = model.b2 * norm.flow_kg_s / norm.pressure_pa
         self._flows: deque[tuple[float, float]] = deque(maxlen=gains.q_delay_samples)
+        # Constants of the per-sample path (the same products as written out in update).
+        self._b1 = model.b1
+        self._b2 = model.b2
+        self._q_ref = norm.flow_kg_s
+        self._length = norm.length_m
+        self._y_c = model.y_c
+        self._lam = gains.lam
+        self._eq50 = gains.form == "eq50"
+        self._c1 = gains.c1
+        self._c2 = gains.c2
+        self._neg_c1 = -gains.c1
+        self._b2n_c1 = self._b2n * gains.c1
+        self._s_p_ref = model.s * norm.pressure_pa
+        self._p_ref = norm.pressure_pa
+        self._gamma = gains.lyapunov_weight
+        # The stroke in ξ, as min(max(ξ, max(lo, −lim)), min(hi, lim)).
+        lim = (model.half_stroke + abs(model.y_c)) / norm.length_m
+        lo = (-model.half_stroke - model.y_c) / norm.length_m
+        hi = (model.half_stroke - model.y_c) / norm.length_m
+        self._xi_lo = max(lo, -lim)
+        self._xi_hi = min(hi, lim)
         self.reset(y0)
 
     def reset(self, y0: float = 0.0) -> None:
@@ -264,7 +296,23 @@ class PaperObserver:
     def update(
         self, dt: float, dforce_dt: float, dpt_dt: float, z1: float, z2: float, dpt_d: float
     ) -> ObserverStep:
-        """Advance ŷ by ``dt`` seconds.
+        r"""Advance ŷ by ``dt`` seconds (eq. 58 or eq. 50, normalised as in the module doc).
+
+        With the q̂ of ``q_delay_samples`` back,
+
+        .. math::
+
+            W = \Big(\frac{\dot F\,\hat q_T}{B_1} - \frac{\dot p_T\,\hat q_A}{B_2}\Big)
+                (\hat q_T^2 - \hat q_A^2) \ \text{(eq. 30)}, \qquad
+            \hat g = \frac{(\hat Q_A^2 - \hat Q_T^2)^2}{\max((1 + ξ)(1 - ξ), 10^{-6})},
+
+            Δξ = \Big(-λ W_n \frac{1 - e^{-x}}{x}
+                 + γ\,\mathrm{lyap}\Big)\,dt, \qquad x = λ \hat g\, dt,
+
+        where ``lyap`` (eq. 50 only) is
+        ``ξ(−C1 Φ² + u2 P_2) + B̃2 C1 Φ P_2/B̃1 − B̃1 Φ u2/B̃2 − 2|P_2 Ṗ_d| sign W``,
+        ``u2 = Ṗ_d − C2 P_2``, with Φ, P_2, Ṗ_d the normalised z1, z2, dp_T^d/dt; then ξ is
+        projected onto the stroke.
 
         Parameters
         ----------
@@ -276,45 +324,47 @@ class PaperObserver:
         dpt_d : float, Pa/s
             dp_T^d/dt of the trajectory (eq. 57).
         """
-        m, n, g = self.model, self.norm, self.gains
-        qa, qt = self.paired_flows()
+        flows = self._flows
+        qa, qt = flows[0] if flows else (0.0, 0.0)  # paired_flows()
         # eq. 30, SI, then normalised: W_n = W / q_ref⁴
-        w = (dforce_dt * qt / m.b1 - dpt_dt * qa / m.b2) * (qt * qt - qa * qa)
+        w = (dforce_dt * qt / self._b1 - dpt_dt * qa / self._b2) * (qt * qt - qa * qa)
         w_n = w / self._q4
-        qa_n, qt_n = qa / n.flow_kg_s, qt / n.flow_kg_s
+        q_ref = self._q_ref
+        qa_n = qa / q_ref
+        qt_n = qt / q_ref
         crit_n = qa_n * qa_n - qt_n * qt_n  # eq. 38
         xi = self._xi
-        g_hat = crit_n * crit_n / max((1.0 + xi) * (1.0 - xi), 1e-6)
-        x = g.lam * g_hat * dt
+        vv = (1.0 + xi) * (1.0 - xi)
+        g_hat = crit_n * crit_n / (1e-6 if 1e-6 > vv else vv)
+        lam = self._lam
+        x = lam * g_hat * dt
         phi = 1.0 - x / 2.0 if x < 1e-6 else (1.0 - math.exp(-x)) / x
-        dxi = -g.lam * w_n * phi  # eq. 58, exact for frozen excitation
-        if g.form == "eq50":
-            z1n = z1 / (m.s * n.pressure_pa)
-            z2n = z2 / n.pressure_pa
-            pdn = dpt_d / n.pressure_pa
+        dxi = -lam * w_n * phi  # eq. 58, exact for frozen excitation
+        if self._eq50:
+            p_ref = self._p_ref
+            z1n = z1 / self._s_p_ref
+            z2n = z2 / p_ref
+            pdn = dpt_d / p_ref
             b1n, b2n = self._b1n, self._b2n
-            u2 = pdn - g.c2 * z2n
+            u2 = pdn - self._c2 * z2n
             sign_w = 1.0 if w_n > 0 else (-1.0 if w_n < 0 else 0.0)
             lyap = (
-                xi * (-g.c1 * z1n * z1n + u2 * z2n)
-                + b2n * g.c1 * z1n * z2n / b1n
+                xi * (self._neg_c1 * z1n * z1n + u2 * z2n)
+                + self._b2n_c1 * z1n * z2n / b1n
                 - b1n * z1n * u2 / b2n
                 - 2.0 * abs(z2n * pdn) * sign_w  # l = 2 in these units
             )
-            dxi += g.lyapunov_weight * lyap
+            dxi += self._gamma * lyap
         new_xi = xi + dxi * dt
-        lim = (m.half_stroke + abs(m.y_c)) / n.length_m
-        lo = (-m.half_stroke - m.y_c) / n.length_m
-        hi = (m.half_stroke - m.y_c) / n.length_m
-        new_xi = min(max(new_xi, max(lo, -lim)), min(hi, lim))
+        lo = self._xi_lo
+        new_xi = lo if lo > new_xi else new_xi
+        hi = self._xi_hi
+        new_xi = hi if hi < new_xi else new_xi
         self._xi = new_xi
-        step = ObserverStep(
-            y_hat=self.y_hat,
-            w=w,
-            w_n=w_n,
-            criterion=qa * qa - qt * qt,
-            criterion_n=crit_n,
-            dy_dt=dxi * n.length_m,
+        length = self._length
+        step: ObserverStep = _new_step(
+            ObserverStep,
+            (new_xi * length + self._y_c, w, w_n, qa * qa - qt * qt, crit_n, dxi * length),
         )
         self.last = step
         return step

@@ -45,7 +45,7 @@ class ValveModel:
 
     .. math::
         q(u, p) = (1−a)(1−w)\,Q_{i,j} + a(1−w)\,Q_{i+1,j} + (1−a)w\,Q_{i,j+1}
-                  + a w\,Q_{i+1,j+1},
+                  + a w\,Q_{i+1,j+1},  \qquad (1)
 
     ``a = (u − u_i)/(u_{i+1} − u_i)``, ``w = (p − p_j)/(p_{j+1} − p_j)``. The pressure
     is clamped to the table range ``[p_0, p_end]`` (no extrapolation), the command to
@@ -88,12 +88,13 @@ class ValveModel:
     -----
     Everything is precomputed at construction: the command grid restricted to
     ``[u_min_v, u_max_v]``, the flow columns per pressure and their differences
-    between neighbouring pressures, as Python lists. A call is then two bisections
-    (C ``bisect`` on the pressure axis, a hand-written one over the interpolated
-    column) of Python float arithmetic. Measured on the reference machine for a
-    41 × 25 table (best of 5 × 5000 calls): :meth:`flow` ≈ 0.6-0.8 µs,
-    :meth:`command` ≈ 1.1 µs (tol = 0) and ≈ 1.7 µs (tol > 0), see
-    ``tests/test_valve_model.py``. The array methods cost ≈ 0.8 µs per element on
+    between neighbouring pressures, as Python lists. A call is then Python float
+    arithmetic on those lists, with two searches (the pressure column, the segment of
+    the interpolated column) that start where the previous call ended, and the column of
+    the last pressure kept (a check asks for a command and then for its flow at the same
+    pressure). These caches change the speed, never the numbers. On this project's
+    89 × 41 tables, in the check (``python -m bench.core_speed``): :meth:`command`
+    ≈ 0.6 µs, :meth:`flow` ≈ 0.3 µs. The array methods cost ≈ 0.8 µs per element on
     batches of thousands but ≈ 0.2 ms per call, so they are not for the 1 kHz loop.
     """
 
@@ -116,6 +117,7 @@ class ValveModel:
         "_last",
         "_loc",
         "_hint",
+        "_jhint",
     )
 
     def __init__(self, valve: ValveParams, *, flat_tolerance_kg_s: float = 0.0) -> None:
@@ -172,6 +174,7 @@ class ValveModel:
             self._dcols[0],
         )
         self._hint = 0
+        self._jhint = 0
 
     # ------------------------------------------------------------------ properties
     @property
@@ -211,11 +214,14 @@ class ValveModel:
 
     # ------------------------------------------------------------------ scalar path
     def _column(self, p: float) -> tuple[float, float, list[float], list[float]]:
-        """``(p, w, Q_j, ΔQ_j)`` at pressure p: the column ``Q_j + w·ΔQ_j`` of eq. (bilinear
-        map above) with ``w ∈ [0, 1)``, p clamped to the table range; cached as the last.
+        """``(p, w, Q_j, ΔQ_j)``: the table interpolated at pressure p is the column
+        ``Q_j + w·ΔQ_j``, ``p_j ≤ p < p_{j+1}``, ``w = (p − p_j)/(p_{j+1} − p_j)`` (eq. 1),
+        p clamped to the table range; kept as the last column (``_loc``).
 
         The check asks for a command and then for the flow of that command at the same
-        pressure, so the second call finds the column here without a search.
+        pressure: the second call finds the column without a search. Between samples the
+        pressure moves little, so j is first looked for where it was last time.
+        (:meth:`command` has this inline.)
         """
         if not (p > 0.0 and p - p == 0.0):  # p - p is nan for ±inf
             raise SampleError(f"chamber pressure must be a finite absolute pressure > 0, got {p!r}")
@@ -225,7 +231,10 @@ class ValveModel:
         elif p >= pp[-1]:
             loc = (p, 0.0, self._cols[-1], self._dcols[-1])
         else:
-            j = bisect_right(pp, p) - 1
+            j = self._jhint
+            if not pp[j] <= p < pp[j + 1]:  # the unique j of bisect_right(pp, p) - 1
+                j = bisect_right(pp, p) - 1
+                self._jhint = j
             loc = (p, (p - pp[j]) * self._inv_dp[j], self._cols[j], self._dcols[j])
         self._loc = loc
         return loc
@@ -330,14 +339,30 @@ class ValveModel:
         -----
         On a strictly increasing part (``tol = 0``) the answer is the linear inverse on the
         segment ``i`` with ``q_i(p) < q* ≤ q_{i+1}(p)``: on a non-decreasing column that
-        segment is unique, so it is first looked for where the previous call found it (the
-        commands of a check move little between samples) and only then bisected.
+        segment is unique, so it is first looked for where the previous call found it and
+        next to it (the commands of a check move little between samples), and only then
+        bisected.
         """
         if q_wanted - q_wanted != 0.0:  # nan or ±inf
             raise SampleError(f"wanted mass flow must be finite, got {q_wanted!r}")
         loc = self._loc
-        if p != loc[0]:
-            loc = self._column(p)
+        if p != loc[0]:  # self._column(p), inline (one call less per sample)
+            if not (p > 0.0 and p - p == 0.0):
+                raise SampleError(
+                    f"chamber pressure must be a finite absolute pressure > 0, got {p!r}"
+                )
+            pp = self._p
+            if p <= pp[0]:
+                loc = (p, 0.0, self._cols[0], self._dcols[0])
+            elif p >= pp[-1]:
+                loc = (p, 0.0, self._cols[-1], self._dcols[-1])
+            else:
+                j = self._jhint
+                if not pp[j] <= p < pp[j + 1]:
+                    j = bisect_right(pp, p) - 1
+                    self._jhint = j
+                loc = (p, (p - pp[j]) * self._inv_dp[j], self._cols[j], self._dcols[j])
+            self._loc = loc
         _, w, c0, d = loc
         last = self._last
         tol = self._tol
@@ -348,12 +373,27 @@ class ValveModel:
         if q_wanted < q_lo - tol:
             return self._u[0]
         if tol == 0.0 and q_lo < q_wanted < q_hi:
-            # The segment lo with q_lo < q* ≤ q_hi, hi = lo + 1: the previous one, or bisect.
+            # The segment lo with q_lo < q* ≤ q_hi, hi = lo + 1: the previous one, one of
+            # its neighbours, or bisect.
             lo = self._hint
             hi = lo + 1
             qa = c0[lo] + w * d[lo]
             qb = c0[hi] + w * d[hi]
-            if not qa < q_wanted <= qb:
+            if qa < q_wanted <= qb:
+                pass
+            elif q_wanted <= qa and lo > 0 and c0[lo - 1] + w * d[lo - 1] < q_wanted:
+                hi = lo
+                lo -= 1
+                qb = qa
+                qa = c0[lo] + w * d[lo]
+                self._hint = lo
+            elif q_wanted > qb and hi < last and q_wanted <= c0[hi + 1] + w * d[hi + 1]:
+                lo = hi
+                hi += 1
+                qa = qb
+                qb = c0[hi] + w * d[hi]
+                self._hint = lo
+            else:
                 lo, hi = 0, last
                 while hi - lo > 1:
                     mid = (lo + hi) >> 1
