@@ -14,11 +14,11 @@ This module imports neither Zenoh nor FastAPI.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from dataclasses import dataclass, field, fields
+from typing import Any, Protocol, cast, runtime_checkable
 
 from .core.params import ActuatorParams
-from .core.results import CheckResult, CheckState, Health
+from .core.results import HEALTH_NAMES, CheckResult, CheckState, Health
 from .engine.scheduler import PlannedCheck
 from .engine.store import CalibrationRecord, CheckPage
 from .engine.store import CheckRecord as StoredCheck
@@ -32,6 +32,10 @@ __all__ = [
     "Unsubscribe",
     "HistoryReader",
     "ServicePort",
+    "actuator_view_to_json",
+    "actuator_view_from_json",
+    "check_view_to_json",
+    "check_view_from_json",
 ]
 
 LiveSample = Mapping[str, Any]
@@ -188,3 +192,70 @@ class ServicePort(Protocol):
     def schedule_plan(self) -> list[PlannedCheck] | None:
         """The planned checks, or None when no schedule is configured."""
         ...
+
+
+# ------------------------------------------------------------ wire forms
+def actuator_view_to_json(v: ActuatorView, with_description: bool = False) -> dict[str, Any]:
+    """The JSON form of a view (the description only when asked: it is large)."""
+    return {
+        "aid": v.aid,
+        "present": v.present,
+        "health": {"status": v.health.status, "reason": v.health.reason,
+                   "check_id": v.health.check_id},
+        "sensor_kind": v.sensor_kind,
+        "active_check_id": v.active_check_id,
+        "last_result": v.last_result.to_json() if v.last_result is not None else None,
+        "description": dict(v.description) if with_description and v.description else None,
+        "service": v.service,
+    }
+
+
+def actuator_view_from_json(d: Mapping[str, Any]) -> ActuatorView:
+    """The inverse of :func:`actuator_view_to_json` (``ValueError`` if it is not one)."""
+    try:
+        h = d["health"]
+        status = str(h["status"])
+        if status not in HEALTH_NAMES:
+            raise ValueError(f"unknown health {status!r}")
+        last = d.get("last_result")
+        return ActuatorView(
+            aid=str(d["aid"]),
+            present=bool(d["present"]),
+            health=Health(status, str(h.get("reason") or ""), h.get("check_id")),
+            sensor_kind=d.get("sensor_kind"),
+            active_check_id=d.get("active_check_id"),
+            last_result=CheckResult.from_json(last) if isinstance(last, Mapping) else None,
+            description=d.get("description"),
+            service=d.get("service"),
+        )
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"not an actuator view: {exc}") from None
+
+
+def check_view_to_json(v: CheckView) -> dict[str, Any]:
+    out = {f.name: getattr(v, f.name) for f in fields(v)}
+    out["result"] = v.result.to_json() if v.result is not None else None
+    return out
+
+
+def check_view_from_json(d: Mapping[str, Any]) -> CheckView:
+    try:
+        state = str(d["state"])
+        if state not in ("queued", "running", "finished"):
+            raise ValueError(f"unknown state {state!r}")
+        res = d.get("result")
+        pos = d.get("position")
+        return CheckView(
+            check_id=str(d["check_id"]),
+            aid=str(d["aid"]),
+            kind=str(d["kind"]),
+            state=cast(CheckState, state),
+            queued_at=str(d["queued_at"]),
+            started_at=d.get("started_at"),
+            ended_at=d.get("ended_at"),
+            phase=d.get("phase"),
+            position=int(pos) if isinstance(pos, int) else None,
+            result=CheckResult.from_json(res) if isinstance(res, Mapping) else None,
+        )
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"not a check view: {exc}") from None

@@ -18,6 +18,8 @@ import argparse
 import contextlib
 import logging
 import signal
+import subprocess
+import sys
 import threading
 from collections.abc import Callable
 from types import FrameType
@@ -193,8 +195,8 @@ def _run_until_signal(body: Callable[[threading.Event], None]) -> None:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run the service until SIGINT or SIGTERM; then abort checks (restored), release, close."""
-    from ..engine.local_port import LocalPort
     from ..engine.service import build_service
+    from ..protocol.zenoh_config import listening_locators
 
     try:
         settings = settings_from_args(args)
@@ -205,18 +207,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     def body(stop: threading.Event) -> None:
         with contextlib.ExitStack() as stack:
             svc = stack.enter_context(build_service(settings))
+            locators = listening_locators(svc.session)
+            log.info("service %s listening on %s", settings.instance, ", ".join(locators) or "-")
             if settings.http.enabled:
-                from ..api.app import create_app
-                from ..api.server import HttpServer
-
-                http = stack.enter_context(
-                    HttpServer(
-                        create_app(settings, LocalPort(svc)),
-                        settings.http.host,
-                        settings.http.port,
-                    )
-                )
-                log.info("REST API and dashboard on %s/", http.url)
+                web = stack.enter_context(WebProcess(args, settings, locators))
+                log.info("REST API and dashboard on %s/ (process %d)", web.url, web.pid)
             if args.check:
                 threading.Thread(
                     target=_start_requested,
@@ -229,6 +224,67 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     _run_until_signal(body)
     return 0
+
+
+class WebProcess:
+    """``standstill web`` as a child process, in front of this service; restarted if it dies.
+
+    It is a Zenoh client of this service's own session (its loopback locators), so
+    that the web server's work never competes with the real-time loop for the GIL.
+    """
+
+    def __init__(self, args: argparse.Namespace, settings: Settings, locators: list[str]) -> None:
+        loopback = [loc for loc in locators if "127.0.0.1" in loc or "[::1]" in loc] or locators
+        if not loopback:
+            raise RuntimeError("the service listens nowhere; its REST process cannot reach it")
+        self.cmd = [
+            sys.executable, "-m", "service.cli", "web", "--instance", settings.instance,
+            "-m", "client", "--no-multicast-scouting",
+        ]  # fmt: skip
+        for loc in loopback:
+            self.cmd += ["-e", loc]
+        if getattr(args, "settings", None):
+            self.cmd += ["--settings", args.settings]
+        self.cmd += ["--http-port", str(settings.http.port)]
+        self.url = f"http://{settings.http.host}:{settings.http.port}"
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._supervise, name="web-supervisor", daemon=True)
+        self.restarts = 0
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid if self._proc is not None else -1
+
+    def __enter__(self) -> WebProcess:
+        self._proc = subprocess.Popen(self.cmd)
+        self._thread.start()
+        return self
+
+    def _supervise(self) -> None:
+        delay = 1.0
+        while not self._stop.is_set():
+            proc = self._proc
+            if proc is not None and proc.poll() is not None and not self._stop.is_set():
+                log.error("the REST process exited with %s; restarting in %.0f s",
+                          proc.returncode, delay)
+                if self._stop.wait(delay):
+                    return
+                self._proc = subprocess.Popen(self.cmd)
+                self.restarts += 1
+                delay = min(delay * 2.0, 30.0)
+            self._stop.wait(0.5)
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 def cmd_web(args: argparse.Namespace) -> int:

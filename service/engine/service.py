@@ -178,6 +178,10 @@ class StandstillService:
             step_hook=self._step_hook,
         )
         node_ref.append(self.node)
+        from .api_server import EngineApi
+        from .local_port import LocalPort
+
+        EngineApi(LocalPort(self), self.node).install()
         for ext in self.extensions:
             if hasattr(ext, "attach"):
                 ext.attach(self)

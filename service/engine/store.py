@@ -538,13 +538,18 @@ class CheckStore:
 
     def trace(self, check_id: str) -> dict[str, list[float]] | None:
         """The stored (downsampled) trace of a check, or None if it has none."""
+        blob = self.trace_blob(check_id)
+        return decode_trace(blob) if blob is not None else None
+
+    def trace_blob(self, check_id: str) -> bytes | None:
+        """The stored trace as it is kept (:func:`encode_trace`), or None."""
         with self._lock:
             row = self._conn.execute(
                 "SELECT trace_z FROM checks WHERE check_id = ?", (check_id,)
             ).fetchone()
         if row is None or row["trace_z"] is None:
             return None
-        return decode_trace(row["trace_z"])
+        return bytes(row["trace_z"])
 
     def history(
         self,

@@ -1,0 +1,232 @@
+"""The service's own API over Zenoh: ``diag/service/<instance>/api/<op>`` queryables.
+
+The REST process (:class:`~service.engine.remote_port.RemotePort`) and other
+instances use it. Each operation takes the query's JSON payload (an object,
+possibly empty) and answers one JSON reply, or an error reply
+``{"error": code, "reason": ...}`` (a refusal's :meth:`~service.core.errors.CheckRefused.to_json`).
+
+Answers are small (no actuator descriptions in lists, no traces decoded): the
+trace op replies with the stored, compressed blob as it is, so the engine
+spends no time on it. Every handler runs on the node's query thread, never on
+the real-time loop.
+
+==================  ==========================================  =====================
+op                  payload                                     reply
+==================  ==========================================  =====================
+``actuators``       ``{}``                                      ``[ActuatorView]``
+``actuator``        ``{"aid"}``                                 ``ActuatorView`` + description
+``start``           ``{"aid", "kind"}``                         ``CheckView``
+``check``           ``{"check_id"}``                            ``CheckView`` or null
+``queue``           ``{}``                                      ``[CheckView]``
+``readiness``       ``{}``                                      ``{"ready", "reasons", "details"}``
+``metrics``         ``{}``                                      ``PortMetrics``
+``history``         ``{"aid", "kind", "outcome", "since", ...}``  ``CheckPage``
+``record``          ``{"check_id"}``                            stored check or null
+``trace``           ``{"check_id"}``                            the stored trace blob
+``latest``          ``{"aid", "kind"}``                         stored check or null
+``latest_offset``   ``{"aid"}``                                 stored check or null
+``store_actuators`` ``{}``                                      ``[aid]``
+``count_by_outcome````{}``                                      ``{outcome: n}``
+``calibrations``    ``{"aid"}``                                 ``[CalibrationRecord]``
+``calibrate``       ``{"aid", "check_ids", ...}``               ``CalibrationRecord``
+``revert``          ``{"aid"}``                                 ``CalibrationRecord``
+``schedule``        ``{}``                                      ``[PlannedCheck]`` or null
+==================  ==========================================  =====================
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import asdict
+from typing import Any
+
+import zenoh
+
+from ..core.errors import CheckRefused, StandstillError, UnknownCheck
+from ..port import actuator_view_to_json, check_view_to_json
+from ..protocol.codec import encode
+from .local_port import LocalPort
+from .node import ZenohNode
+
+__all__ = ["EngineApi"]
+
+log = logging.getLogger(__name__)
+
+_JSON = zenoh.Encoding.APPLICATION_JSON
+_BLOB = zenoh.Encoding.APPLICATION_OCTET_STREAM
+MAX_PAYLOAD = 64 * 1024
+
+
+class EngineApi:
+    """Answers the API operations of one service through its :class:`LocalPort`."""
+
+    def __init__(self, port: LocalPort, node: ZenohNode) -> None:
+        self.port = port
+        self.node = node
+        self.ops: dict[str, Callable[[dict[str, Any]], Any]] = {
+            "actuators": self._actuators,
+            "actuator": self._actuator,
+            "start": self._start,
+            "check": self._check,
+            "queue": lambda a: [check_view_to_json(v) for v in port.queue()],
+            "readiness": lambda a: asdict(port.readiness()),
+            "metrics": self._metrics,
+            "history": self._history,
+            "record": lambda a: self._stored(self._store().get(_str(a, "check_id"))),
+            "latest": lambda a: self._stored(
+                self._store().latest(_str(a, "aid"), a.get("kind"))
+            ),
+            "latest_offset": lambda a: self._stored(self._store().latest_offset(_str(a, "aid"))),
+            "store_actuators": lambda a: self._store().actuators(),
+            "count_by_outcome": lambda a: self._store().count_by_outcome(),
+            "calibrations": lambda a: [asdict(r) for r in port.calibrations(_str(a, "aid"))],
+            "calibrate": self._calibrate,
+            "revert": lambda a: asdict(port.revert_calibration(_str(a, "aid"))),
+            "schedule": self._schedule,
+        }
+
+    def install(self) -> None:
+        """Register the handlers on the node (before it starts)."""
+        for op in self.ops:
+            self.node.api_handlers[op] = self._handler(op)
+        self.node.api_handlers["trace"] = self._trace
+
+    # ------------------------------------------------------------- plumbing
+    def _handler(self, op: str) -> Callable[[zenoh.Query], None]:
+        fn = self.ops[op]
+
+        def handle(q: zenoh.Query) -> None:
+            try:
+                args = _args(q)
+                body = fn(args)
+            except CheckRefused as exc:
+                self.node.reply_err(q, exc.to_json())
+                return
+            except UnknownCheck as exc:
+                self.node.reply_err(q, {"error": "unknown_check", "reason": str(exc)})
+                return
+            except (ValueError, TypeError, KeyError) as exc:
+                self.node.reply_err(q, {"error": "bad_request", "reason": str(exc)[:300]})
+                return
+            except StandstillError as exc:
+                self.node.reply_err(q, {"error": "refused", "reason": str(exc)[:300]})
+                return
+            q.reply(q.key_expr, encode({"ok": body}), encoding=_JSON)
+
+        return handle
+
+    def _store(self) -> Any:
+        store = self.port.history
+        if store is None:
+            raise CheckRefused("the check history is not open", code="store_unavailable")
+        return store
+
+    @staticmethod
+    def _stored(rec: Any) -> Any:
+        return asdict(rec) if rec is not None else None
+
+    # ----------------------------------------------------------------- ops
+    def _actuators(self, a: dict[str, Any]) -> Any:
+        return [actuator_view_to_json(v) for v in self.port.list_actuators()]
+
+    def _actuator(self, a: dict[str, Any]) -> Any:
+        return actuator_view_to_json(self.port.get_actuator(_str(a, "aid")), True)
+
+    def _start(self, a: dict[str, Any]) -> Any:
+        aid, kind = _str(a, "aid"), _str(a, "kind")
+        self.node.refetch_if_needed(aid)
+        cid = self.port.svc.start_check(aid, kind, source="rest")
+        view = self.port.get_check(cid)
+        return check_view_to_json(view) if view is not None else None
+
+    def _check(self, a: dict[str, Any]) -> Any:
+        v = self.port.get_check(_str(a, "check_id"))
+        return check_view_to_json(v) if v is not None else None
+
+    def _metrics(self, a: dict[str, Any]) -> Any:
+        m = self.port.metrics()
+        d = asdict(m)
+        d["finished"] = [[k[0], k[1], n] for k, n in m.finished.items()]
+        return d
+
+    def _history(self, a: dict[str, Any]) -> Any:
+        page = self._store().history(
+            a.get("aid"),
+            kind=a.get("kind"),
+            outcome=a.get("outcome"),
+            since=_opt_float(a.get("since")),
+            until=_opt_float(a.get("until")),
+            limit=int(a.get("limit", 50)),
+            offset=int(a.get("offset", 0)),
+        )
+        return {
+            "items": [asdict(r) for r in page.items],
+            "total": page.total,
+            "limit": page.limit,
+            "offset": page.offset,
+        }
+
+    def _calibrate(self, a: dict[str, Any]) -> Any:
+        ids = a.get("check_ids")
+        if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+            raise ValueError("check_ids must be a list of strings")
+        fdv = a.get("fit_dead_volume")
+        rec = self.port.fit_calibration(
+            _str(a, "aid"),
+            ids,
+            _opt_float(a.get("reference_m")),
+            fdv if isinstance(fdv, bool) else None,
+        )
+        return asdict(rec)
+
+    def _schedule(self, a: dict[str, Any]) -> Any:
+        plan = self.port.schedule_plan()
+        return [asdict(p) for p in plan] if plan is not None else None
+
+    def _trace(self, q: zenoh.Query) -> None:
+        try:
+            cid = _str(_args(q), "check_id")
+            store = self._store()
+            blob = store.trace_blob(cid)
+        except CheckRefused as exc:
+            self.node.reply_err(q, exc.to_json())
+            return
+        except (ValueError, TypeError) as exc:
+            self.node.reply_err(q, {"error": "bad_request", "reason": str(exc)[:300]})
+            return
+        if blob is None:
+            self.node.reply_err(q, {"error": "no_trace", "reason": f"no stored trace of {cid}"})
+            return
+        q.reply(q.key_expr, blob, encoding=_BLOB)
+
+
+def _args(q: zenoh.Query) -> dict[str, Any]:
+    p = q.payload
+    if p is None:
+        return {}
+    raw = p.to_bytes()
+    if not raw:
+        return {}
+    if len(raw) > MAX_PAYLOAD:
+        raise ValueError(f"payload of {len(raw)} bytes is too large")
+    obj = json.loads(raw)
+    if not isinstance(obj, dict):
+        raise ValueError("the payload must be a JSON object")
+    return obj
+
+
+def _str(a: dict[str, Any], key: str) -> str:
+    v = a.get(key)
+    if not isinstance(v, str) or not v or len(v) > 256:
+        raise ValueError(f"{key!r} must be a non-empty string")
+    return v
+
+
+def _opt_float(v: Any) -> float | None:
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError("expected a number")
+    return float(v)
