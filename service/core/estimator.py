@@ -208,6 +208,9 @@ class PycnometerEstimator:
         self._half_stroke = model.half_stroke
         self._w = st.lockin_omega_rad_s
         self._lockin_on = st.lockin_omega_rad_s > 0.0
+        self._lockin_every = st.lockin_every
+        self._ratio = st.calibration_ratio
+        self._highpass_on = st.highpass_hz > 0.0
         self._period = 2.0 * math.pi / st.lockin_omega_rad_s if self._lockin_on else math.inf
         h = st.wall_htc_w_m2k
         self._thermal_on = h is not None and h > 0.0
@@ -287,19 +290,47 @@ class PycnometerEstimator:
         p0p, p0n = self._p0
         dpp = p_p - p0p
         dpn = p_n - p0n
-        mp = m_p * self.settings.calibration_ratio
+        mp = m_p * self._ratio
         mn = m_n
-        if self.settings.highpass_hz > 0.0:
+        if self._highpass_on:
             mp, mn, dpp, dpn = self._highpass(dt, mp, mn, dpp, dpn)
-        self._t += dt
+        t = self._t + dt
+        self._t = t
         lock_y = self._lock_y
         if self._lockin_on:
-            y_lock = self._lockin(dt, mp, mn, dpp, dpn)
-            if y_lock is not None:
-                self._y = y_lock
-            lock_y = self._lock_y
-            if lock_y is not None:
-                return self._y  # the running least squares is no longer read
+            # Eq. (3): slide the one-period window by this sample.
+            wt = self._w * t
+            e = complex(math.cos(wt), -math.sin(wt)) * dt
+            zmp = mp * e
+            zmn = mn * e
+            zpp = dpp * e
+            zpn = dpn * e
+            hist = self._hist
+            hist.append((t, zmp, zmn, zpp, zpn))
+            z_mp = self._z_mp + zmp
+            z_mn = self._z_mn + zmn
+            z_pp = self._z_pp + zpp
+            z_pn = self._z_pn + zpn
+            self._dp_last = (dpp, dpn)
+            period = self._period
+            cut = t - period
+            while hist[0][0] <= cut:  # never the row just added: t > t − T
+                _, omp, omn, opp, opn = hist.popleft()
+                z_mp -= omp
+                z_mn -= omn
+                z_pp -= opp
+                z_pn -= opn
+            self._z_mp, self._z_mn, self._z_pp, self._z_pn = z_mp, z_mn, z_pp, z_pn
+            if t >= period:  # eq. (4) every lockin_every samples, once a period is seen
+                n_upd = self._n_upd + 1
+                self._n_upd = n_upd
+                if lock_y is None or not n_upd % self._lockin_every:
+                    y = self._demodulate(z_mp, z_mn, z_pp, z_pn)
+                    if y is not None:
+                        self._lock_y = lock_y = y
+                if lock_y is not None:
+                    self._y = lock_y
+                    return lock_y  # the running least squares is no longer read
         # Eq. (1): rows scaled by k = 1/(V_Σ·1e5).
         k = self._k
         c_nom = self._c_nom
@@ -325,7 +356,7 @@ class PycnometerEstimator:
             pa[2] += r12 * r12 + r22 * r22
             pb[0] += r21 * r22
             pb[1] += r22 * r22
-        if lock_y is None and abs(m_p) + abs(m_n) > self.settings.min_mass_kg:
+        if abs(m_p) + abs(m_n) > self.settings.min_mass_kg:
             det = a11 * a22 - a12 * a12
             scale = a11 * a22
             if scale > 0.0 and det > 1e-9 * scale:
@@ -346,42 +377,6 @@ class PycnometerEstimator:
             out[i] = alpha * (out[i] + raw[i] - prev[i])
             prev[i] = raw[i]
         return out[0], out[1], out[2], out[3]
-
-    def _lockin(self, dt: float, mp: float, mn: float, dpp: float, dpn: float) -> float | None:
-        """Slide the one-period window of eq. (3) by this sample; the lock-in estimate of
-        eq. (4) (None until a whole period has been seen)."""
-        t = self._t
-        wt = self._w * t
-        e = complex(math.cos(wt), -math.sin(wt)) * dt
-        zmp = mp * e
-        zmn = mn * e
-        zpp = dpp * e
-        zpn = dpn * e
-        hist = self._hist
-        hist.append((t, zmp, zmn, zpp, zpn))
-        z_mp = self._z_mp + zmp
-        z_mn = self._z_mn + zmn
-        z_pp = self._z_pp + zpp
-        z_pn = self._z_pn + zpn
-        self._dp_last = (dpp, dpn)
-        period = self._period
-        cut = t - period
-        while hist[0][0] <= cut:  # never the row just added: t > t − T
-            _, omp, omn, opp, opn = hist.popleft()
-            z_mp -= omp
-            z_mn -= omn
-            z_pp -= opp
-            z_pn -= opn
-        self._z_mp, self._z_mn, self._z_pp, self._z_pn = z_mp, z_mn, z_pp, z_pn
-        if t < period:
-            return None
-        self._n_upd += 1
-        if self._lock_y is not None and self._n_upd % self.settings.lockin_every:
-            return self._lock_y
-        y = self._demodulate(z_mp, z_mn, z_pp, z_pn)
-        if y is not None:
-            self._lock_y = y
-        return self._lock_y
 
     def _resum(self) -> tuple[complex, complex, complex, complex]:
         """The sums of eq. (3) added up afresh over the window, oldest row first; they
