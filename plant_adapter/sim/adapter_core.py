@@ -3,23 +3,31 @@
 Both the in-process link (:class:`plant_adapter.sim.inprocess.SimLink`) and the
 networked adapter (:mod:`plant_adapter.zenoh_adapter`) drive one
 :class:`SimActuator` per actuator; they differ only in how requests reach it
-and how its events leave it. The semantics are PROTOCOL.md's:
+and how its events leave it. The semantics are PROTOCOL.md's (v1.1):
 
 * pressure samples at ``sample_rate_hz`` (``seq`` + 1 each; a lost sample skips a seq),
-  position samples at ``position_rate_hz``, window state on change and at 1 Hz;
+  position samples at ``position_rate_hz``, window state on change and at 1 Hz,
+  with ``load_n`` (the external axial force the controller knows) unless the
+  adapter plays an old one (``declare_load = False``);
 * the window is granted by a policy (``always``, ``never``, or after ``busy_s``)
   and taken back when the requested duration has elapsed;
 * a valve command is applied from its arrival (plant time) until ``t + valid_for_s``;
-  then closed centre (``u_neutral_v``, the chambers hold their mass); one that
-  arrives after its deadline is not applied (counted ``late``);
+  one that arrives after its deadline is not applied (counted ``late``);
+* at a deadline with no newer command the valves go to closed centre at once and,
+  from the next sample on, the plant's controller **holds** the chambers at their
+  pressures of that moment (a real closed centre leaks);
 * commands outside ``[u_min, u_max]`` (or not finite) are clamped and counted;
   commands while the window is not granted are ignored and counted;
-* after ``release`` (or 0.5 s without a command while granted) the plant's own
-  controller takes the valves back: it vents both chambers (``idle_u_v``) or
-  holds them closed, and the window ends.
+* after ``release`` (or 0.5 s without a command while granted, or the window's end)
+  the plant's controller takes the valves back and **hands back** safely: it
+  returns the chambers to its resting state (vented, or pressurised at F0) with
+  the force going monotonically from its value then to its resting value
+  (:mod:`plant_adapter.sim.controller`); and the window ends.
 
 Requests carry the plant time at which they reach the adapter; the plant is
-integrated up to that time before a command or a release takes effect.
+integrated up to that time before a command or a release takes effect. The
+plant is a one-run :class:`SimulatedPlant` or one slot of a vectorised
+:class:`~plant_adapter.sim.fleet.PlantFleet` (same trajectories).
 """
 
 from __future__ import annotations
@@ -27,21 +35,55 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from service.core.types import PositionSample, PressureSample, ValveCommand, WindowState
 
+from ._ops import FloatArray
 from .characterise import describe
 from .config import PlantConfig
+from .controller import ControllerSettings, Mode, PlantController, rest_pressures
 from .plant import SimulatedPlant
 
-__all__ = ["LinkSettings", "SimActuator", "Event", "WindowPolicy"]
+__all__ = [
+    "LinkSettings",
+    "SimActuator",
+    "Event",
+    "WindowPolicy",
+    "CheckAccount",
+    "PlantLike",
+    "initial_state",
+]
 
 Event = PressureSample | PositionSample | WindowState
 WindowPolicy = Literal["always", "never", "busy"]
+_KEEP_ACCOUNTS = 32
+
+
+class PlantLike(Protocol):
+    """What :class:`SimActuator` needs of a plant: a one-run :class:`SimulatedPlant`, or a
+    :class:`~plant_adapter.sim.fleet.FleetSlot`."""
+
+    config: PlantConfig
+
+    @property
+    def t(self) -> float: ...
+
+    @property
+    def y(self) -> FloatArray: ...
+
+    def set_valves(self, u_p: float, u_n: float) -> None: ...
+
+    def set_external_force(self, f: float) -> None: ...
+
+    def advance(self, dt: float) -> None: ...
+
+    def measure_pressures(self) -> tuple[FloatArray, FloatArray]: ...
+
+    def measure_position(self) -> FloatArray: ...
 
 
 @dataclass(frozen=True)
@@ -64,9 +106,23 @@ class LinkSettings:
     lost_sample_fraction : float
         Fraction of pressure samples dropped at random (seq still advances).
     idle_mode : {"vent", "hold"}
-        What the plant's controller does with the valves when it has them.
+        The plant controller's resting state: both chambers vented, or held
+        pressurised at ``rest_force_n`` and ``rest_mean_pa`` by its pressure loops.
     idle_u_v : float, V
         Venting command of the plant's controller.
+    rest_force_n : float, optional, N
+        F0 of a pressurised rest, ``S·(p_P − p_N)``; None: the force that balances
+        the external force (``−external_force_n``: a weight W is carried by F0 = W).
+    rest_mean_pa : float, Pa abs
+        Mean pressure ``p_T = (p_P + p_N)/2`` of a pressurised rest.
+    declare_load : bool
+        Put ``load_n`` (the plant's ``external_force_n``) in the window messages
+        (PROTOCOL.md v1.1); False plays an old adapter that declares nothing.
+    controller : ControllerSettings
+        Tuning of the plant's hold and hand-back loops.
+    controller_position_error_m : float, m
+        Error of the position the plant's controller believes (for its volume
+        estimates): 0 for a controller that knows where its axis is.
     release_silence_s : float, s
         Without a command for this long while granted, the adapter takes the valves back.
     window_rate_hz : float, Hz
@@ -90,6 +146,11 @@ class LinkSettings:
     lost_sample_fraction: float = 0.0
     idle_mode: Literal["vent", "hold"] = "vent"
     idle_u_v: float = 2.0
+    rest_force_n: float | None = None
+    rest_mean_pa: float = 3.0e5
+    declare_load: bool = True
+    controller: ControllerSettings = field(default_factory=ControllerSettings)
+    controller_position_error_m: float = 0.0
     release_silence_s: float = 0.5
     window_rate_hz: float = 1.0
     idle_integration_dt_s: float | None = None
@@ -100,6 +161,72 @@ class LinkSettings:
             dt = getattr(self, name)
             if dt is not None and not (0.0 < dt <= 1e-2):
                 raise ValueError(f"{name} must lie in (0, 0.01] s")
+        if self.idle_mode not in ("vent", "hold"):
+            raise ValueError("idle_mode must be 'vent' or 'hold'")
+        vals = (self.rest_mean_pa, self.controller_position_error_m, self.idle_u_v)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError("rest_mean_pa, controller_position_error_m, idle_u_v must be finite")
+        if self.rest_force_n is not None and not math.isfinite(self.rest_force_n):
+            raise ValueError("rest_force_n must be finite")
+
+
+def _rest(config: PlantConfig, st: LinkSettings) -> tuple[float, float]:
+    """Chamber pressures of the resting state (exhaust for a vented rest)."""
+    if st.idle_mode == "vent":
+        return config.exhaust_pressure_pa, config.exhaust_pressure_pa
+    f0 = -config.external_force_n if st.rest_force_n is None else st.rest_force_n
+    return rest_pressures(config, f0, st.rest_mean_pa)
+
+
+def initial_state(
+    config: PlantConfig, settings: LinkSettings, y0: float
+) -> tuple[float, float, float, float]:
+    """``(p_p0, p_n0, u_p0, u_n0)``: the plant at its controller's resting state, spools settled.
+
+    A vented plant starts vented with its spools at neutral (the first sample sets
+    the venting command); a pressurised one at its resting pressures with the
+    commands that hold them (zero flow).
+    """
+    p_p, p_n = _rest(config, settings)
+    if settings.idle_mode == "vent":
+        return p_p, p_n, config.valve_p.u_neutral_v, config.valve_n.u_neutral_v
+    ctl = PlantController(config, y0, "hold", (p_p, p_n), settings.idle_u_v, settings.controller)
+    u_p, u_n = ctl.rest_command()
+    return p_p, p_n, u_p, u_n
+
+
+@dataclass
+class CheckAccount:
+    """What the adapter saw of one check (``stats`` → ``checks[check_id]``).
+
+    Attributes
+    ----------
+    check_id : str
+    granted_t : float or None
+        Plant time of the grant.
+    f0_n : float or None
+        Pneumatic force at the grant from the pressure readings, N.
+    first_command_t, released_t : float or None
+        Plant times of the first applied command and of the hand-back.
+    ticks : int
+        Pressure samples from the first command to the release.
+    late_ticks : int
+        Of those, the samples at which no unexpired command drove the valves.
+    release_reason : str
+    """
+
+    check_id: str
+    granted_t: float | None = None
+    f0_n: float | None = None
+    first_command_t: float | None = None
+    released_t: float | None = None
+    ticks: int = 0
+    late_ticks: int = 0
+    release_reason: str = ""
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready view."""
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -122,6 +249,9 @@ class SimActuator:
         Adapter behaviour.
     description : mapping, optional
         The actuator description to serve; :func:`describe` of ``config`` by default.
+    plant : PlantLike, optional
+        The plant to drive, already at :func:`initial_state` (a fleet slot); by default
+        a one-run :class:`SimulatedPlant` is made.
     """
 
     def __init__(
@@ -131,10 +261,17 @@ class SimActuator:
         seed: int = 0,
         settings: LinkSettings | None = None,
         description: Mapping[str, Any] | None = None,
+        plant: PlantLike | None = None,
     ) -> None:
         self.config = config
-        self.settings = settings or LinkSettings()
-        self.plant = SimulatedPlant(config, n=1, y0=y0, seed=seed)
+        self.settings = st = settings or LinkSettings()
+        rest_p = _rest(config, st)
+        if plant is None:
+            p_p0, p_n0, u_p0, u_n0 = initial_state(config, st, y0)
+            plant = SimulatedPlant(
+                config, n=1, y0=y0, seed=seed, p_p0=p_p0, p_n0=p_n0, u_p0=u_p0, u_n0=u_n0
+            )
+        self.plant: PlantLike = plant
         self._rng = np.random.default_rng(seed + 7919)
         self.description: dict[str, Any] = (
             dict(description) if description is not None else describe(config)
@@ -144,6 +281,17 @@ class SimActuator:
             "p": (float(vp["u_min_v"]), float(vp["u_max_v"]), float(vp["u_neutral_v"])),
             "n": (float(vn["u_min_v"]), float(vn["u_max_v"]), float(vn["u_neutral_v"])),
         }
+        self._neutral = (self._limits["p"][2], self._limits["n"][2])
+        self.controller = PlantController(
+            config,
+            y0 + st.controller_position_error_m,
+            st.idle_mode,
+            rest_p,
+            st.idle_u_v,
+            st.controller,
+        )
+        self._load = config.external_force_n if st.declare_load else None
+        self._area = config.cylinder.piston_area_m2
         self._dt = 1.0 / config.sample_rate_hz
         self._seq = 0
         self._t_next_pressure = 0.0
@@ -158,6 +306,11 @@ class SimActuator:
         self._cmd: ValveCommand | None = None
         self._pending: list[tuple[float, ValveCommand | _Release]] = []
         self._last_cmd_t = -math.inf
+        self._p_meas = (float(np.asarray(rest_p[0])), float(np.asarray(rest_p[1])))
+        self.account: CheckAccount | None = None
+        """The check being served, from its grant to its release."""
+        self.accounts: dict[str, CheckAccount] = {}
+        """Recent checks, by id (at most 32)."""
         self.outbox: list[Event] = []
         """Events the adapter produced on its own (window taken back); drained by the owner."""
         self.counters = {
@@ -170,17 +323,18 @@ class SimActuator:
             "lost_samples": 0,
             "window_requests": 0,
             "grants": 0,
+            "holds": 0,
+            "handbacks": 0,
         }
         self.released_reasons: list[str] = []
-        st = self.settings
         self._fine = (
             dataclasses.replace(config, integration_dt_s=st.active_integration_dt_s)
             if st.active_integration_dt_s is not None
             else config
         )
         self._coarse = (
-            dataclasses.replace(config, integration_dt_s=self.settings.idle_integration_dt_s)
-            if self.settings.idle_integration_dt_s is not None
+            dataclasses.replace(config, integration_dt_s=st.idle_integration_dt_s)
+            if st.idle_integration_dt_s is not None
             else config
         )
         self._apply_idle()
@@ -201,17 +355,34 @@ class SimActuator:
         """True while the service's commands drive the valves."""
         return self._controlled
 
+    @property
+    def mode(self) -> Mode:
+        """What drives the valves now (service, vent, hold, hand-back)."""
+        return self.controller.mode
+
+    @property
+    def last_pressures(self) -> tuple[float, float]:
+        """The newest pressure readings ``(p_p, p_n)``, Pa abs."""
+        return self._p_meas
+
     def _use_substep(self, fine: bool) -> None:
-        # SimulatedPlant.advance reads config.integration_dt_s at every call.
+        # The plant reads config.integration_dt_s at every advance.
         self.plant.config = self._fine if fine else self._coarse
 
+    def _settle_substep(self) -> None:
+        """Coarse substeps only for the vented, idle plant (the stuck piston at exhaust)."""
+        busy = self._grant_at is not None or self.granted or self.controller.mode is not Mode.VENT
+        self._use_substep(busy)
+
     def _apply_idle(self) -> None:
-        self._use_substep(False)
-        s = self.settings
-        if s.idle_mode == "vent":
-            self.plant.set_valves(s.idle_u_v, s.idle_u_v)
-        else:
-            self.plant.set_valves(self._limits["p"][2], self._limits["n"][2])
+        """The resting command at once (vent, or the zero-flow hold of a pressurised rest)."""
+        ctl = self.controller
+        ctl.mode = Mode.VENT if ctl.rest == "vent" else Mode.HOLD
+        if ctl.mode is Mode.HOLD:
+            ctl.hold(*ctl.rest_p)
+        u_p, u_n = ctl.rest_command()
+        self.plant.set_valves(u_p, u_n)
+        self._settle_substep()
 
     # --------------------------------------------------------- requests
     def request_window(self, check_id: str, duration_s: float, at: float | None = None) -> None:
@@ -248,7 +419,8 @@ class SimActuator:
             Plant time of arrival (clamped to now if in the past).
         """
         self._pending.append((max(arrival_t, self.t), cmd))
-        self._pending.sort(key=lambda x: x[0])
+        if len(self._pending) > 1:
+            self._pending.sort(key=lambda x: x[0])
 
     def release(self, reason: str, at: float | None = None) -> None:
         """A release reaching the adapter at plant time ``at`` (immediately if None).
@@ -267,7 +439,7 @@ class SimActuator:
                 if self._grant_at is not None:  # released before the grant: no window
                     self._grant_at = None
                     self.check_id = None
-                    self._apply_idle()
+                    self._settle_substep()
                 self.released_reasons.append(reason)
             return
         self._pending.append((max(at, self.t), _Release(reason)))
@@ -282,6 +454,25 @@ class SimActuator:
         if self.granted:
             t_next = min(t_next, self._grant_until)
         return t_next
+
+    def quiet_until(self) -> float:
+        """Plant time before which nothing happens but integration with the held valve
+        commands and pressure samples (no command, deadline, release, grant, position or
+        window message, no controller loop): a real-time owner may then integrate this
+        actuator in bulk and call :meth:`pressure_tick` instead of :meth:`advance_to`
+        and :meth:`emit_due`."""
+        if self.controller.mode in (Mode.HOLD, Mode.HANDBACK) or self.settings.lost_sample_fraction:
+            return -math.inf
+        t = min(self._t_next_position, self._t_next_window)
+        if self._grant_at is not None:
+            t = min(t, self._grant_at)
+        if self._pending:
+            t = min(t, self._pending[0][0])
+        if self._controlled or self.granted:
+            t = min(t, self._grant_until, self._last_cmd_t + self.settings.release_silence_s)
+            if self._cmd is not None:
+                t = min(t, self._cmd.t + self._cmd.valid_for_s)
+        return t
 
     def advance_to(self, t_end: float) -> None:
         """Integrate the plant to ``t_end``, switching commands and releases at their times."""
@@ -306,8 +497,11 @@ class SimActuator:
                     self._apply(item)
             if self._cmd is not None and self._controlled:
                 if self.t >= self._cmd.t + self._cmd.valid_for_s - 1e-12:
-                    self.plant.set_valves(self._limits["p"][2], self._limits["n"][2])
+                    # Closed centre now; the hold loop takes over at the next sample.
+                    self.plant.set_valves(*self._neutral)
                     self.counters["expired"] += 1
+                    self.counters["holds"] += 1
+                    self.controller.hold(*self._p_meas)
                     self._cmd = None
             if (self._controlled or self.granted) and (
                 self.t - self._last_cmd_t > self.settings.release_silence_s
@@ -333,22 +527,64 @@ class SimActuator:
         if clamped:
             self.counters["clamped"] += 1
         self.counters["commands"] += 1
-        self._controlled = True
+        if not self._controlled:
+            self._controlled = True
+            if self.account is not None and self.account.first_command_t is None:
+                self.account.first_command_t = self.t
+        if self.controller.mode is not Mode.SERVICE:
+            self.controller.service()
+            self._use_substep(True)
         self._cmd = cmd
         self._last_cmd_t = self.t
         self.plant.set_valves(vals[0], vals[1])
 
     def _release_local(self, reason: str) -> None:
+        """The plant's controller takes the valves back: closed centre at once, then the
+        hand-back loops from the next sample on; the window ends."""
         self._controlled = False
         self._cmd = None
         self._pending.clear()
         self.granted = False
         self._grant_until = math.inf
         self.check_id = None
-        self._apply_idle()
+        t = self.t
+        self.plant.set_valves(*self._neutral)
+        self.controller.hand_back(t, *self._p_meas)
+        self._use_substep(True)
+        if self.account is not None:
+            self.account.released_t = t
+            self.account.release_reason = reason
+            self.account = None
         self.counters["releases"] += 1
+        self.counters["handbacks"] += 1
         self.released_reasons.append(reason)
-        self.outbox.append(WindowState(t=self.t, granted=False))
+        self.outbox.append(WindowState(t=t, granted=False, load_n=self._load))
+
+    def _open_account(self, check_id: str, t: float) -> None:
+        acc = CheckAccount(
+            check_id, granted_t=t, f0_n=self._area * (self._p_meas[0] - self._p_meas[1])
+        )
+        self.account = acc
+        self.accounts[check_id] = acc
+        while len(self.accounts) > _KEEP_ACCOUNTS:
+            self.accounts.pop(next(iter(self.accounts)))
+
+    def _sampled(self, t: float, p_p: float, p_n: float) -> None:
+        """Book-keeping of one pressure sample: the readings, the check's ticks."""
+        self._p_meas = (p_p, p_n)
+        acc = self.account
+        if acc is not None and acc.first_command_t is not None:
+            acc.ticks += 1
+            if self._cmd is None:
+                acc.late_ticks += 1
+
+    def pressure_tick(self, t: float, p_p: float, p_n: float) -> int:
+        """A quiet sample (:meth:`quiet_until`) whose readings the owner measured: its seq."""
+        seq = self._seq
+        self._seq = seq + 1
+        self._t_next_pressure += self._dt
+        self._sampled(t, p_p, p_n)
+        return seq
 
     def emit_due(self) -> list[Event]:
         """The events due at the current plant time (grant, pressure, position, window)."""
@@ -360,7 +596,9 @@ class SimActuator:
             self._grant_until = t + self._requested_s
             self._last_cmd_t = t
             self.counters["grants"] += 1
-            out.append(WindowState(t=t, granted=True))
+            if self.check_id is not None:
+                self._open_account(self.check_id, t)
+            out.append(WindowState(t=t, granted=True, load_n=self._load))
         if self.granted and t >= self._grant_until - 1e-12:
             self._release_local("window duration elapsed")
             out.extend(self.outbox)
@@ -369,11 +607,18 @@ class SimActuator:
             self._t_next_pressure += self._dt
             seq = self._seq
             self._seq += 1
-            if self._rng.random() < self.settings.lost_sample_fraction:
+            ctl = self.controller
+            lost = self._rng.random() < self.settings.lost_sample_fraction
+            if lost:
                 self.counters["lost_samples"] += 1
-            else:
+            if not lost or ctl.mode in (Mode.HOLD, Mode.HANDBACK):
                 pp, pn = self.plant.measure_pressures()
-                out.append(PressureSample(t=t, seq=seq, p_p=float(pp[0]), p_n=float(pn[0])))
+                p_p, p_n = float(pp[0]), float(pn[0])
+                self._sampled(t, p_p, p_n)
+                if not lost:
+                    out.append(PressureSample(t=t, seq=seq, p_p=p_p, p_n=p_n))
+                if ctl.mode is not Mode.SERVICE:
+                    self._control(t, p_p, p_n)
         if t >= self._t_next_position - 1e-12:
             self._t_next_position += 1.0 / self.settings.position_rate_hz
             kind = self.config.sensors.position_kind
@@ -381,5 +626,15 @@ class SimActuator:
             out.append(PositionSample(t=t, kind=kind, value=value))
         if t >= self._t_next_window - 1e-12:
             self._t_next_window += 1.0 / self.settings.window_rate_hz
-            out.append(WindowState(t=t, granted=self.granted))
+            out.append(WindowState(t=t, granted=self.granted, load_n=self._load))
         return out
+
+    def _control(self, t: float, p_p: float, p_n: float) -> None:
+        """One sample of the plant's controller (hold, hand-back, rest)."""
+        ctl = self.controller
+        was = ctl.mode
+        u = ctl.update(t, self._dt, p_p, p_n)
+        if u is not None and (was is not Mode.VENT or ctl.handback_ended == t):
+            self.plant.set_valves(u[0], u[1])
+        if was is not ctl.mode:
+            self._settle_substep()

@@ -441,6 +441,9 @@ class PlantConfig:
         Actuator id, ``[A-Za-z0-9_-]{1,64}``.
     integration_dt_s : float, s
         Largest internal integration substep.
+    external_force_n : float, N
+        Constant external axial force on the piston, positive towards +y: a weight W
+        on a vertical axis pulling towards −y is ``−W`` (PROTOCOL.md v1.1 ``load_n``).
     """
 
     cylinder: CylinderConfig = field(default_factory=CylinderConfig)
@@ -455,6 +458,7 @@ class PlantConfig:
     static_friction_min_n: float = 120.0
     aid: str = "press-7"
     integration_dt_s: float = 1.0e-4
+    external_force_n: float = 0.0
 
     def __post_init__(self) -> None:
         _check(
@@ -464,6 +468,7 @@ class PlantConfig:
                 self.sample_rate_hz,
                 self.static_friction_min_n,
                 self.integration_dt_s,
+                self.external_force_n,
             ),
             "plant parameters must be finite",
         )

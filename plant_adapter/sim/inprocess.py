@@ -66,8 +66,10 @@ class SimLink:
     # ----------------------------------------------------------- plant side
     @property
     def plant(self) -> SimulatedPlant:
-        """The simulated plant."""
-        return self.core.plant
+        """The simulated plant (one run)."""
+        plant = self.core.plant
+        assert isinstance(plant, SimulatedPlant)
+        return plant
 
     @property
     def t(self) -> float:

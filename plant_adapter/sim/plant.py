@@ -334,7 +334,7 @@ class SimulatedPlant:
         sp = k.valve_p.command_to_spool(self._u_p)
         sn = k.valve_n.command_to_spool(self._u_n)
         zeros = np.zeros(n)
-        self._f_ext = zeros.copy()
+        self._f_ext = np.full(n, cfg.external_force_n)
         self._t = 0.0
         self._z_cache: tuple[float, _Z, _Z] | None = None
         if self._vector:
@@ -351,7 +351,7 @@ class SimulatedPlant:
                 s_n=sn,
                 w_n=zeros.copy(),
             )
-            self._iv: _Inputs[FloatArray] = _Inputs(sp.copy(), sn.copy(), zeros.copy())
+            self._iv: _Inputs[FloatArray] = _Inputs(sp.copy(), sn.copy(), self._f_ext.copy())
         else:
             self._ss: _State[float] = _State(
                 y=float(y[0]),
@@ -366,7 +366,7 @@ class SimulatedPlant:
                 s_n=float(sn[0]),
                 w_n=0.0,
             )
-            self._is: _Inputs[float] = _Inputs(float(sp[0]), float(sn[0]), 0.0)
+            self._is: _Inputs[float] = _Inputs(float(sp[0]), float(sn[0]), cfg.external_force_n)
 
     # ------------------------------------------------------------------ helpers
     def _vec(self, value: ArrayLike, name: str) -> FloatArray:
