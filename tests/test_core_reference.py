@@ -8,7 +8,7 @@ pressures from the polytropic model of eq. 1 at v = 0 with sensor noise, a ramp 
 
 * the observer is exactly the reference (the same operations in the same order);
 * the pycnometer differs only by the order of the additions of the sliding lock-in sums
-  (a running sum instead of re-adding the whole window every 10 samples): ≤ 1e-12
+  (a running sum instead of re-adding the whole window for every estimate): ≤ 1e-12
   relative here, ≤ 4e-14 on recorded closed-loop checks;
 * the EKF differs by NumPy's own summation order in ``F P Fᵀ`` and ``inv(S)``: ≤ 1e-14 m
   (≤ 3e-11 relative while ŷ crosses zero early in the transient, ≤ 1e-14 at the end).
@@ -370,7 +370,8 @@ def test_pycnometer_equals_its_reference(model: ZeroSpeedModel, name: str, seed:
 
 
 def test_pycnometer_lockin_sums_do_not_drift(model: ZeroSpeedModel) -> None:
-    """60 s of lock-in (60 000 running additions and removals): still the reference."""
+    """60 s of lock-in (60 000 running additions and removals, never re-summed): still the
+    reference, which re-adds the whole window for each estimate."""
     st = replace(SETTINGS["project"], lockin_every=50)
     fast = PycnometerEstimator(model, st)
     ref = _RefPycnometer(model, st, 293.15)
@@ -385,7 +386,7 @@ def test_pycnometer_lockin_sums_do_not_drift(model: ZeroSpeedModel) -> None:
         ref.q_hist.push(q, -0.8 * q)
         pp = 2e5 + 3e4 * math.sin(OMEGA * t - 0.1) + rng.normal(0, 300.0)
         pn = 2e5 - 2.5e4 * math.sin(OMEGA * t - 0.1) + rng.normal(0, 300.0)
-        if k % 1000 == 999:  # the period-end re-summation only now and then
+        if k % 1000 == 999:
             fast.end_period()
             ref.end_period()
         worst = max(worst, _rel(fast.update(1e-3, pp, pn), ref.update(1e-3, pp, pn)))
