@@ -36,6 +36,7 @@ checks at several encoder-known positions.
 
 from __future__ import annotations
 
+import cmath
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -207,7 +208,7 @@ class PycnometerEstimator:
         self._neg_vsum = -self._vsum
         self._s = s
         self._half_stroke = model.half_stroke
-        self._w = st.lockin_omega_rad_s
+        self._njw = -1j * st.lockin_omega_rad_s
         self._lockin_on = st.lockin_omega_rad_s > 0.0
         self._lockin_every = st.lockin_every
         self._ratio = st.calibration_ratio
@@ -299,9 +300,9 @@ class PycnometerEstimator:
         self._t = t
         lock_y = self._lock_y
         if self._lockin_on:
-            # Eq. (3): slide the one-period window by this sample.
-            wt = self._w * t
-            e = complex(math.cos(wt), -math.sin(wt)) * dt
+            # Eq. (3): slide the one-period window by this sample. e^{-jωt} as cmath.exp of
+            # (0, −ωt) is (cos ωt, −sin ωt) to the bit, at half the cost of building it.
+            e = cmath.exp(self._njw * t) * dt
             zmp = mp * e
             zmn = mn * e
             zpp = dpp * e
