@@ -407,7 +407,8 @@ def _cost_us(d: Differentiator, jitter: bool) -> float:
 
 
 def test_cost_per_update() -> None:
-    """Budget 5 µs per update; measured ~0.4 (Levant), 0.3-1.5 µs (linear)."""
+    """Budget 5 µs per update; measured ~0.4 (Levant), 0.3 (linear, constant step) and
+    1.0 µs (linear, a new step every sample: its coefficients are recomputed)."""
     assert _cost_us(levant1(), jitter=True) < 5.0
     assert _cost_us(LinearDifferentiator.from_bandwidth(50.0), jitter=False) < 5.0
     assert _cost_us(LinearDifferentiator.from_bandwidth(50.0), jitter=True) < 5.0

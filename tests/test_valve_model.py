@@ -386,7 +386,9 @@ def test_round_off_decreases_in_the_table_become_flat() -> None:
 
 # --------------------------------------------------------------------------- cost
 def test_cost_per_call(iso_model: ValveModel) -> None:
-    """Budget 15 µs per inverse; measured ≈ 1.1 µs (command) and 0.8 µs (flow), 41 × 25."""
+    """Budget 15 µs per inverse; measured ≈ 1.2 µs (command) and 0.7 µs (flow) on these
+    uncorrelated inputs (41 × 25); in a check, where flows and pressures move little from
+    one sample to the next, ≈ 0.7 and 0.4 µs (``python -m bench.core_speed``)."""
     rng = np.random.default_rng(5)
     n = 5000
     ps = rng.uniform(1.2e5, 6.8e5, n).tolist()

@@ -491,7 +491,7 @@ class LinearDifferentiator:
     Notes
     -----
     Cost per :meth:`update` (CPython 3.11, ``python -m bench.core_speed``): about
-    0.3 µs at a constant step; about 1.5 µs when the step changes every sample (the
+    0.3 µs at a constant step; about 1 µs when the step changes every sample (the
     coefficients are then recomputed).
     """
 
