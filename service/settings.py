@@ -65,6 +65,7 @@ from pydantic_settings import (
 
 from .core.check import CheckConfig
 from .core.presets import preset as check_preset
+from .engine.scheduler import ScheduleRule
 from .protocol.keys import DiagKeys, PlantKeys, validate_aid, validate_prefix, validate_selector
 
 __all__ = [
@@ -350,6 +351,23 @@ class ScheduleRuleSettings(_Section):
     )
     jitter_s: float = Field(default=300.0, ge=0, description="Spread of the per-actuator phase.")
     name: str = ""
+
+    @model_validator(mode="after")
+    def _valid_rule(self) -> ScheduleRuleSettings:
+        self.to_rule()  # a rule that can never fire is an error at load, with the reason
+        return self
+
+    def to_rule(self) -> ScheduleRule:
+        """The scheduler's rule (``ValueError`` with the reason if it is not one)."""
+        return ScheduleRule(
+            match=self.match,
+            kind=self.kind,
+            every_s=self.every_h * 3600.0 if self.every_h is not None else None,
+            cron=self.cron,
+            on_appear=self.on_appear,
+            jitter_s=self.jitter_s,
+            name=self.name,
+        )
 
 
 class ScheduleSettings(_Section):

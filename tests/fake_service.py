@@ -1,43 +1,71 @@
-"""An in-memory :class:`~service.api.facade.ServiceFacade` for API tests.
+"""A scripted :class:`~service.port.ServicePort` for the REST API's tests.
 
-It behaves like the Zenoh service where the API can see it (refusals, states,
-listeners, live subscriptions) but runs nothing: a test drives each check with
-:meth:`FakeService.emit` and :meth:`FakeService.finish`. The networked service
-itself is tested through the API in ``test_api_live.py``.
+It behaves like the service where the API can see it, with the service's own types
+(:class:`~service.port.ActuatorView`, :class:`~service.port.CheckView`,
+:class:`~service.core.results.CheckResult`, :class:`~service.core.results.Health`) and
+refusals (the :mod:`service.core.errors` types), but runs no check: a test drives each
+one with :meth:`FakePort.emit` and ends it with :meth:`FakePort.finish`.
+
+The parts of the service that are not the engine are the real ones, wired the way
+:func:`~service.engine.service.build_service` wires them: the event bus, the
+:class:`~service.engine.history.History` extension (the SQLite store and the calibration
+workflow), the health policy of :mod:`service.engine.health`, and the
+:class:`~service.engine.schedule.ScheduleDriver` when the settings have rules. The fake
+is synchronous where the service is not: a call returns once the history has written
+what it caused, so a test can read it at once. The networked service behind the same
+API is tested in ``test_api_live.py``.
 """
 
 from __future__ import annotations
 
 import itertools
 import threading
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
-from service.api.facade import (
-    ActuatorNotPresent,
-    ActuatorStatus,
-    CheckAlreadyRunning,
-    CheckListener,
+from service.core.calibration import Calibration
+from service.core.check import TRACE_FIELDS
+from service.core.errors import (
+    ActuatorAbsent,
+    CheckBusy,
     CheckNotApplicable,
-    CheckStatus,
-    LatencyStats,
-    LiveSample,
-    Readiness,
-    ServiceMetrics,
+    ServiceUnavailable,
     UnknownActuator,
     UnknownCheck,
+)
+from service.core.params import ActuatorParams
+from service.core.results import CheckResult, Health, HealthStatus, iso_utc
+from service.core.types import CheckKind, Outcome
+from service.engine import health as policy
+from service.engine.events import (
+    CheckFinished,
+    CheckQueued,
+    CheckStarted,
+    EventBus,
+    HealthChanged,
+    LiveUpdate,
+)
+from service.engine.history import History
+from service.engine.schedule import ScheduleDriver
+from service.engine.scheduler import PlannedCheck
+from service.engine.store import CalibrationRecord, CheckStore
+from service.port import (
+    ActuatorView,
+    CheckView,
+    HistoryReader,
+    LiveSample,
+    PortMetrics,
+    Readiness,
     Unsubscribe,
 )
-from service.core.check import TRACE_FIELDS
-from service.core.params import ActuatorParams
+from service.settings import Settings
+
+__all__ = ["FakePort", "make_trace"]
 
 _SENSOR_FOR = {"homing": "incremental", "self_check": "absolute"}
-
-
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def make_trace(n: int = 300) -> dict[str, list[float]]:
@@ -62,23 +90,126 @@ def make_trace(n: int = 300) -> dict[str, list[float]]:
     return tr
 
 
-class FakeService:
-    """Scripted service: actuators are added by the test, checks finished by it."""
+@dataclass
+class _Actuator:
+    aid: str
+    present: bool
+    sensor_kind: str
+    health: Health
+    active_check: str | None = None
+    latest: CheckResult | None = None
+    aborts_in_a_row: int = 0
+    description: Mapping[str, Any] | None = None
 
-    def __init__(self) -> None:
-        self.calibrations: dict[str, tuple[int | None, dict[str, Any] | None]] = {}
-        self.params: dict[str, ActuatorParams] = {}
-        self._lock = threading.Lock()
-        self._actuators: dict[str, ActuatorStatus] = {}
-        self._checks: dict[str, CheckStatus] = {}
-        self._traces: dict[str, dict[str, list[float]]] = {}
-        self._subs: dict[str, list[tuple[Callable[[LiveSample], None], Callable[[Any], None]]]] = {}
-        self._listeners: list[CheckListener] = []
-        self._ids = itertools.count(1)
+
+@dataclass
+class _Check:
+    check_id: str
+    aid: str
+    kind: CheckKind
+    queued_at: datetime
+    state: str = "queued"
+    started_at: datetime | None = None
+    ended_at: datetime | None = None
+    phase: str | None = None
+    pre_health: Health | None = None
+    result: CheckResult | None = None
+    subscribers: list[tuple[Callable[[LiveSample], None], Callable[[CheckResult], None]]] = field(
+        default_factory=list
+    )
+
+
+def _iso(t: datetime | None) -> str | None:
+    return iso_utc(t) if t is not None else None
+
+
+class FakePort:
+    """A scripted service (module docstring).
+
+    Parameters
+    ----------
+    settings : Settings
+        The store path, schedule rules and instance of the pretended service.
+    with_history : bool
+        Run the :class:`History` extension (False: ``history`` is None, as while the
+        service's store cannot be opened).
+    store : CheckStore, optional
+        Given to the History (which then leaves it open when the fake closes).
+    max_running : int, optional
+        Checks running at once; more wait in the queue (default: no limit).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        with_history: bool = True,
+        store: CheckStore | None = None,
+        max_running: int | None = None,
+    ) -> None:
+        self.settings = settings
+        self.instance = settings.instance
+        self.bus = EventBus()
+        self.max_running = max_running
         self.ready = True
         self.dropped: dict[str, int] = {}
-        self.latency: LatencyStats | None = None
+        self.loop_utilisation: float | None = None
+        self.loop_cost_s_per_sample: float | None = None
+        self.loop_lateness_p99_s: float | None = None
+        self.params: dict[str, ActuatorParams] = {}
+        self.calibrations_set: dict[str, tuple[int | None, Calibration | None]] = {}
+        """What the calibration workflow put in force, per actuator (version, calibration)."""
         self.started: list[tuple[str, str]] = []
+        self._policy = policy.HealthPolicy(settings.health.maintenance_after_aborts)
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
+        self._actuators: dict[str, _Actuator] = {}
+        self._checks: dict[str, _Check] = {}
+        self._queue: deque[str] = deque()
+        self._ids = itertools.count(1)
+        self._history: History | None = None
+        self._driver: ScheduleDriver | None = None
+        if with_history:
+            self._history = History(settings, store)
+            self._history.attach(self)  # type: ignore[arg-type]  # the parts History uses
+            self._history.start()
+        planned = ScheduleDriver.from_settings(settings)
+        if planned is not None:
+            store_ = self._history.store if self._history is not None else None
+            self._driver = ScheduleDriver(
+                planned.scheduler,
+                start_check=lambda aid, kind: self.start_check(aid, kind).check_id,
+                present=lambda: [
+                    (a.aid, a.sensor_kind) for a in self.list_actuators() if a.present
+                ],
+                last_runs=store_.last_run_times if store_ is not None else None,
+                tick_s=planned.tick_s,
+            )
+            self.bus.subscribe("check_finished", self._driver.check_finished)
+            self._driver.start()
+
+    # ------------------------------------------------------------ lifetime
+    def close(self) -> None:
+        """Stop the schedule and close the history, as the service does when it stops.
+
+        Checks still running are left as they are: to the store, a crash.
+        """
+        if self._driver is not None:
+            self._driver.close()
+            self._driver = None
+        if self._history is not None:
+            self._history.close()
+            self._history = None
+
+    def __enter__(self) -> FakePort:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _flush(self) -> None:
+        if self._history is not None:
+            assert self._history.flush(10.0), "the history writer is stuck"
 
     # ------------------------------------------------------------ scripting
     def add(
@@ -86,32 +217,35 @@ class FakeService:
         aid: str,
         sensor_kind: str = "incremental",
         present: bool = True,
-        health: str = "NORMAL",
+        health: HealthStatus = "NORMAL",
         reason: str = "discovered; not checked yet",
     ) -> None:
         """Make an actuator known."""
         with self._lock:
-            self._actuators[aid] = ActuatorStatus(
-                aid=aid,
-                present=present,
-                health=health,
-                health_reason=reason,
-                sensor_kind=sensor_kind,
-            )
+            self._actuators[aid] = _Actuator(aid, present, sensor_kind, Health(health, reason))
 
     def set_present(self, aid: str, present: bool) -> None:
         with self._lock:
-            self._actuators[aid] = replace(self._actuators[aid], present=present)
+            self._actuators[aid].present = present
 
     def emit(self, check_id: str, sample: Mapping[str, Any]) -> None:
         """Publish one live sample of a running check."""
+        ev = LiveUpdate(
+            check_id,
+            self._checks[check_id].aid,
+            float(sample["t"]),
+            float(sample["y_hat"]),
+            float(sample["criterion"]),
+            float(sample["force_n"]),
+            float(sample["p_t"]),
+            str(sample.get("phase", "excite")),
+        )
         with self._lock:
-            subs = list(self._subs.get(check_id, []))
-            self._checks[check_id] = replace(
-                self._checks[check_id], phase=str(sample.get("phase", "excite"))
-            )
+            self._checks[check_id].phase = ev.phase
+            subs = list(self._checks[check_id].subscribers)
+        self.bus.publish(ev)
         for on_sample, _ in subs:
-            on_sample(dict(sample))
+            on_sample(ev.to_json())
 
     def finish(
         self,
@@ -119,166 +253,285 @@ class FakeService:
         outcome: str = "ok",
         reason: str = "",
         trace: dict[str, list[float]] | None = None,
+        drove: bool = True,
         **fields: Any,
-    ) -> dict[str, Any]:
-        """End a check: result to the listeners and subscribers; health updated."""
+    ) -> CheckResult:
+        """End a running check: its result to the bus (history, schedule) and subscribers.
+
+        Health follows :func:`service.engine.health.after_check`.
+        """
         with self._lock:
             chk = self._checks[check_id]
+            assert chk.state == "running", chk
             a = self._actuators[chk.aid]
         tr = trace if trace is not None else (make_trace() if outcome != "aborted" else {})
         homing = chk.kind == "homing"
-        result: dict[str, Any] = {
-            "check_id": check_id,
-            "aid": chk.aid,
-            "kind": chk.kind,
-            "outcome": outcome,
-            "reason": reason,
-            "y_hat_m": -0.00993 if outcome != "aborted" else None,
-            "uncertainty_m": 1.95e-4 if outcome != "aborted" else None,
-            "sensor_kind": a.sensor_kind,
-            "sensor_value_m": -0.0173,
-            "offset_m": 0.00737 if homing and outcome == "ok" else None,
-            "residual_m": None if homing else (0.0021 if outcome == "fault" else 1e-5),
-            "max_abs_force_n": 36.9,
-            "max_displacement_m": 0.0,
-            "duration_s": 3.13,
-            "started_at": chk.started_at,
-            "ended_at": _now(),
-            "counters": {"samples": len(tr.get("t", []))},
-        }
-        result.update(fields)
-        health = {"ok": "NORMAL", "fault": "FAILURE"}.get(outcome, a.health)
+        ended = datetime.now(UTC)
+        result = CheckResult(
+            check_id=check_id,
+            aid=chk.aid,
+            kind=chk.kind,
+            outcome=Outcome(outcome),
+            reason=reason,
+            y_hat_m=-0.00993 if outcome != "aborted" else None,
+            uncertainty_m=1.95e-4 if outcome != "aborted" else None,
+            sensor_kind=a.sensor_kind,
+            sensor_value_m=-0.0173,
+            offset_m=0.00737 if homing and outcome == "ok" else None,
+            residual_m=None if homing else (0.0021 if outcome == "fault" else 1e-5),
+            max_abs_force_n=36.9,
+            max_displacement_m=0.0,
+            duration_s=3.13,
+            started_at=iso_utc(chk.started_at or chk.queued_at),
+            ended_at=iso_utc(ended),
+            service=self.instance,
+            counters={"samples": len(tr.get("t", []))},
+        )
+        if fields:
+            result = replace(result, **fields)
         with self._lock:
-            self._checks[check_id] = replace(
-                chk, state="finished", ended_at=result["ended_at"], result=result, phase=None
+            health, a.aborts_in_a_row = policy.after_check(
+                chk.pre_health or a.health,
+                result,
+                a.aborts_in_a_row,
+                drove=drove,
+                interrupted=False,
+                policy=self._policy,
             )
-            self._traces[check_id] = tr
-            self._actuators[chk.aid] = replace(
-                a,
-                active_check_id=None,
-                last_result=result,
-                health=health,
-                health_reason=reason or "check passed",
-            )
-            subs = self._subs.pop(check_id, [])
-            listeners = list(self._listeners)
-        for listener in listeners:
-            listener.check_finished(result, tr or None)
+            a.health, a.latest, a.active_check = health, result, None
+            chk.state, chk.ended_at, chk.result, chk.phase = "finished", ended, result, None
+            subs, chk.subscribers = chk.subscribers, []
+        self.bus.publish(CheckFinished(result, tr))
+        self.bus.publish(HealthChanged(chk.aid, health))
         for _, on_end in subs:
             on_end(result)
+        self._pump()
+        self._flush()
         return result
 
     def forget(self, check_id: str) -> None:
         """Drop a finished check from memory (the API must then use the store)."""
         with self._lock:
             self._checks.pop(check_id, None)
-            self._traces.pop(check_id, None)
 
-    # --------------------------------------------------------------- facade
-    def list_actuators(self) -> Sequence[ActuatorStatus]:
+    def subscribers(self, check_id: str) -> int:
         with self._lock:
-            return list(self._actuators.values())
+            chk = self._checks.get(check_id)
+            return len(chk.subscribers) if chk is not None else 0
 
-    def get_actuator(self, aid: str) -> ActuatorStatus:
+    def wait_subscribers(self, check_id: str, n: int, timeout_s: float) -> bool:
+        """Wait until ``check_id`` has ``n`` live subscribers."""
+        with self._changed:
+            return self._changed.wait_for(lambda: self.subscribers(check_id) >= n, timeout_s)
+
+    def wait_started(self, n: int, timeout_s: float) -> bool:
+        """Wait until ``n`` checks have been started (by anyone, e.g. the schedule)."""
+        done = threading.Event()
+
+        def on_started(_: CheckStarted) -> None:
+            if len(self.started) >= n:
+                done.set()
+
+        un = self.bus.subscribe("check_started", on_started)
+        try:
+            return len(self.started) >= n or done.wait(timeout_s)
+        finally:
+            un()
+
+    # ---------------------------------------- what History and the schedule call
+    def set_calibration(self, aid: str, version: int | None, cal: Calibration | None) -> None:
+        with self._lock:
+            self.calibrations_set[aid] = (version, cal)
+
+    def actuator_params(self, aid: str) -> ActuatorParams | None:
+        return self.params.get(aid)
+
+    # ----------------------------------------------------------- the engine
+    def _pump(self) -> None:
+        started: list[_Check] = []
+        with self._lock:
+            while self._queue:
+                running = sum(1 for c in self._checks.values() if c.state == "running")
+                if self.max_running is not None and running >= self.max_running:
+                    break
+                chk = self._checks[self._queue.popleft()]
+                a = self._actuators[chk.aid]
+                chk.state, chk.started_at, chk.phase = "running", datetime.now(UTC), "baseline"
+                chk.pre_health = a.health
+                # the fake drives the valves at once
+                a.health = policy.running(chk.kind, chk.check_id)
+                self.started.append((chk.aid, chk.kind))
+                started.append(chk)
+            queued = [(self._checks[c], i) for i, c in enumerate(self._queue)]
+        for chk in started:
+            assert chk.started_at is not None
+            self.bus.publish(
+                CheckStarted(chk.check_id, chk.aid, chk.kind, iso_utc(chk.started_at))
+            )
+            self.bus.publish(HealthChanged(chk.aid, self._actuators[chk.aid].health))
+        if started:
+            for chk, pos in queued:
+                self.bus.publish(
+                    CheckQueued(chk.check_id, chk.aid, chk.kind, iso_utc(chk.queued_at), pos)
+                )
+
+    def _view(self, chk: _Check) -> CheckView:
+        pos = list(self._queue).index(chk.check_id) if chk.state == "queued" else None
+        return CheckView(
+            check_id=chk.check_id,
+            aid=chk.aid,
+            kind=chk.kind,
+            state="queued" if chk.state == "queued" else (
+                "running" if chk.state == "running" else "finished"
+            ),
+            queued_at=iso_utc(chk.queued_at),
+            started_at=_iso(chk.started_at),
+            ended_at=_iso(chk.ended_at),
+            phase=chk.phase,
+            position=pos,
+            result=chk.result,
+        )
+
+    # ---------------------------------------------------------- ServicePort
+    def list_actuators(self) -> Sequence[ActuatorView]:
+        with self._lock:
+            return [self._actuator_view(a) for a in self._actuators.values()]
+
+    def _actuator_view(self, a: _Actuator) -> ActuatorView:
+        return ActuatorView(
+            aid=a.aid,
+            present=a.present,
+            health=a.health,
+            sensor_kind=a.sensor_kind,
+            active_check_id=a.active_check,
+            last_result=a.latest,
+            description=a.description,
+            service=self.instance,
+        )
+
+    def get_actuator(self, aid: str) -> ActuatorView:
         with self._lock:
             a = self._actuators.get(aid)
-        if a is None:
-            raise UnknownActuator(f"no actuator {aid!r} has been seen", aid=aid)
-        return a
+            if a is None:
+                raise UnknownActuator(f"no actuator {aid!r} has been seen", aid=aid)
+            return self._actuator_view(a)
 
-    def start_check(self, aid: str, kind: str) -> str:
-        a = self.get_actuator(aid)
-        if not a.present:
-            raise ActuatorNotPresent(f"actuator {aid!r} is not present", aid=aid)
-        if a.active_check_id is not None:
-            raise CheckAlreadyRunning(
-                f"check {a.active_check_id} is already running on {aid!r}",
-                aid=aid,
-                check_id=a.active_check_id,
-            )
-        if a.sensor_kind != _SENSOR_FOR.get(kind):
-            raise CheckNotApplicable(
-                f"{kind} needs an {_SENSOR_FOR.get(kind)} sensor", code="wrong_sensor", aid=aid
-            )
-        check_id = f"chk{next(self._ids):04d}"
-        status = CheckStatus(check_id, aid, kind, "running", _now(), phase="baseline")
+    def start_check(self, aid: str, kind: str) -> CheckView:
+        if kind not in _SENSOR_FOR:
+            raise CheckNotApplicable(f"kind must be homing or self_check: {kind!r}",
+                                     code="bad_kind")  # fmt: skip
         with self._lock:
-            self._checks[check_id] = status
-            self._actuators[aid] = replace(
-                a, active_check_id=check_id, health="CHECK_FUNCTION", health_reason="running"
-            )
-            listeners = list(self._listeners)
-            self.started.append((aid, kind))
-        for listener in listeners:
-            listener.check_started(status)
-        return check_id
+            a = self._actuators.get(aid)
+            if a is None:
+                raise UnknownActuator(f"no actuator {aid!r} has been seen", aid=aid)
+            if not a.present:
+                raise ActuatorAbsent(f"actuator {aid!r} is not present", aid=aid)
+            if a.active_check is not None:
+                raise CheckBusy(
+                    f"check {a.active_check} is already queued or running on {aid!r}",
+                    aid=aid,
+                    check_id=a.active_check,
+                )
+            if a.sensor_kind != _SENSOR_FOR[kind]:
+                raise CheckNotApplicable(
+                    f"{kind} needs an {_SENSOR_FOR[kind]} position sensor", code="wrong_sensor",
+                    aid=aid,
+                )  # fmt: skip
+            if len(self._queue) >= self.settings.engine.max_queued:
+                raise ServiceUnavailable("the queue is full", code="queue_full")
+            ck: CheckKind = "homing" if kind == "homing" else "self_check"
+            chk = _Check(f"chk{next(self._ids):04d}", aid, ck, datetime.now(UTC))
+            self._checks[chk.check_id] = chk
+            a.active_check = chk.check_id
+            self._queue.append(chk.check_id)
+            pos = len(self._queue) - 1
+        self.bus.publish(CheckQueued(chk.check_id, aid, ck, iso_utc(chk.queued_at), pos))
+        self._pump()
+        self._flush()
+        with self._lock:
+            return self._view(chk)
 
-    def get_check(self, check_id: str) -> CheckStatus | None:
+    def get_check(self, check_id: str) -> CheckView | None:
         with self._lock:
-            return self._checks.get(check_id)
+            chk = self._checks.get(check_id)
+            return self._view(chk) if chk is not None else None
 
-    def get_trace(self, check_id: str) -> Mapping[str, Sequence[float]] | None:
+    def queue(self) -> Sequence[CheckView]:
         with self._lock:
-            return self._traces.get(check_id)
+            return [self._view(self._checks[c]) for c in self._queue]
 
     def subscribe_live(
         self,
         check_id: str,
         on_sample: Callable[[LiveSample], None],
-        on_end: Callable[[Mapping[str, Any]], None],
+        on_end: Callable[[CheckResult], None],
     ) -> Unsubscribe:
+        entry = (on_sample, on_end)
         with self._lock:
             chk = self._checks.get(check_id)
             if chk is None:
-                raise UnknownCheck(f"no check {check_id!r}")
-            if chk.state == "finished":
-                result = chk.result
-                entry = None
-            else:
-                entry = (on_sample, on_end)
-                self._subs.setdefault(check_id, []).append(entry)
-                result = None
-        if entry is None:
-            assert result is not None
+                raise UnknownCheck(f"no check {check_id!r} is held")
+            result = chk.result
+            if result is None:
+                chk.subscribers.append(entry)
+                self._changed.notify_all()
+        if result is not None:
             on_end(result)
 
         def unsubscribe() -> None:
             with self._lock:
-                if entry is not None and entry in self._subs.get(check_id, []):
-                    self._subs[check_id].remove(entry)
+                c = self._checks.get(check_id)
+                if c is not None and entry in c.subscribers:
+                    c.subscribers.remove(entry)
 
         return unsubscribe
 
-    def subscribers(self, check_id: str) -> int:
-        with self._lock:
-            return len(self._subs.get(check_id, []))
-
-    def set_calibration(
-        self, aid: str, version: int | None, data: Mapping[str, Any] | None
-    ) -> None:
-        self.calibrations[aid] = (version, dict(data) if data is not None else None)
-
-    def actuator_params(self, aid: str) -> ActuatorParams | None:
-        if aid not in self.params:
-            return None
-        return self.params[aid]
-
     def readiness(self) -> Readiness:
         if self.ready:
-            return Readiness(True, (), {"session": "open"})
+            return Readiness(True, (), {"session": "open", "instance": self.instance})
         return Readiness(False, ("zenoh session closed",), {"session": "closed"})
 
-    def metrics(self) -> ServiceMetrics:
+    def metrics(self) -> PortMetrics:
+        h = self._history
+        finished, unrecorded = h.counts() if h is not None else ({}, 0)
         with self._lock:
-            active = sum(1 for c in self._checks.values() if c.state != "finished")
-            present = sum(1 for a in self._actuators.values() if a.present)
-        return ServiceMetrics(
-            active_checks=active,
-            dropped_payloads=dict(self.dropped),
-            loop_latency=self.latency,
-            actuators_present=present,
+            return PortMetrics(
+                active_checks=sum(1 for c in self._checks.values() if c.state == "running"),
+                queued_checks=len(self._queue),
+                actuators_present=sum(1 for a in self._actuators.values() if a.present),
+                finished=finished,
+                unrecorded=unrecorded,
+                dropped_payloads=dict(self.dropped),
+                loop_utilisation=self.loop_utilisation,
+                loop_cost_s_per_sample=self.loop_cost_s_per_sample,
+                loop_lateness_p99_s=self.loop_lateness_p99_s,
+            )
+
+    @property
+    def history(self) -> HistoryReader | None:
+        return self._history.store if self._history is not None else None
+
+    def _require_history(self) -> History:
+        if self._history is None:
+            raise ServiceUnavailable("the service keeps no history", code="store_unavailable")
+        return self._history
+
+    def calibrations(self, aid: str) -> list[CalibrationRecord]:
+        return self._require_history().calibrations(aid)
+
+    def fit_calibration(
+        self,
+        aid: str,
+        check_ids: Sequence[str],
+        reference_m: float | None = None,
+        fit_dead_volume: bool | None = None,
+    ) -> CalibrationRecord:
+        return self._require_history().fit_calibration(
+            aid, check_ids, reference_m, fit_dead_volume
         )
 
-    def add_listener(self, listener: CheckListener) -> None:
-        with self._lock:
-            self._listeners.append(listener)
+    def revert_calibration(self, aid: str) -> CalibrationRecord:
+        return self._require_history().revert_calibration(aid)
+
+    def schedule_plan(self) -> list[PlannedCheck] | None:
+        return self._driver.plan() if self._driver is not None else None

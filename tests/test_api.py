@@ -1,13 +1,14 @@
-"""The REST API against an in-memory service: every endpoint, status and error body.
+"""The REST API against a scripted service port: every endpoint, status and error body.
 
-The networked service behind the same API is exercised in ``test_api_live.py``.
+The port (:class:`tests.fake_service.FakePort`) runs the service's real history, health
+policy and schedule driver, but no check; the networked service behind the same API is
+exercised in ``test_api_live.py``.
 """
 
 from __future__ import annotations
 
 import json
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -16,32 +17,29 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api import create_app
-from service.api.background import Recorder, ScheduleDriver
-from service.api.facade import LatencyStats, ServiceFacade
-from service.scheduler import Scheduler, ScheduleRule
-from service.settings import ScheduleRuleSettings, StandstillSettings
-from service.store import STOPPED_REASON, CheckStore
+from service.api.metrics import render_metrics
+from service.engine.store import STOPPED_REASON, CheckStore
+from service.port import PortMetrics, ServicePort
+from service.settings import Settings
 
-from .fake_service import FakeService, make_trace
+from .fake_service import FakePort, make_trace
 
 WRITE = "w-token-0123456789"
 READ = "r-token-0123456789"
 AUTH = {"Authorization": f"Bearer {WRITE}"}
 
 
-def settings(tmp_path: Path, **kw: Any) -> StandstillSettings:
-    base: dict[str, Any] = {
-        "db_path": tmp_path / "checks.sqlite3",
-        "tokens": [WRITE],
-        "read_tokens": [READ],
-    }
-    base.update(kw)
-    return StandstillSettings(**base)
+def settings(tmp_path: Path, **sections: Any) -> Settings:
+    """The API tests' settings: a store under ``tmp_path``, a write and a read token."""
+    base = Settings(
+        instance="fake-1",
+        store={"path": tmp_path / "checks.sqlite3"},
+        http={"tokens": [WRITE], "read_tokens": [READ]},
+    )
+    return base.with_changes(**sections) if sections else base
 
 
-@pytest.fixture
-def fake() -> FakeService:
-    f = FakeService()
+def populate(f: FakePort) -> FakePort:
     f.add("press-7", "incremental")
     f.add("press-8", "absolute")
     f.add("press-9", "absolute", present=False, health="NORMAL", reason="gone")
@@ -49,8 +47,14 @@ def fake() -> FakeService:
 
 
 @pytest.fixture
-def client(tmp_path: Path, fake: FakeService) -> Iterator[TestClient]:
-    app = create_app(settings(tmp_path), fake)
+def fake(tmp_path: Path) -> Iterator[FakePort]:
+    with FakePort(settings(tmp_path)) as f:
+        yield populate(f)
+
+
+@pytest.fixture
+def client(fake: FakePort) -> Iterator[TestClient]:
+    app = create_app(fake.settings, fake)
     with TestClient(app) as c:
         yield c
 
@@ -73,12 +77,12 @@ def start(client: TestClient, aid: str = "press-7", kind: str = "homing") -> str
     return cid
 
 
-def test_the_facade_fake_satisfies_the_protocol(fake: FakeService) -> None:
-    assert isinstance(fake, ServiceFacade)
+def test_the_fake_satisfies_the_port_protocol(fake: FakePort) -> None:
+    assert isinstance(fake, ServicePort)
 
 
 # ------------------------------------------------------------------ system
-def test_liveness_readiness(client: TestClient, fake: FakeService) -> None:
+def test_liveness_readiness(client: TestClient, fake: FakePort) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
     r = client.get("/readyz")
     assert r.status_code == 200 and r.json()["ready"] is True
@@ -90,6 +94,8 @@ def test_liveness_readiness(client: TestClient, fake: FakeService) -> None:
         "reasons": ["zenoh session closed"],
         "details": {"session": "closed"},
     }
+    fake.ready = True
+    assert client.get("/readyz").json()["details"] == {"session": "open", "instance": "fake-1"}
 
 
 def test_unknown_route_and_method_have_the_error_body(client: TestClient) -> None:
@@ -149,7 +155,7 @@ def test_dashboard_is_served(client: TestClient) -> None:
 
 
 # --------------------------------------------------------------- actuators
-def test_list_and_get_actuators(client: TestClient, fake: FakeService) -> None:
+def test_list_and_get_actuators(client: TestClient, fake: FakePort) -> None:
     r = client.get("/api/v1/actuators")
     assert r.status_code == 200
     body = r.json()
@@ -189,7 +195,7 @@ def test_list_and_get_actuators(client: TestClient, fake: FakeService) -> None:
     ],
 )
 def test_ne107_colours(
-    client: TestClient, fake: FakeService, health: str, letter: str, colour: str
+    client: TestClient, fake: FakePort, health: str, letter: str, colour: str
 ) -> None:
     fake.add("x", health=health, reason="because")
     h = client.get("/api/v1/actuators/x/health").json()
@@ -197,25 +203,29 @@ def test_ne107_colours(
     assert h["ne107"]["letter"] == letter and h["ne107"]["colour"] == colour
 
 
-def test_unknown_health_name_is_reported_as_failure(client: TestClient, fake: FakeService) -> None:
-    fake.add("x", health="WEIRD")
+def test_unknown_health_name_is_reported_as_failure(client: TestClient, fake: FakePort) -> None:
+    fake.add("x", health="WEIRD")  # type: ignore[arg-type]  # a newer service's name
     h = client.get("/api/v1/actuators/x/health").json()
     assert h["status"] == "FAILURE" and "WEIRD" in h["reason"]
 
 
 # ------------------------------------------------------------ start checks
-def test_start_check_202_location_and_state(client: TestClient, fake: FakeService) -> None:
+def test_start_check_202_location_and_state(client: TestClient, fake: FakePort) -> None:
     r = client.post("/api/v1/actuators/press-7/checks", json={"kind": "homing"}, headers=AUTH)
     assert r.status_code == 202
     body = r.json()
     cid = body["check_id"]
-    assert body["state"] == "queued" and body["aid"] == "press-7" and body["kind"] == "homing"
+    # room in the engine: it runs at once, so it has no place in the queue
+    assert body["state"] == "running" and body["position"] is None
+    assert body["aid"] == "press-7" and body["kind"] == "homing"
     assert r.headers["location"] == f"/api/v1/checks/{cid}" == body["url"]
     assert body["links"]["live"] == f"/api/v1/checks/{cid}/live"
     chk = client.get(f"/api/v1/checks/{cid}").json()
     assert chk["state"] == "running" and chk["phase"] == "baseline" and chk["result"] is None
+    assert chk["position"] is None and chk["queued_at"] <= chk["started_at"]
     a = client.get("/api/v1/actuators/press-7").json()
     assert a["active_check_id"] == cid and a["health"]["status"] == "CHECK_FUNCTION"
+    assert a["health"]["check_id"] == cid
     # Recorded as running in the history at once.
     page = client.get("/api/v1/actuators/press-7/checks", params={"outcome": "running"}).json()
     assert [c["check_id"] for c in page["items"]] == [cid]
@@ -231,9 +241,50 @@ def test_start_check_202_location_and_state(client: TestClient, fake: FakeServic
     assert chk["state"] == "finished" and chk["outcome"] == "ok"
     assert chk["result"]["offset_m"] == pytest.approx(0.00737)
     assert chk["trace_points"] == 300
+    h = client.get("/api/v1/actuators/press-7/health").json()
+    assert h["status"] == "NORMAL" and h["check_id"] == cid and "+7.370 mm" in h["reason"]
 
 
-def test_start_check_refusals(client: TestClient, fake: FakeService) -> None:
+def test_checks_wait_in_the_queue_with_their_position(tmp_path: Path) -> None:
+    s = settings(tmp_path, engine={"max_queued": 2})
+    with FakePort(s, max_running=1) as fake, TestClient(create_app(s, fake)) as c:
+        fake.add("a-1", "incremental")
+        fake.add("a-2", "absolute")
+        fake.add("a-3", "incremental")
+        fake.add("a-4", "incremental")
+        first = start(c, "a-1", "homing")
+        r = c.post("/api/v1/actuators/a-2/checks", json={"kind": "self_check"}, headers=AUTH)
+        assert r.status_code == 202 and r.json()["state"] == "queued"
+        assert r.json()["position"] == 0
+        second = r.json()["check_id"]
+        third = c.post("/api/v1/actuators/a-3/checks", json={"kind": "homing"}, headers=AUTH)
+        assert third.json()["state"] == "queued" and third.json()["position"] == 1
+        # the queue holds two: a fourth is refused, and says why
+        err = assert_error(
+            c.post("/api/v1/actuators/a-4/checks", json={"kind": "homing"}, headers=AUTH),
+            503,
+            "queue_full",
+        )
+        assert err["message"]
+        # a queued check is busy too: its actuator takes no second one
+        assert_error(
+            c.post("/api/v1/actuators/a-2/checks", json={"kind": "self_check"}, headers=AUTH),
+            409,
+            "check_already_running",
+        )
+        chk = c.get(f"/api/v1/checks/{second}").json()
+        assert chk["state"] == "queued" and chk["position"] == 0 and chk["result"] is None
+        assert c.get("/api/v1/actuators/a-2").json()["active_check_id"] == second
+        assert "standstill_queued_checks 2" in c.get("/metrics").text
+        fake.finish(first)  # room: the first in the queue runs, the other moves up
+        assert c.get(f"/api/v1/checks/{second}").json()["state"] == "running"
+        chk3 = c.get(f"/api/v1/checks/{third.json()['check_id']}").json()
+        assert chk3["state"] == "queued" and chk3["position"] == 0
+        assert "standstill_queued_checks 1" in c.get("/metrics").text
+        assert fake.started == [("a-1", "homing"), ("a-2", "self_check")]
+
+
+def test_start_check_refusals(client: TestClient, fake: FakePort) -> None:
     url = "/api/v1/actuators/{}/checks"
     r = client.post(url.format("press-9"), json={"kind": "self_check"}, headers=AUTH)
     err = assert_error(r, 503, "actuator_not_present")
@@ -261,7 +312,7 @@ def test_start_check_refusals(client: TestClient, fake: FakeService) -> None:
     assert fake.started == []
 
 
-def test_auth_refusals(client: TestClient, fake: FakeService) -> None:
+def test_auth_refusals(client: TestClient, fake: FakePort) -> None:
     url = "/api/v1/actuators/press-7/checks"
     body = {"kind": "homing"}
     r = client.post(url, json=body)
@@ -289,15 +340,15 @@ def test_auth_refusals(client: TestClient, fake: FakeService) -> None:
     assert client.get("/api/v1/actuators").status_code == 200
 
 
-def test_writes_disabled_without_tokens(tmp_path: Path, fake: FakeService) -> None:
-    app = create_app(settings(tmp_path, tokens=[], read_tokens=[]), fake)
+def test_writes_disabled_without_tokens(tmp_path: Path, fake: FakePort) -> None:
+    app = create_app(settings(tmp_path, http={"tokens": [], "read_tokens": []}), fake)
     with TestClient(app) as c:
         r = c.post("/api/v1/actuators/press-7/checks", json={"kind": "homing"}, headers=AUTH)
         assert_error(r, 403, "writes_disabled")
 
 
-def test_read_auth(tmp_path: Path, fake: FakeService) -> None:
-    app = create_app(settings(tmp_path, read_auth=True), fake)
+def test_read_auth(tmp_path: Path, fake: FakePort) -> None:
+    app = create_app(settings(tmp_path, http={"read_auth": True}), fake)
     with TestClient(app) as c:
         for path in ("/api/v1/actuators", "/api/v1/checks", "/api/v1/schedule", "/metrics"):
             assert_error(c.get(path), 401, "auth_required")
@@ -310,10 +361,11 @@ def test_read_auth(tmp_path: Path, fake: FakeService) -> None:
         assert c.get("/").status_code == 200  # the page itself asks for the token
 
 
-def test_token_file_and_rotation(tmp_path: Path, fake: FakeService) -> None:
+def test_token_file_and_rotation(tmp_path: Path, fake: FakePort) -> None:
     tf = tmp_path / "tokens"
     tf.write_text("# operators\nfile-write-1\nread:file-read-1\n\n")
-    app = create_app(settings(tmp_path, tokens=[], read_tokens=[], token_file=tf), fake)
+    s = settings(tmp_path, http={"tokens": [], "read_tokens": [], "token_file": tf})
+    app = create_app(s, fake)
     with TestClient(app) as c:
         url = "/api/v1/actuators/press-7/checks"
         ok = c.post(url, json={"kind": "homing"}, headers={"Authorization": "Bearer file-write-1"})
@@ -341,14 +393,18 @@ def test_token_file_and_rotation(tmp_path: Path, fake: FakeService) -> None:
 
 
 # ------------------------------------------------------------------ checks
-def test_check_resources(client: TestClient, fake: FakeService) -> None:
+def test_check_resources(client: TestClient, fake: FakePort) -> None:
     cid = start(client)
     assert_error(client.get(f"/api/v1/checks/{cid}/report.png"), 409, "check_not_finished")
     fake.finish(cid)
+    # The service keeps results in memory and traces in its history only.
     tr = client.get(f"/api/v1/checks/{cid}/trace").json()
-    assert tr["source"] == "memory" and tr["points"] == 300
+    assert tr["source"] == "store" and tr["points"] == 300
     assert tr["fields"][:3] == ["t", "p_p", "p_n"]
     assert tr["trace"]["criterion_n"][0] is None  # NaN → null
+    truth = make_trace()
+    assert tr["trace"]["p_p"] == pytest.approx(truth["p_p"])
+    assert tr["trace"]["y_hat"] == pytest.approx(truth["y_hat"])
     csv = client.get(f"/api/v1/checks/{cid}/trace.csv")
     assert csv.status_code == 200 and csv.headers["content-type"].startswith("text/csv")
     assert f'filename="check-{cid}.csv"' in csv.headers["content-disposition"]
@@ -371,7 +427,7 @@ def test_check_resources(client: TestClient, fake: FakeService) -> None:
     assert_error(client.get("/api/v1/checks/bad%24id"), 422, "validation_error")
 
 
-def test_aborted_check_without_trace(client: TestClient, fake: FakeService) -> None:
+def test_aborted_check_without_trace(client: TestClient, fake: FakePort) -> None:
     cid = start(client, "press-8", "self_check")
     fake.finish(cid, "aborted", "window not granted within 5.0 s")
     chk = client.get(f"/api/v1/checks/{cid}").json()
@@ -380,25 +436,33 @@ def test_aborted_check_without_trace(client: TestClient, fake: FakeService) -> N
         assert_error(client.get(f"/api/v1/checks/{cid}{suffix}"), 404, "no_trace")
 
 
-def test_long_trace_is_downsampled_in_the_store(client: TestClient, fake: FakeService) -> None:
+def test_long_trace_is_downsampled_in_the_store(client: TestClient, fake: FakePort) -> None:
     cid = start(client)
-    fake.finish(cid, trace=make_trace(9000))
-    mem = client.get(f"/api/v1/checks/{cid}/trace").json()
-    assert mem["source"] == "memory" and 1000 < mem["points"] <= 2000
-    assert (
-        client.get(f"/api/v1/checks/{cid}/trace", params={"max_points": 0}).json()["points"] == 9000
-    )
+    full = make_trace(9000)
+    fake.finish(cid, trace=full)
+    limit = fake.settings.store.trace_max_points
+    stored = client.get(f"/api/v1/checks/{cid}").json()["trace_points"]
+    assert 1000 < stored <= limit
+    tr = client.get(f"/api/v1/checks/{cid}/trace").json()
+    assert tr["source"] == "store" and tr["points"] == stored
+    # downsampling keeps each column's extrema and the time span
+    assert min(tr["trace"]["y_hat"]) == pytest.approx(min(full["y_hat"]))
+    assert max(tr["trace"]["p_p"]) == pytest.approx(max(full["p_p"]))
+    assert tr["trace"]["t"][0] == full["t"][0] and tr["trace"]["t"][-1] == full["t"][-1]
+    assert tr["trace"]["t"] == sorted(tr["trace"]["t"])
+    every = client.get(f"/api/v1/checks/{cid}/trace", params={"max_points": 0}).json()
+    assert every["points"] == stored  # every stored row
     small = client.get(f"/api/v1/checks/{cid}/trace", params={"max_points": 100}).json()
     assert 50 <= small["points"] <= 100
-    assert len(client.get(f"/api/v1/checks/{cid}/trace.csv").text.splitlines()) == 9001
+    assert len(client.get(f"/api/v1/checks/{cid}/trace.csv").text.splitlines()) == stored + 1
     assert_error(
         client.get(f"/api/v1/checks/{cid}/trace", params={"max_points": -1}),
         422,
         "validation_error",
     )
     fake.forget(cid)
-    tr = client.get(f"/api/v1/checks/{cid}/trace").json()
-    assert tr["source"] == "store" and 1000 < tr["points"] <= 2000
+    again = client.get(f"/api/v1/checks/{cid}/trace").json()
+    assert again["source"] == "store" and again["points"] == stored
 
 
 def _read_sse(resp: Any) -> list[tuple[str, Any]]:
@@ -413,13 +477,11 @@ def _read_sse(resp: Any) -> list[tuple[str, Any]]:
     return events
 
 
-def test_live_stream(client: TestClient, fake: FakeService) -> None:
+def test_live_stream(client: TestClient, fake: FakePort) -> None:
     cid = start(client)
 
     def drive() -> None:
-        deadline = time.monotonic() + 5
-        while fake.subscribers(cid) == 0 and time.monotonic() < deadline:
-            time.sleep(0.005)
+        assert fake.wait_subscribers(cid, 1, 10.0)
         for i in range(20):
             fake.emit(
                 cid,
@@ -433,7 +495,6 @@ def test_live_stream(client: TestClient, fake: FakeService) -> None:
                     "phase": "excite",
                 },
             )
-            time.sleep(0.002)
         fake.finish(cid)
 
     th = threading.Thread(target=drive)
@@ -448,18 +509,27 @@ def test_live_stream(client: TestClient, fake: FakeService) -> None:
     assert events[0][1]["check_id"] == cid and events[0][1]["state"] == "running"
     samples = [s for e, d in events if e == "samples" for s in d]
     assert [s["t"] for s in samples] == pytest.approx([10 + i * 0.02 for i in range(20)])
+    assert [s["y_hat"] for s in samples] == pytest.approx([-0.001 * i for i in range(20)])
     assert samples[0]["criterion"] is None
+    assert {s["phase"] for s in samples} == {"excite"}
     assert events[-1][1]["outcome"] == "ok" and events[-1][1]["check_id"] == cid
+    assert events[-1][1]["offset_m"] == pytest.approx(0.00737)
     assert fake.subscribers(cid) == 0
     # A finished check: status and result at once.
     with client.stream("GET", f"/api/v1/checks/{cid}/live") as resp:
         done = _read_sse(resp)
     assert [e for e, _ in done] == ["status", "result"]
     assert done[1][1]["outcome"] == "ok"
+    # Once the service has forgotten it, from the history.
+    fake.forget(cid)
+    with client.stream("GET", f"/api/v1/checks/{cid}/live") as resp:
+        stored = _read_sse(resp)
+    assert [e for e, _ in stored] == ["status", "result"]
+    assert stored[1][1]["check_id"] == cid and stored[1][1]["outcome"] == "ok"
 
 
 # ------------------------------------------------------------------ history
-def test_history_latest_and_offset(client: TestClient, fake: FakeService) -> None:
+def test_history_latest_and_offset(client: TestClient, fake: FakePort) -> None:
     assert_error(client.get("/api/v1/actuators/press-7/offset"), 404, "no_offset")
     assert_error(client.get("/api/v1/actuators/press-7/result/latest"), 404, "no_result")
     ids = []
@@ -533,15 +603,15 @@ def test_history_latest_and_offset(client: TestClient, fake: FakeService) -> Non
 
 def test_persistence_across_a_restart(tmp_path: Path) -> None:
     s = settings(tmp_path)
-    f1 = FakeService()
+    f1 = FakePort(s)
     f1.add("press-7")
     with TestClient(create_app(s, f1)) as c:
         done = start(c)
         f1.finish(done)
         left = start(c)  # the service dies with this one running
-    # Lifespan ended cleanly, but the running check was never finished: a crash.
-    f2 = FakeService()  # a new process: the service has not seen press-7 yet
-    with TestClient(create_app(s, f2)) as c:
+    f1.close()  # the history closed cleanly, but the running check never finished: a crash
+    with FakePort(s) as f2, TestClient(create_app(s, f2)) as c:
+        # a new process: the service has not seen press-7 yet
         chk = c.get(f"/api/v1/checks/{left}").json()
         assert chk["state"] == "finished" and chk["outcome"] == "aborted"
         assert chk["reason"] == STOPPED_REASON
@@ -557,20 +627,30 @@ def test_persistence_across_a_restart(tmp_path: Path) -> None:
         assert c.get("/api/v1/actuators").json()["count"] == 1
         assert c.get("/api/v1/actuators/press-7/checks").json()["total"] == 2
         assert c.get("/api/v1/actuators/press-7/offset").json()["check_id"] == done
+        assert_error(
+            c.post("/api/v1/actuators/press-7/checks", json={"kind": "homing"}, headers=AUTH),
+            404,
+            "actuator_not_found",
+        )
 
 
-def test_injected_store_is_left_open(tmp_path: Path, fake: FakeService) -> None:
+def test_injected_store_is_left_open(tmp_path: Path) -> None:
     store = CheckStore(tmp_path / "x.sqlite3")
-    with TestClient(create_app(settings(tmp_path), fake, store=store)) as c:
+    s = settings(tmp_path)
+    with FakePort(s, store=store) as fake, TestClient(create_app(s, fake)) as c:
+        fake.add("press-7")
         fake.finish(start(c))
-    assert store.history().total == 1  # still open after the app stopped
+    assert store.history().total == 1  # still open after the service closed its history
+    assert not (tmp_path / "checks.sqlite3").exists()  # the settings' store was not opened
     store.close()
 
 
 # ------------------------------------------------------------------ metrics
-def test_metrics(client: TestClient, fake: FakeService) -> None:
+def test_metrics(client: TestClient, fake: FakePort) -> None:
     fake.dropped = {"plant/press-7/pressure|missing field 'seq'": 3}
-    fake.latency = LatencyStats([0.001, 0.005], [90, 99], 100, 0.12)
+    fake.loop_utilisation = 0.125
+    fake.loop_cost_s_per_sample = 4.5e-5
+    fake.loop_lateness_p99_s = 0.00025
     cid = start(client)
     fake.finish(cid)
     cid = start(client)
@@ -583,48 +663,61 @@ def test_metrics(client: TestClient, fake: FakeService) -> None:
     assert 'standstill_checks_stored{outcome="ok"} 1' in text
     assert 'standstill_checks_stored{outcome="running"} 1' in text
     assert "standstill_active_checks 1" in text
+    assert "standstill_queued_checks 0" in text
     assert "standstill_actuators_present 2" in text
+    assert "standstill_checks_unrecorded_total 0" in text
     assert (
         'standstill_dropped_payloads_total{key="plant/press-7/pressure",'
         "reason=\"missing field 'seq'\"} 3"
     ) in text
-    assert 'standstill_loop_latency_seconds_bucket{le="0.001"} 90' in text
-    assert 'standstill_loop_latency_seconds_bucket{le="+Inf"} 100' in text
-    assert "standstill_loop_latency_seconds_sum 0.12" in text
-    assert "standstill_loop_latency_seconds_count 100" in text
+    assert "# TYPE standstill_loop_utilisation gauge" in text
+    assert "standstill_loop_utilisation 0.125" in text
+    assert "standstill_loop_cost_seconds_per_sample 4.5e-05" in text
+    assert "standstill_loop_lateness_p99_seconds 0.00025" in text
     assert (
         'standstill_http_requests_total{method="POST",'
         'route="/api/v1/actuators/{aid}/checks",status="202"} 2'
     ) in text
     fake.finish(cid)
+    text = client.get("/metrics").text
+    assert 'standstill_checks_total{kind="homing",outcome="ok"} 2' in text
+    assert "standstill_active_checks 0" in text
+
+
+def test_loop_gauges_are_left_out_until_measured() -> None:
+    text = render_metrics(PortMetrics(active_checks=0, queued_checks=0, actuators_present=0),
+                          {}, [])  # fmt: skip
+    assert "standstill_loop_" not in text and "standstill_active_checks 0" in text
 
 
 def test_metric_labels_are_escaped() -> None:
-    from service.api.facade import ServiceMetrics
-    from service.api.metrics import render_metrics
-
     text = render_metrics(
-        ServiceMetrics(active_checks=0, dropped_payloads={'k|a "quoted"\\ \nline': 1}),
+        PortMetrics(
+            active_checks=0,
+            queued_checks=0,
+            actuators_present=0,
+            dropped_payloads={'k|a "quoted"\\ \nline': 1},
+        ),
         {},
-        {},
-        0,
         [],
     )
     assert 'reason="a \\"quoted\\"\\\\ \\nline"' in text
 
 
 # ----------------------------------------------------------------- schedule
-def test_schedule_endpoint_and_loop(tmp_path: Path, fake: FakeService) -> None:
+def test_schedule_endpoint_and_loop(tmp_path: Path) -> None:
     s = settings(
         tmp_path,
-        schedules=[{"match": "**", "kind": "homing", "on_appear": True, "jitter_s": 0}],
-        schedule_tick_s=0.02,
+        schedule={
+            "rules": [{"match": "**", "kind": "homing", "on_appear": True, "jitter_s": 0}],
+            "tick_s": 0.02,
+        },
     )
-    with TestClient(create_app(s, fake)) as c:
-        deadline = time.monotonic() + 5
-        while not fake.started and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert fake.started == [("press-7", "homing")]
+    with FakePort(s) as fake, TestClient(create_app(s, fake)) as c:
+        populate(fake)
+        # the service's schedule driver starts what is due; the API only shows the plan
+        assert fake.wait_started(1, 10.0)
+        assert fake.started == [("press-7", "homing")]  # homing on appear: incremental only
         plan = c.get("/api/v1/schedule").json()["items"]
         assert plan == [
             {
@@ -638,104 +731,26 @@ def test_schedule_endpoint_and_loop(tmp_path: Path, fake: FakeService) -> None:
         ]
         cid = c.get("/api/v1/actuators/press-7").json()["active_check_id"]
         fake.finish(cid)
-        deadline = time.monotonic() + 5
-        while c.get("/api/v1/schedule").json()["items"][0]["in_flight"]:
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
-        assert c.get("/api/v1/schedule").json()["items"][0]["at"] is None
-    with TestClient(create_app(settings(tmp_path), fake)) as c:
+        (p,) = c.get("/api/v1/schedule").json()["items"]
+        assert p["in_flight"] is False and p["at"] is None and p["attempt"] == 0
+        assert fake.started == [("press-7", "homing")]  # once per appearance
+    with FakePort(settings(tmp_path)) as plain, TestClient(create_app(plain.settings, plain)) as c:
+        assert plain.schedule_plan() is None
         assert c.get("/api/v1/schedule").json() == {"items": []}
 
 
-class _Clock:
-    def __init__(self, t: float) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-
-def test_schedule_driver_retries_refusals_and_follows_results(fake: FakeService) -> None:
-    clock = _Clock(1_790_000_000.0)
-    sch = Scheduler([ScheduleRule(kind="self_check", every_s=3600, jitter_s=0)], clock=clock)
-    driver = ScheduleDriver(sch, fake, last_runs=lambda aid: {})
-    rec = Recorder()
-    rec.on_finished(driver.check_finished)
-    fake.add_listener(rec)
-    (ev,) = driver.tick()
-    assert ev.due.aid == "press-8" and ev.check_id is not None and ev.refused is None
-    assert driver.in_flight() == {ev.check_id: ev.due}
-    fake.finish(ev.check_id, "aborted", "window not granted within 5.0 s")
-    assert driver.in_flight() == {}
-    assert driver.tick() == []  # backing off
-    clock.t += 61 * 1.2
-    (ev2,) = driver.tick()
-    assert ev2.due.cause == "retry" and ev2.due.attempt == 1
-    fake.finish(ev2.check_id or "", "ok")
-    (p,) = driver.plan()
-    assert p.at == pytest.approx(1_790_000_000.0 + 3600) and p.attempt == 0
-    # Busy: an operator's check is running when the schedule comes due.
-    clock.t += 3600
-    busy = fake.start_check("press-8", "self_check")
-    (ev3,) = driver.tick()
-    assert ev3.refused == "check_already_running" and ev3.check_id is None
-    fake.finish(busy)
-    # Gone: not present any more, so no plan.
-    fake.set_present("press-8", False)
-    assert driver.tick() == [] and driver.plan() == []
-    assert rec.finished[("self_check", "ok")] == 2 and rec.unrecorded > 0
-
-
-def test_schedule_driver_gives_up_on_a_check_that_never_ends(fake: FakeService) -> None:
-    clock = _Clock(1_790_000_000.0)
-    sch = Scheduler([ScheduleRule(kind="homing", on_appear=True, jitter_s=0)], clock=clock)
-    driver = ScheduleDriver(sch, fake, stale_after_s=100)
-    (ev,) = driver.tick()
-    clock.t += 101
-    assert driver.tick() == [] and driver.in_flight() == {}
-    (p,) = driver.plan()
-    assert p.attempt == 1 and p.at is not None and p.at > clock.t
-    fake.finish(ev.check_id or "")
-    driver.check_finished({"check_id": ev.check_id, "outcome": "ok"})  # late: ignored
-
-
-# ------------------------------------------------------------------ settings
-def test_settings_from_env_and_toml(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("STANDSTILL_TOKENS", "a, b")
-    monkeypatch.setenv("STANDSTILL_READ_TOKENS", '["r"]')
-    monkeypatch.setenv("STANDSTILL_PORT", "9001")
-    monkeypatch.setenv(
-        "STANDSTILL_SCHEDULES", '[{"match": "press-*", "kind": "self_check", "every_h": 8}]'
-    )
-    s = StandstillSettings()
-    assert [t.get_secret_value() for t in s.tokens] == ["a", "b"]
-    assert [t.get_secret_value() for t in s.read_tokens] == ["r"]
-    assert s.port == 9001 and s.host == "127.0.0.1"
-    assert s.schedule_rules()[0].every_s == 8 * 3600
-    assert "a" not in repr(s.tokens)  # secrets are not printed
-    toml = tmp_path / "standstill.toml"
-    toml.write_text(
-        'host = "0.0.0.0"\nport = 8123\nretention_days = 30\n'
-        '[[schedules]]\nmatch = "**"\nkind = "homing"\non_appear = true\n'
-    )
-    monkeypatch.delenv("STANDSTILL_SCHEDULES")
-    t = StandstillSettings.load(toml)
-    assert t.host == "0.0.0.0" and t.port == 9001  # the environment wins over the file
-    assert t.retention().max_age_s == 30 * 86400
-    assert t.schedule_rules()[0].on_appear is True
-    assert type(t) is StandstillSettings
-    with pytest.raises(FileNotFoundError):
-        StandstillSettings.load(tmp_path / "missing.toml")
-    with pytest.raises(ValueError):
-        ScheduleRuleSettings(kind="self_check")
-    with pytest.raises(ValueError):
-        ScheduleRuleSettings(every_h=1, cron="* * * * *")
-    with pytest.raises(ValueError):
-        StandstillSettings(retry_base_s=100, retry_max_s=10)
-
-
-def test_history_needs_the_open_store(tmp_path: Path, fake: FakeService) -> None:
-    c = TestClient(create_app(settings(tmp_path), fake))  # no `with`: no lifespan, no store
-    assert_error(c.get("/api/v1/checks"), 503, "store_unavailable")
-    r = c.get("/readyz")
-    assert r.status_code == 503 and "the check history is not open" in r.json()["reasons"]
+def test_history_needs_the_open_store(tmp_path: Path) -> None:
+    s = settings(tmp_path)
+    with FakePort(s, with_history=False) as fake, TestClient(create_app(s, fake)) as c:
+        populate(fake)
+        assert_error(c.get("/api/v1/checks"), 503, "store_unavailable")
+        assert_error(c.get("/api/v1/actuators/press-7/checks"), 503, "store_unavailable")
+        assert_error(c.get("/api/v1/actuators/press-7/calibrations"), 503, "store_unavailable")
+        r = c.get("/readyz")
+        assert r.status_code == 503 and "the check history is not open" in r.json()["reasons"]
+        # the live side still works without it
+        assert c.get("/api/v1/actuators/press-7").json()["present"] is True
+        cid = start(c)
+        fake.finish(cid)
+        assert c.get(f"/api/v1/checks/{cid}").json()["outcome"] == "ok"
+        assert_error(c.get(f"/api/v1/checks/{cid}/trace"), 404, "no_trace")

@@ -6,7 +6,7 @@ from datetime import UTC, datetime
 
 import pytest
 
-from service.scheduler import (
+from service.engine.scheduler import (
     Backoff,
     CronSpec,
     DueCheck,

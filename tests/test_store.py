@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from service.core.check import TRACE_FIELDS
-from service.store import (
+from service.engine.store import (
     SCHEMA_VERSION,
     STOPPED_REASON,
     CheckStore,

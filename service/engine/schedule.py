@@ -38,18 +38,7 @@ log = logging.getLogger(__name__)
 
 def rules_of(settings: Settings) -> list[ScheduleRule]:
     """The scheduler's rules of ``settings.schedule``."""
-    return [
-        ScheduleRule(
-            match=r.match,
-            kind=r.kind,
-            every_s=r.every_h * 3600.0 if r.every_h is not None else None,
-            cron=r.cron,
-            on_appear=r.on_appear,
-            jitter_s=r.jitter_s,
-            name=r.name,
-        )
-        for r in settings.schedule.rules
-    ]
+    return [r.to_rule() for r in settings.schedule.rules]
 
 
 @dataclass(frozen=True)

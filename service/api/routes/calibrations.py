@@ -19,6 +19,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Response
 from pydantic import BaseModel, ConfigDict, Field
 
+from ...core.errors import CheckRefused, UnknownCheck
 from ...engine.store import CalibrationRecord
 from ..deps import CtxDep, ReadAccess, WriteAccess
 from ..errors import ApiError, error_responses
@@ -27,6 +28,9 @@ from .actuators import AidPath
 __all__ = ["router"]
 
 router = APIRouter(prefix="/actuators", tags=["calibrations"], dependencies=[ReadAccess])
+
+_NOT_FITTED = {"calibration_refused", "check_not_usable", "check_calibrated"}
+"""Refusals of a fit (:class:`service.engine.history.CalibrationRefused`): 422."""
 
 
 class CalibrationIn(BaseModel):
@@ -119,9 +123,19 @@ def fit_calibration(
     ],
 ) -> CalibrationOut:
     ctx.require_store()
-    if ctx.port.actuator_params(aid) is None:
-        raise ApiError(503, "actuator_not_described", f"no description of {aid} yet")
-    added = ctx.port.fit_calibration(aid, body.check_ids, body.reference_m, body.fit_dead_volume)
+    try:
+        added = ctx.port.fit_calibration(
+            aid, body.check_ids, body.reference_m, body.fit_dead_volume
+        )
+    except UnknownCheck as exc:  # the checks are judged first, as they always were
+        raise ApiError(404, "unknown_check", str(exc)) from None
+    except CheckRefused as exc:
+        # by code, not type: over Zenoh (RemotePort) a refusal comes back by its code
+        if exc.code == "actuator_not_described":
+            raise ApiError(503, exc.code, exc.message) from None
+        if exc.code in _NOT_FITTED:
+            raise ApiError(422, exc.code, exc.message) from None
+        raise
     response.headers["Location"] = f"/api/v1/actuators/{aid}/calibrations"
     return _out(added, True)
 
@@ -136,5 +150,10 @@ def fit_calibration(
 )
 def revert_calibration(ctx: CtxDep, aid: AidPath) -> CalibrationOut:
     ctx.require_store()
-    rec = ctx.port.revert_calibration(aid)
+    try:
+        rec = ctx.port.revert_calibration(aid)
+    except CheckRefused as exc:
+        if exc.code == "no_calibration":
+            raise ApiError(404, "no_calibration", exc.message) from None
+        raise
     return _out(rec, True)
