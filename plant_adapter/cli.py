@@ -8,9 +8,11 @@ actuator, or ``--count N`` copies with seeded random positions and offsets).
     prefix = "plant"                 # PROTOCOL.md plant prefix
     position_rate_hz = 100.0         # >= 50 Hz
     max_lag_s = 0.5                  # rebase the plant clock beyond this lag
-    idle_mode = "vent"               # what the plant's controller does with the valves
-    idle_integration_dt_s = 1e-3     # plant substep while the plant's controller has the valves
-    active_integration_dt_s = 2e-4   # ... and from a window request to the hand-back
+    idle_mode = "vent"               # the plant controller's resting state: vent | hold
+    idle_integration_dt_s = 1e-3     # plant substep while the vented plant rests
+    active_integration_dt_s = 2e-4   # ... from a window request to the end of the hand-back
+    declare_load = true              # window messages carry load_n (false: an old adapter)
+    report_interval_s = 10.0         # real-time log line and real_time_factor window
 
     [defaults]                       # applied to every [[actuator]]
     window_policy = "always"         # always | never | busy
@@ -26,6 +28,14 @@ actuator, or ``--count N`` copies with seeded random positions and offsets).
     seed = 7
     [actuator.changes]               # PlantConfig.with_changes, nested tables or a__b keys
     valve_p = { gain_error = 0.03 }
+
+    [[actuator]]
+    aid = "lift-1"                   # a vertical axis: a 500 N weight pulls towards -y ...
+    load_n = -500.0
+    idle_mode = "hold"               # ... and the controller rests it pressurised, F0 = +500 N
+    rest_mean_pa = 3.0e5             # mean chamber pressure of that resting state
+    # rest_force_n = 96.0            # or any F0 that friction alone holds (no load)
+    # declare_load = false           # this one plays an old adapter
 """
 
 from __future__ import annotations
@@ -79,6 +89,11 @@ def _spec(d: Mapping[str, Any], defaults: Mapping[str, Any], index: int) -> Actu
     for k in ("incremental_offset_m", "absolute_bias_m", "busy_s"):
         if k in kw:
             kw[k] = float(kw[k])
+    for k in ("load_n", "rest_force_n", "rest_mean_pa"):
+        if k in kw:
+            kw[k] = float(kw[k])
+    if "declare_load" in kw and not isinstance(kw["declare_load"], bool):
+        raise ValueError(f"actuator #{index}: declare_load must be true or false")
     kw.setdefault("seed", index)
     if "changes" in merged:
         ch = merged["changes"]
@@ -106,6 +121,9 @@ def settings_from_toml(doc: Mapping[str, Any]) -> AdapterSettings:
         "max_lag_s",
         "idle_mode",
         "idle_integration_dt_s",
+        "active_integration_dt_s",
+        "declare_load",
+        "report_interval_s",
         "defaults",
         "actuator",
     }
@@ -121,12 +139,14 @@ def settings_from_toml(doc: Mapping[str, Any]) -> AdapterSettings:
         idle_mode=doc.get("idle_mode", "vent"),
         idle_integration_dt_s=float(doc.get("idle_integration_dt_s", 1e-3)),
         active_integration_dt_s=float(doc.get("active_integration_dt_s", 2e-4)),
+        declare_load=bool(doc.get("declare_load", True)),
     )
     return AdapterSettings(
         actuators=tuple(_spec(a, defaults, i) for i, a in enumerate(acts)),
         prefix=str(doc.get("prefix", "plant")),
         link=link,
         max_lag_s=float(doc.get("max_lag_s", 0.5)),
+        report_interval_s=float(doc.get("report_interval_s", 10.0)),
     )
 
 
@@ -161,9 +181,18 @@ def settings_from_args(args: argparse.Namespace) -> AdapterSettings:
                 window_policy=args.window_policy,
                 busy_s=args.busy_s,
                 seed=args.seed + i,
+                load_n=args.load_n,
+                idle_mode=args.idle_mode,
+                rest_force_n=args.rest_force_n,
+                rest_mean_pa=args.rest_mean_bar * 1e5,
+                declare_load=not args.no_load_declaration,
             )
         )
-    return AdapterSettings(actuators=tuple(specs), prefix=args.prefix)
+    return AdapterSettings(
+        actuators=tuple(specs),
+        prefix=args.prefix,
+        report_interval_s=args.report_interval_s,
+    )
 
 
 def add_plant_parser(sub: Any) -> argparse.ArgumentParser:
@@ -202,6 +231,34 @@ def add_plant_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--window-policy", choices=["always", "never", "busy"], default="always")
     p.add_argument("--busy-s", type=float, default=2.0, help="grant delay of the busy policy")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument(
+        "--load-n",
+        type=float,
+        default=0.0,
+        help="external axial force on each piston, N, positive towards +y (a weight W: -W)",
+    )
+    p.add_argument(
+        "--idle-mode",
+        choices=["vent", "hold"],
+        default="vent",
+        help="the plant controller's resting state: vented, or pressurised (F0 = -load, "
+        "or --rest-force-n)",
+    )
+    p.add_argument("--rest-force-n", type=float, default=None, help="F0 of a pressurised rest, N")
+    p.add_argument(
+        "--rest-mean-bar", type=float, default=3.0, help="mean pressure of a pressurised rest"
+    )
+    p.add_argument(
+        "--no-load-declaration",
+        action="store_true",
+        help="play an old adapter: no load_n in the window messages",
+    )
+    p.add_argument(
+        "--report-interval-s",
+        type=float,
+        default=10.0,
+        help="seconds between the real-time log lines",
+    )
     p.add_argument(
         "--switch-interval-s",
         type=float,

@@ -2,11 +2,12 @@
 
 :class:`PlantAdapter` serves one or many simulated actuators on one session.
 Each actuator is a :class:`~plant_adapter.sim.adapter_core.SimActuator` (the
-same adapter semantics as the in-process :class:`~plant_adapter.sim.inprocess.SimLink`)
-around a one-run :class:`~plant_adapter.sim.plant.SimulatedPlant` (the scalar
-back end: about 15 simulated seconds per wall second on this host, against
-0.7 for a vectorised plant of ten runs, so ten scalar plants are cheaper than
-one vectorised plant of ten).
+same adapter semantics as the in-process :class:`~plant_adapter.sim.inprocess.SimLink`,
+safe hand-back included) on one slot of a
+:class:`~plant_adapter.sim.fleet.PlantFleet`: the physics of every actuator is
+integrated in one compiled call per tick, each with its own parameters
+(≈ 0.2 µs per actuator and 0.2 ms substep, so fifty actuators checking at once
+cost ≈ 50 µs of physics per 1 ms tick).
 
 Per actuator it declares:
 
@@ -18,7 +19,7 @@ Per actuator it declares:
   callbacks decode and queue (a payload that fails to decode is counted and
   dropped; no callback calls Zenoh);
 * queryables ``info`` (the actuator description) and ``stats`` (extension:
-  counters and measured command latencies).
+  counters, per-check accounts and latencies, the loop's real-time factor).
 
 Timing: one loop thread paces every actuator by a monotonic deadline schedule,
 plant time ``t = wall − epoch``. After a host stall it catches up by
@@ -31,6 +32,13 @@ the newest published sample (``t_newest + arrival − published_at``, which is
 switching the valves. While the loop is behind, the simulated world has not
 got further than its newest sample; mapping through it keeps the simulator's
 own lag from being charged to the service as late commands.
+
+Per tick, an actuator that is *quiet* (:meth:`SimActuator.quiet_until`: no
+message, deadline, grant, position or window event and no local control loop
+before the tick) costs only its pressure sample: integrated in bulk, read by
+the fleet's vectorised sensor model, its payload formatted directly and put.
+The others go through :meth:`SimActuator.advance_to` and
+:meth:`SimActuator.emit_due`.
 """
 
 from __future__ import annotations
@@ -58,15 +66,15 @@ from service.protocol import (
     decode_valves,
     decode_window_request,
     encode,
-    encode_position,
     encode_window,
 )
 from service.protocol.handles import undeclare
 from service.protocol.keys import PlantKeys, validate_aid
 
-from .sim.adapter_core import Event, LinkSettings, SimActuator, WindowPolicy
+from .sim.adapter_core import Event, LinkSettings, SimActuator, WindowPolicy, initial_state
 from .sim.characterise import describe
 from .sim.config import PlantConfig, SensorConfig, reference_bench
+from .sim.fleet import PlantFleet
 
 __all__ = ["ActuatorSpec", "AdapterSettings", "PlantAdapter", "describe_cached"]
 
@@ -101,6 +109,19 @@ class ActuatorSpec:
         Sensor-noise seed.
     changes : mapping
         :meth:`PlantConfig.with_changes` arguments (``section__field = value``).
+    load_n : float, N
+        External axial force on the piston, positive towards +y (a weight W on a
+        vertical axis pulling towards −y: ``−W``); the plant's ``external_force_n``.
+    idle_mode : {"vent", "hold"}, optional
+        The plant controller's resting state (the adapter's default if None);
+        ``hold`` rests pressurised at ``rest_force_n`` (default ``−load_n``, which
+        carries the load) and ``rest_mean_pa``.
+    rest_force_n : float, optional, N
+        F0 of a pressurised rest.
+    rest_mean_pa : float, optional, Pa abs
+        Mean chamber pressure of a pressurised rest.
+    declare_load : bool, optional
+        Whether the window messages carry ``load_n`` (False: an old adapter).
     """
 
     aid: str
@@ -112,9 +133,21 @@ class ActuatorSpec:
     busy_s: float = 2.0
     seed: int = 0
     changes: Mapping[str, Any] = field(default_factory=dict)
+    load_n: float = 0.0
+    idle_mode: Literal["vent", "hold"] | None = None
+    rest_force_n: float | None = None
+    rest_mean_pa: float | None = None
+    declare_load: bool | None = None
 
     def __post_init__(self) -> None:
         validate_aid(self.aid)
+        if self.idle_mode not in (None, "vent", "hold"):
+            raise ValueError(f"{self.aid}: idle_mode must be 'vent' or 'hold'")
+        for o in (self.rest_force_n, self.rest_mean_pa):
+            if o is not None and not math.isfinite(o):
+                raise ValueError(f"{self.aid}: rest_force_n and rest_mean_pa must be finite")
+        if not math.isfinite(self.load_n):
+            raise ValueError(f"{self.aid}: load_n must be finite")
         if self.sensor not in ("incremental", "absolute"):
             raise ValueError(f"{self.aid}: sensor must be 'incremental' or 'absolute'")
         if self.window_policy not in ("always", "never", "busy"):
@@ -126,16 +159,23 @@ class ActuatorSpec:
     def plant_config(self) -> PlantConfig:
         """The simulated plant of this actuator."""
         cfg = reference_bench(**dict(self.changes)) if self.changes else reference_bench()
+        extra = {} if self.load_n == 0.0 else {"external_force_n": self.load_n}
         return cfg.with_changes(
             aid=self.aid,
             sensors__position_kind=self.sensor,
             sensors__incremental_offset_m=self.incremental_offset_m,
             sensors__absolute_bias_m=self.absolute_bias_m,
+            **extra,
         )
 
     def link_settings(self, base: LinkSettings) -> LinkSettings:
-        """``base`` with this actuator's window policy."""
-        return dataclasses.replace(base, window_policy=self.window_policy, busy_s=self.busy_s)
+        """``base`` with this actuator's window policy and resting state."""
+        own: dict[str, Any] = {"window_policy": self.window_policy, "busy_s": self.busy_s}
+        for name in ("idle_mode", "rest_force_n", "rest_mean_pa", "declare_load"):
+            v = getattr(self, name)
+            if v is not None:
+                own[name] = v
+        return dataclasses.replace(base, **own)
 
 
 @dataclass(frozen=True)
@@ -158,6 +198,9 @@ class AdapterSettings:
         the work (``docs/adapter.md``).
     max_lag_s : float, s
         Rebase the epoch when the loop falls further behind than this.
+    report_interval_s : float, s
+        Wall time between two real-time log lines (and the window of
+        ``real_time_factor``).
     """
 
     actuators: tuple[ActuatorSpec, ...]
@@ -168,6 +211,7 @@ class AdapterSettings:
         )
     )
     max_lag_s: float = 0.5
+    report_interval_s: float = 10.0
 
     def __post_init__(self) -> None:
         PlantKeys(self.prefix)
@@ -180,6 +224,8 @@ class AdapterSettings:
             raise ValueError("position_rate_hz must be >= 50 Hz (PROTOCOL.md)")
         if self.max_lag_s <= 0:
             raise ValueError("max_lag_s must be > 0")
+        if not self.report_interval_s > 0:
+            raise ValueError("report_interval_s must be > 0")
 
 
 _DESCRIPTIONS: dict[PlantConfig, dict[str, Any]] = {}
@@ -212,21 +258,17 @@ class _CheckStats:
 class _Served:
     """One actuator's simulation, declarations and statistics."""
 
-    def __init__(self, spec: ActuatorSpec, base: LinkSettings) -> None:
+    def __init__(self, spec: ActuatorSpec, base: LinkSettings, index: int) -> None:
         self.spec = spec
         self.aid = spec.aid
-        config = spec.plant_config()
-        self.core = SimActuator(
-            config,
-            y0=spec.y0_m,
-            seed=spec.seed,
-            settings=spec.link_settings(base),
-            description=describe_cached(config),
-        )
-        self.info = encode(self.core.description)
+        self.index = index
+        self.config = spec.plant_config()
+        self.link = spec.link_settings(base)
+        self.core: SimActuator
+        self.info = b""
         self.drops = DropCounter()
-        self.pub_seq = np.full(_RING, -1, dtype=np.int64)
-        self.pub_wall = np.zeros(_RING)
+        self.pub_seq = [-1] * _RING  # seq and wall time of the recent publications
+        self.pub_wall = [0.0] * _RING
         self.checks: dict[str, _CheckStats] = {}
         self.current: _CheckStats | None = None
         self.received = {"valves": 0, "window_requests": 0, "releases": 0, "unmatched": 0}
@@ -234,7 +276,23 @@ class _Served:
         self.last_wall = -math.inf
         self.decls: list[Any] = []
         self.pubs: dict[str, zenoh.Publisher] = {}
+        self.put_pressure: Callable[[str], None] | None = None
         self.token: zenoh.LivelinessToken | None = None
+        self.position_head = f',"kind":"{self.config.sensors.position_kind}","value":'
+
+    def attach(self, fleet: PlantFleet) -> None:
+        """The adapter core on this actuator's fleet slot."""
+        self.core = SimActuator(
+            self.config,
+            y0=self.spec.y0_m,
+            seed=self.spec.seed,
+            settings=self.link,
+            description=describe_cached(self.config),
+            plant=fleet.slot(self.index),
+            # position samples of neighbouring actuators fall on different ticks
+            position_phase_s=(self.index % 10) / self.config.sample_rate_hz,
+        )
+        self.info = encode(self.core.description)
 
     def stats_for(self, check_id: str) -> _CheckStats:
         st = self.checks.get(check_id)
@@ -243,6 +301,35 @@ class _Served:
             while len(self.checks) > _KEEP_CHECKS:
                 self.checks.pop(next(iter(self.checks)))
         return st
+
+
+@dataclass
+class LoopStats:
+    """Timing of the real-time loop.
+
+    Attributes
+    ----------
+    real_time_factor : float or None
+        Simulated seconds per wall second over the last report window (1.0 when the
+        loop keeps up; less when it lags or rebases).
+    busy_fraction : float or None
+        Share of the wall time the loop spent working (not waiting) in that window.
+    capacity : float or None
+        Simulated seconds per second of work: how much faster than real time the
+        loop could run (``real_time_factor / busy_fraction``).
+    tick_us : dict
+        Median, p99 and max of the work per tick in that window, µs.
+    """
+
+    real_time_factor: float | None = None
+    busy_fraction: float | None = None
+    capacity: float | None = None
+    tick_us: dict[str, float | None] = field(default_factory=dict)
+    ticks: int = 0
+    window_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
 
 Inbound = ValveCommand | WindowRequest | Release
@@ -290,7 +377,22 @@ class PlantAdapter:
         self.settings = settings
         self.keys = PlantKeys(settings.prefix)
         self.clock = clock
-        self.served = [_Served(spec, settings.link) for spec in settings.actuators]
+        self.served = [_Served(spec, settings.link, i) for i, spec in enumerate(settings.actuators)]
+        init = [initial_state(x.config, x.link, x.spec.y0_m) for x in self.served]
+        self.fleet = PlantFleet(
+            [x.config for x in self.served],
+            y0=[x.spec.y0_m for x in self.served],
+            seeds=[x.spec.seed for x in self.served],
+            p_p0=[a[0] for a in init],
+            p_n0=[a[1] for a in init],
+            u_p0=[a[2] for a in init],
+            u_n0=[a[3] for a in init],
+        )
+        for x in self.served:
+            x.attach(self.fleet)
+        n = len(self.served)
+        self._quiet = np.full(n, -math.inf)  # SimActuator.quiet_until of each actuator
+        self._due = np.zeros(n)  # SimActuator.next_due of each actuator
         self._by_aid = {s.aid: s for s in self.served}
         self._inbox: queue.SimpleQueue[tuple[float, _Served, Inbound]] = queue.SimpleQueue()
         self._queries: queue.Queue[tuple[_Served, str, zenoh.Query] | None] = queue.Queue()
@@ -300,6 +402,8 @@ class PlantAdapter:
         self.max_lag_s = 0.0
         self._query_thread: threading.Thread | None = None
         self._open = False
+        self.loop = LoopStats()
+        self._ticks_us: list[float] = []
 
     # ------------------------------------------------------------ lifetime
     def open(self) -> PlantAdapter:
@@ -338,6 +442,7 @@ class PlantAdapter:
             priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
+        s.put_pressure = s.pubs["pressure"].put
         s.pubs["position"] = ses.declare_publisher(
             k.position(aid),
             encoding=json_enc,
@@ -390,7 +495,7 @@ class PlantAdapter:
             self._query_thread = None
         for s in self.served:
             undeclare(*s.decls, *s.pubs.values())
-            s.decls, s.pubs = [], {}
+            s.decls, s.pubs, s.put_pressure = [], {}, None
         log.info("adapter closed")
 
     def __enter__(self) -> PlantAdapter:
@@ -447,7 +552,8 @@ class PlantAdapter:
             del q
 
     def stats(self, aid: str, raw: bool = False) -> dict[str, Any]:
-        """Counters and command latencies of one actuator (the ``stats`` queryable).
+        """Counters, per-check accounts, latencies and loop timing of one actuator
+        (the ``stats`` queryable).
 
         Parameters
         ----------
@@ -460,30 +566,43 @@ class PlantAdapter:
         -------
         dict
             ``counters`` (the adapter core's), ``received``, ``dropped``,
-            ``overruns``, ``max_lag_s``, and per recent check ``checks[check_id]``:
-            ``commands_received``, ``missed_deadlines`` and the latency summary
+            ``overruns``, ``max_lag_s``, ``real_time_factor`` and ``loop``
+            (:class:`LoopStats`), the simulator's ``true_y_m`` and ``true_force_n``
+            (test hooks), ``mode`` (what drives the valves), and per recent check
+            ``checks[check_id]``: ``commands_received``, ``missed_deadlines``,
+            ``late_ticks`` and ``ticks`` (pressure samples from the first command
+            to the release without / with an unexpired command), the force at
+            the grant, the hand-back's true excursions, and the latency summary
             (publication of the pressure sample → arrival of its command, s).
         """
         s = self._by_aid[aid]
         with self._lock:
-            checks = {
-                cid: {
+            core = s.core
+            checks: dict[str, dict[str, Any]] = {}
+            for cid, st in s.checks.items():
+                acc = core.accounts.get(cid)
+                checks[cid] = {
                     "commands_received": st.received,
                     "missed_deadlines": st.missed,
+                    "late_ticks": acc.late_ticks if acc is not None else 0,
                     "latency": _summary(st.latencies),
+                    **({"account": acc.summary()} if acc is not None else {}),
                     **({"latencies_s": list(st.latencies)} if raw else {}),
                 }
-                for cid, st in s.checks.items()
-            }
             return {
                 "aid": aid,
-                "t": s.core.t,
-                "counters": dict(s.core.counters),
+                "t": core.t,
+                "counters": dict(core.counters),
                 "received": dict(s.received),
                 "dropped": s.drops.snapshot(),
                 "overruns": self.overruns,
                 "max_lag_s": self.max_lag_s,
-                "granted": s.core.granted,
+                "real_time_factor": self.loop.real_time_factor,
+                "loop": {**self.loop.as_dict(), "actuators": len(self.served)},
+                "granted": core.granted,
+                "mode": core.mode.value,
+                "true_y_m": core.true_y,
+                "true_force_n": core._true_force(),
                 "checks": checks,
             }
 
@@ -511,7 +630,7 @@ class PlantAdapter:
                         st.received += 1
                         i = msg.seq % _RING
                         if s.pub_seq[i] == msg.seq:
-                            st.latencies.append(arrival - float(s.pub_wall[i]))
+                            st.latencies.append(arrival - s.pub_wall[i])
                         if at > msg.t + msg.valid_for_s:
                             st.missed += 1
                     s.core.submit(msg, at)
@@ -522,22 +641,115 @@ class PlantAdapter:
                     if s.current is None or s.current.check_id != msg.check_id:
                         s.received["unmatched"] += 1
                     s.core.release(msg.reason or "released by the service", at=at)
+                self._quiet[s.index] = s.core.quiet_until()
+                self._due[s.index] = s.core.next_due()
 
     def _publish(self, s: _Served, ev: Event) -> None:
         if isinstance(ev, PressureSample):
-            i = ev.seq % _RING
-            wall = self.clock()
-            s.pub_seq[i] = ev.seq
-            s.pub_wall[i] = wall
-            s.last_t, s.last_wall = ev.t, wall
-            # encode_pressure's JSON, written directly (repr of a finite float is JSON)
-            s.pubs["pressure"].put(
-                f'{{"t":{ev.t!r},"seq":{ev.seq},"p_p":{ev.p_p!r},"p_n":{ev.p_n!r}}}'.encode()
-            )
+            self._put_pressure(s, f'{{"t":{ev.t!r},"seq":', ev.t, ev.seq, ev.p_p, ev.p_n)
         elif isinstance(ev, PositionSample):
-            s.pubs["position"].put(encode_position(ev))
+            s.pubs["position"].put(f'{{"t":{ev.t!r}{s.position_head}{ev.value!r}}}')
         else:
             s.pubs["window"].put(encode_window(ev))
+
+    def _put_pressure(
+        self, s: _Served, head: str, t: float, seq: int, p_p: float, p_n: float
+    ) -> None:
+        """Publish a pressure sample (``head`` = ``'{"t":<t>,"seq":'``) and note when."""
+        i = seq % _RING
+        wall = self.clock()
+        s.pub_seq[i] = seq
+        s.pub_wall[i] = wall
+        s.last_t, s.last_wall = t, wall
+        put = s.put_pressure
+        if put is not None:
+            # encode_pressure's JSON, written directly (repr of a finite float is JSON)
+            put(f'{head}{seq},"p_p":{p_p!r},"p_n":{p_n!r}}}')
+
+    def step(self, t_next: float) -> None:
+        """Serve every actuator due at plant time ``t_next`` (one tick of :meth:`run`).
+
+        Quiet actuators (:meth:`SimActuator.quiet_until` beyond ``t_next``) whose only
+        event is their pressure sample are integrated in bulk and sampled by the
+        fleet's vectorised sensor model; the others go through the adapter core.
+        """
+        due = self._due <= t_next + 1e-12
+        fast = due & (self._quiet > t_next + 1e-12)
+        slow = np.flatnonzero(due & ~fast).tolist()
+        served = self.served
+        fleet = self.fleet
+        fast_idx = np.flatnonzero(fast)
+        slow_events = []
+        with self._lock:
+            for i in slow:
+                served[i].core.advance_to(t_next)
+            if fast_idx.size:
+                fleet.advance_all_to(t_next, fast_idx)
+                pp, pn = fleet.measure_pressures(fast_idx)
+                p_ps, p_ns = pp.tolist(), pn.tolist()
+            for i in slow:
+                core = served[i].core
+                events = list(core.outbox)
+                core.outbox.clear()
+                events += core.emit_due()
+                events += core.outbox
+                core.outbox.clear()
+                slow_events.append((served[i], events))
+                self._quiet[i] = core.quiet_until()
+                self._due[i] = core.next_due()
+        if fast_idx.size:
+            head = f'{{"t":{t_next!r},"seq":'
+            nxt = []
+            put = self._put_pressure
+            t_rep = repr(t_next)
+            for i, p_p, p_n in zip(fast_idx.tolist(), p_ps, p_ns, strict=True):
+                s = served[i]
+                core = s.core
+                seq, t_p = core.pressure_tick(t_next, p_p, p_n)
+                nxt.append(t_p)
+                put(s, head, t_next, seq, p_p, p_n)
+                y = core.position_tick(t_next)
+                if y is not None:
+                    s.pubs["position"].put(f'{{"t":{t_rep}{s.position_head}{y!r}}}')
+            # a quiet actuator's next event: its next sample, or what ends its quiet
+            self._due[fast_idx] = np.minimum(nxt, self._quiet[fast_idx])
+        for s, events in slow_events:
+            for ev in events:
+                self._publish(s, ev)
+
+    def _report(self, sim_s: float, wall_s: float, busy_s: float) -> None:
+        lp = self.loop
+        lp.window_s = wall_s
+        lp.real_time_factor = sim_s / wall_s if wall_s > 0 else None
+        lp.busy_fraction = busy_s / wall_s if wall_s > 0 else None
+        lp.capacity = sim_s / busy_s if busy_s > 0 else None
+        ticks = np.asarray(self._ticks_us)
+        lp.ticks = int(ticks.size)
+        lp.tick_us = (
+            {
+                "median": float(np.median(ticks)),
+                "p99": float(np.percentile(ticks, 99)),
+                "max": float(ticks.max()),
+            }
+            if ticks.size
+            else {}
+        )
+        self._ticks_us = []
+        active = sum(1 for s in self.served if s.core.granted or s.core.controlled)
+        log.info(
+            "plant loop: %d actuators (%d in a window), real-time factor %.3f, busy %.0f %% "
+            "(capacity %.1f× real time), tick median %.0f µs p99 %.0f µs, max lag %.1f ms, "
+            "overruns %d",
+            len(self.served),
+            active,
+            lp.real_time_factor or 0.0,
+            100.0 * (lp.busy_fraction or 0.0),
+            lp.capacity or 0.0,
+            lp.tick_us.get("median") or 0.0,
+            lp.tick_us.get("p99") or 0.0,
+            self.max_lag_s * 1e3,
+            self.overruns,
+        )
 
     def run(self, stop: threading.Event) -> None:
         """Serve in real time until ``stop`` is set (call from one thread).
@@ -550,14 +762,22 @@ class PlantAdapter:
         if not self._open:
             self.open()
         clock, max_lag = self.clock, self.settings.max_lag_s
-        self._epoch = clock() - min(s.core.t for s in self.served)
+        interval = self.settings.report_interval_s
+        for s in self.served:
+            self._quiet[s.index] = s.core.quiet_until()
+            self._due[s.index] = s.core.next_due()
+        t_sim0 = float(self._due.min())
+        self._epoch = clock() - t_sim0
+        win_wall, win_sim, busy = clock(), t_sim0, 0.0
+        ticks = self._ticks_us
         while not stop.is_set():
-            t_next = min(s.core.next_due() for s in self.served)
+            t_next = float(self._due.min())
             wall = self._epoch + t_next
             now = clock()
             if wall > now:
                 if stop.wait(wall - now):
                     break
+                now = clock()
             else:
                 lag = now - wall
                 if lag > self.max_lag_s:
@@ -567,16 +787,12 @@ class PlantAdapter:
                     self.overruns += 1
                     log.warning("plant loop %.0f ms behind: rebased its clock", lag * 1e3)
             self._drain()
-            for s in self.served:
-                core = s.core
-                if core.next_due() > t_next + 1e-12:
-                    continue
-                with self._lock:
-                    core.advance_to(t_next)
-                    events = list(core.outbox)
-                    core.outbox.clear()
-                    events += core.emit_due()
-                    events += core.outbox
-                    core.outbox.clear()
-                for ev in events:
-                    self._publish(s, ev)
+            self.step(float(self._due.min()))
+            done = clock()
+            busy += done - now
+            ticks.append((done - now) * 1e6)
+            if done - win_wall >= interval:
+                sim = float(self._due.min())
+                self._report(sim - win_sim, done - win_wall, busy)
+                win_wall, win_sim, busy = done, sim, 0.0
+                ticks = self._ticks_us

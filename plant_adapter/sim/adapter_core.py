@@ -75,6 +75,12 @@ class PlantLike(Protocol):
     @property
     def y(self) -> FloatArray: ...
 
+    @property
+    def p_p(self) -> FloatArray: ...
+
+    @property
+    def p_n(self) -> FloatArray: ...
+
     def set_valves(self, u_p: float, u_n: float) -> None: ...
 
     def set_external_force(self, f: float) -> None: ...
@@ -213,6 +219,14 @@ class CheckAccount:
     late_ticks : int
         Of those, the samples at which no unexpired command drove the valves.
     release_reason : str
+    true_f0_n, true_y0_m : float or None
+        The simulator's true force and position at the grant (test hooks).
+    local_max_abs_df_n, local_max_abs_dy_m : float
+        Largest true ``|F − F0|`` (N) and ``|y − y0|`` (m) seen at the samples where
+        the plant's controller drove the valves (deadline hold, hand-back), until
+        the hand-back ended.
+    handback_end_t : float or None
+        Plant time at which the hand-back reached the resting state.
     """
 
     check_id: str
@@ -223,6 +237,11 @@ class CheckAccount:
     ticks: int = 0
     late_ticks: int = 0
     release_reason: str = ""
+    true_f0_n: float | None = None
+    true_y0_m: float | None = None
+    local_max_abs_df_n: float = 0.0
+    local_max_abs_dy_m: float = 0.0
+    handback_end_t: float | None = None
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready view."""
@@ -252,6 +271,9 @@ class SimActuator:
     plant : PlantLike, optional
         The plant to drive, already at :func:`initial_state` (a fleet slot); by default
         a one-run :class:`SimulatedPlant` is made.
+    position_phase_s : float, s
+        Plant time of the first position sample (a server of many actuators staggers
+        them).
     """
 
     def __init__(
@@ -262,6 +284,7 @@ class SimActuator:
         settings: LinkSettings | None = None,
         description: Mapping[str, Any] | None = None,
         plant: PlantLike | None = None,
+        position_phase_s: float = 0.0,
     ) -> None:
         self.config = config
         self.settings = st = settings or LinkSettings()
@@ -295,7 +318,7 @@ class SimActuator:
         self._dt = 1.0 / config.sample_rate_hz
         self._seq = 0
         self._t_next_pressure = 0.0
-        self._t_next_position = 0.0
+        self._t_next_position = position_phase_s
         self._t_next_window = 0.0
         self.granted = False
         self._grant_at: float | None = None
@@ -307,6 +330,7 @@ class SimActuator:
         self._pending: list[tuple[float, ValveCommand | _Release]] = []
         self._last_cmd_t = -math.inf
         self._p_meas = (float(np.asarray(rest_p[0])), float(np.asarray(rest_p[1])))
+        self._track: CheckAccount | None = None  # true excursions while the controller acts
         self.account: CheckAccount | None = None
         """The check being served, from its grant to its release."""
         self.accounts: dict[str, CheckAccount] = {}
@@ -459,11 +483,11 @@ class SimActuator:
         """Plant time before which nothing happens but integration with the held valve
         commands and pressure samples (no command, deadline, release, grant, position or
         window message, no controller loop): a real-time owner may then integrate this
-        actuator in bulk and call :meth:`pressure_tick` instead of :meth:`advance_to`
-        and :meth:`emit_due`."""
+        actuator in bulk and call :meth:`pressure_tick` and :meth:`position_tick`
+        instead of :meth:`advance_to` and :meth:`emit_due`."""
         if self.controller.mode in (Mode.HOLD, Mode.HANDBACK) or self.settings.lost_sample_fraction:
             return -math.inf
-        t = min(self._t_next_position, self._t_next_window)
+        t = self._t_next_window  # position samples: see position_tick
         if self._grant_at is not None:
             t = min(t, self._grant_at)
         if self._pending:
@@ -562,9 +586,13 @@ class SimActuator:
 
     def _open_account(self, check_id: str, t: float) -> None:
         acc = CheckAccount(
-            check_id, granted_t=t, f0_n=self._area * (self._p_meas[0] - self._p_meas[1])
+            check_id,
+            granted_t=t,
+            f0_n=self._area * (self._p_meas[0] - self._p_meas[1]),
+            true_f0_n=self._true_force(),
+            true_y0_m=self.true_y,
         )
-        self.account = acc
+        self.account = self._track = acc
         self.accounts[check_id] = acc
         while len(self.accounts) > _KEEP_ACCOUNTS:
             self.accounts.pop(next(iter(self.accounts)))
@@ -578,13 +606,24 @@ class SimActuator:
             if self._cmd is None:
                 acc.late_ticks += 1
 
-    def pressure_tick(self, t: float, p_p: float, p_n: float) -> int:
-        """A quiet sample (:meth:`quiet_until`) whose readings the owner measured: its seq."""
+    def pressure_tick(self, t: float, p_p: float, p_n: float) -> tuple[int, float]:
+        """A quiet sample (:meth:`quiet_until`) whose readings the owner measured:
+        ``(seq, plant time of the next pressure sample)``."""
         seq = self._seq
         self._seq = seq + 1
         self._t_next_pressure += self._dt
-        self._sampled(t, p_p, p_n)
-        return seq
+        self._p_meas = (p_p, p_n)
+        acc = self.account
+        if acc is not None and acc.first_command_t is not None:
+            acc.ticks += 1  # quiet: an unexpired command drives the valves
+        return seq, self._t_next_pressure
+
+    def position_tick(self, t: float) -> float | None:
+        """At a quiet tick: the position reading if a position sample is due at ``t``."""
+        if t < self._t_next_position - 1e-12:
+            return None
+        self._t_next_position += 1.0 / self.settings.position_rate_hz
+        return float(self.plant.measure_position()[0])
 
     def emit_due(self) -> list[Event]:
         """The events due at the current plant time (grant, pressure, position, window)."""
@@ -629,12 +668,26 @@ class SimActuator:
             out.append(WindowState(t=t, granted=self.granted, load_n=self._load))
         return out
 
+    def _true_force(self) -> float:
+        pl = self.plant
+        return self._area * float(pl.p_p[0] - pl.p_n[0])
+
     def _control(self, t: float, p_p: float, p_n: float) -> None:
         """One sample of the plant's controller (hold, hand-back, rest)."""
         ctl = self.controller
         was = ctl.mode
+        tr = self._track
+        if tr is not None and was is not Mode.SERVICE:
+            if tr.true_f0_n is not None and tr.true_y0_m is not None:
+                df = abs(self._true_force() - tr.true_f0_n)
+                dy = abs(self.true_y - tr.true_y0_m)
+                tr.local_max_abs_df_n = max(tr.local_max_abs_df_n, df)
+                tr.local_max_abs_dy_m = max(tr.local_max_abs_dy_m, dy)
         u = ctl.update(t, self._dt, p_p, p_n)
         if u is not None and (was is not Mode.VENT or ctl.handback_ended == t):
             self.plant.set_valves(u[0], u[1])
         if was is not ctl.mode:
             self._settle_substep()
+            if was is Mode.HANDBACK and tr is not None:
+                tr.handback_end_t = t
+                self._track = None

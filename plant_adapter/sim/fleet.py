@@ -299,6 +299,68 @@ def _run_segments(
         seg_n[i] = 0
 
 
+@_jit
+def _schedule_to(
+    t: FloatArray,
+    t_end: float,
+    idx: NDArray[np.int64],
+    inp: FloatArray,
+    hmax: FloatArray,
+    seg_n: NDArray[np.int64],
+    seg: FloatArray,
+    eps: float,
+) -> bool:
+    """Record for each actuator of ``idx`` behind ``t_end`` the segment up to it; False
+    (and nothing recorded) if one of them has no free segment left."""
+    cap = seg.shape[1]
+    for i in idx:
+        if t_end - t[i] > eps and seg_n[i] >= cap:
+            return False
+    for i in idx:
+        lag = t_end - t[i]
+        if lag > eps:
+            k = seg_n[i]
+            seg[i, k, 0] = lag
+            seg[i, k, 1] = inp[i, 0]
+            seg[i, k, 2] = inp[i, 1]
+            seg[i, k, 3] = inp[i, 2]
+            seg[i, k, 4] = hmax[i]
+            seg_n[i] = k + 1
+            t[i] = t_end
+    return True
+
+
+@_jit
+def _measure(
+    st: FloatArray,
+    sens: FloatArray,
+    noise: FloatArray,
+    noise_i: NDArray[np.int64],
+    idx: NDArray[np.int64],
+    out: FloatArray,
+) -> None:
+    """Pressure readings of the actuators ``idx`` into ``out[k] = (p_p, p_n)``
+    (SimulatedPlant.measure_pressures); every block in ``idx`` has two draws left."""
+    for k in range(idx.shape[0]):
+        i = idx[k]
+        j = noise_i[i]
+        noise_i[i] = j + 2
+        off_p, off_n, sig, lo, hi, lsb = (
+            sens[i, 0],
+            sens[i, 1],
+            sens[i, 2],
+            sens[i, 3],
+            sens[i, 4],
+            sens[i, 5],
+        )
+        raw_p = st[i, _PP] + off_p + noise[i, j] * sig
+        raw_p = lo if raw_p < lo else (hi if raw_p > hi else raw_p)
+        raw_n = st[i, _PN] + off_n + noise[i, j + 1] * sig
+        raw_n = lo if raw_n < lo else (hi if raw_n > hi else raw_n)
+        out[k, 0] = lo + np.round((raw_p - lo) / lsb) * lsb
+        out[k, 1] = lo + np.round((raw_n - lo) / lsb) * lsb
+
+
 def _params_row(cfg: PlantConfig, k: _Consts) -> FloatArray:
     """The parameter row of one actuator, from the scalar plant's own constants ``k``."""
     row = np.empty(_NP)
@@ -566,22 +628,16 @@ class PlantFleet:
             self.record(i, float(dt))
         self.flush()
 
-    def advance_all_to(self, t_end: float, eps: float = 1e-12) -> None:
-        """Record, for every actuator whose clock is behind ``t_end``, the segment up to it."""
-        lag = t_end - self._t
-        idx = np.flatnonzero(lag > eps)
-        if idx.size == 0:
-            return
-        full = self._seg_n[idx] >= self._nseg
-        if full.any():
+    def advance_all_to(
+        self, t_end: float, idx: NDArray[np.int64] | None = None, eps: float = 1e-12
+    ) -> None:
+        """Record, for each actuator of ``idx`` (all by default) whose clock is behind
+        ``t_end``, the segment up to it with its current inputs (compiled, one call)."""
+        ix = np.arange(self.n, dtype=np.int64) if idx is None else idx
+        args = (self._t, float(t_end), ix, self._inp, self._hmax, self._seg_n, self._seg, eps)
+        if not _schedule_to(*args):
             self.flush()
-        k = self._seg_n[idx]
-        seg = self._seg
-        seg[idx, k, 0] = lag[idx]
-        seg[idx, k, 1:4] = self._inp[idx]
-        seg[idx, k, 4] = self._hmax[idx]
-        self._seg_n[idx] = k + 1
-        self._t[idx] = t_end
+            _schedule_to(*args)
         self._pending = True
 
     def flush(self) -> None:
@@ -613,22 +669,21 @@ class PlantFleet:
         """Pressure readings ``(p_p, p_n)`` of the actuators ``idx`` (all by default), Pa abs.
 
         ``quantise(clip(p + offset + σ·N(0,1), p_min, p_max))`` with each actuator's
-        sensor parameters and noise stream (vectorised over actuators).
+        sensor parameters and noise stream (compiled, one call).
         """
         self.flush()
-        ix = np.arange(self.n) if idx is None else np.asarray(idx, dtype=np.int64)
-        j = self._noise_i[ix]
-        for i in ix[j >= 2 * _BLOCK].tolist():
-            self._refill(i)
-        j = self._noise_i[ix]
-        z0 = self._noise[ix, j]
-        z1 = self._noise[ix, j + 1]
-        self._noise_i[ix] = j + 2
-        s = self._sens[ix]
-        lo, hi, lsb = s[:, 3], s[:, 4], s[:, 5]
-        raw_p = np.minimum(np.maximum(self._st[ix, _PP] + s[:, 0] + z0 * s[:, 2], lo), hi)
-        raw_n = np.minimum(np.maximum(self._st[ix, _PN] + s[:, 1] + z1 * s[:, 2], lo), hi)
-        return lo + np.round((raw_p - lo) / lsb) * lsb, lo + np.round((raw_n - lo) / lsb) * lsb
+        ix = (
+            np.arange(self.n, dtype=np.int64)
+            if idx is None
+            else np.ascontiguousarray(idx, dtype=np.int64)
+        )
+        low = self._noise_i[ix] >= 2 * _BLOCK
+        if low.any():
+            for i in ix[low].tolist():
+                self._refill(i)
+        out = np.empty((ix.shape[0], 2))
+        _measure(self._st, self._sens, self._noise, self._noise_i, ix, out)
+        return out[:, 0], out[:, 1]
 
     def measure_position_one(self, i: int) -> float:
         """Position reading of actuator ``i`` (SimulatedPlant.measure_position), m."""
