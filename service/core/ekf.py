@@ -88,7 +88,6 @@ class EKFEstimator:
         self._krt_s = self._krt * model.s
         self._lo = -model.half_stroke - model.y_c
         self._hi = model.half_stroke - model.y_c
-        self._y_init = y0
         self.reset(y0)
 
     def reset(self, y0: float = 0.0) -> None:

@@ -41,7 +41,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from .observer import ObserverStep, ZeroSpeedModel
+from .observer import ZeroSpeedModel
 
 __all__ = ["PycnometerSettings", "PycnometerEstimator", "student_t975"]
 
@@ -219,11 +219,9 @@ class PycnometerEstimator:
         self._two_s = 2.0 * s
         self._g1h = (st.gamma - 1.0) * (h or 0.0)
         self._jw = 1j * st.lockin_omega_rad_s
-        self._y0 = y0
         self.reset(y0)
 
     def reset(self, y0: float = 0.0) -> None:
-        self._y0 = y0
         self._y = y0
         self._started = False
         self._p0 = (0.0, 0.0)
@@ -248,7 +246,6 @@ class PycnometerEstimator:
         self._t = 0.0
         self._lock_y: float | None = None
         self._dp_last = (0.0, 0.0)  # (Δp_P, Δp_N) of the last sample
-        self.last: ObserverStep | None = None
 
     # -- the estimator interface used by the check ---------------------------------
     @property

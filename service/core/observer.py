@@ -253,7 +253,6 @@ class PaperObserver:
         self._y_c = model.y_c
         self._lam = gains.lam
         self._eq50 = gains.form == "eq50"
-        self._c1 = gains.c1
         self._c2 = gains.c2
         self._neg_c1 = -gains.c1
         self._b2n_c1 = self._b2n * gains.c1
