@@ -1,11 +1,22 @@
-"""Schedule logic with a fake clock: key expressions, cron, jitter, backoff."""
+"""Schedule logic with a fake clock: key expressions, cron, jitter, backoff; the driver."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from datetime import UTC, datetime
+from pathlib import Path
 
 import pytest
 
+from service.core.errors import (
+    ActuatorAbsent,
+    CheckBusy,
+    CheckNotApplicable,
+    CheckRefused,
+    ServiceUnavailable,
+    UnknownActuator,
+)
+from service.engine.schedule import ScheduleDriver, rules_of
 from service.engine.scheduler import (
     Backoff,
     CronSpec,
@@ -14,6 +25,9 @@ from service.engine.scheduler import (
     ScheduleRule,
     key_matches,
 )
+from service.settings import Settings
+
+from .fake_service import FakePort
 
 H = 3600.0
 
@@ -291,3 +305,152 @@ def test_cron_rule_with_phase_and_unknown_completion_is_ignored() -> None:
     sch.actuator_absent("a")
     sch.completed(d, "ok")
     assert sch.plan() == [] and sch.next_wakeup() is None
+
+
+# ------------------------------------------------------------------ the driver
+@pytest.fixture
+def fake(tmp_path: Path) -> Iterator[FakePort]:
+    with FakePort(Settings(instance="sched", store={"path": tmp_path / "s.sqlite3"})) as f:
+        f.add("press-7", "incremental")
+        f.add("press-8", "absolute")
+        f.add("press-9", "absolute", present=False)
+        yield f
+
+
+def _driver(sch: Scheduler, fake: FakePort, **kw: float) -> ScheduleDriver:
+    """The driver on the service's port, fed with its results (as ``build_service`` does)."""
+    driver = ScheduleDriver(
+        sch,
+        start_check=lambda aid, kind: fake.start_check(aid, kind).check_id,
+        present=lambda: [(a.aid, a.sensor_kind) for a in fake.list_actuators() if a.present],
+        last_runs=lambda aid: {},
+        **kw,
+    )
+    fake.bus.subscribe("check_finished", driver.check_finished)
+    return driver
+
+
+def test_driver_retries_refusals_and_follows_results(fake: FakePort) -> None:
+    clock = Clock(1_790_000_000.0)
+    sch = Scheduler([ScheduleRule(kind="self_check", every_s=H, jitter_s=0)], clock=clock)
+    driver = _driver(sch, fake)
+    (ev,) = driver.tick()
+    assert ev.due.aid == "press-8" and ev.check_id is not None and ev.refused is None
+    assert driver.in_flight() == {ev.check_id: ev.due}
+    fake.finish(ev.check_id, "aborted", "window not granted within 5.0 s")
+    assert driver.in_flight() == {}
+    assert driver.tick() == []  # backing off
+    clock.t += 61 * 1.2
+    (ev2,) = driver.tick()
+    assert ev2.due.cause == "retry" and ev2.due.attempt == 1
+    fake.finish(ev2.check_id or "", "ok")
+    (p,) = driver.plan()
+    assert p.at == pytest.approx(1_790_000_000.0 + H) and p.attempt == 0
+    # Busy: an operator's check is running when the schedule comes due.
+    clock.t += H
+    busy = fake.start_check("press-8", "self_check")
+    (ev3,) = driver.tick()
+    assert ev3.refused == "busy" and ev3.check_id is None
+    (p3,) = driver.plan()
+    assert p3.attempt == 1 and p3.at is not None and p3.at > clock.t  # retried later
+    fake.finish(busy.check_id)
+    # Gone: not present any more, so no plan.
+    fake.set_present("press-8", False)
+    assert driver.tick() == [] and driver.plan() == []
+    assert fake.started == [("press-8", "self_check")] * 3
+    h = fake.history
+    assert h is not None and h.count_by_outcome() == {"aborted": 1, "ok": 2}
+
+
+def test_driver_gives_up_on_a_check_that_never_ends(fake: FakePort) -> None:
+    clock = Clock(1_790_000_000.0)
+    sch = Scheduler([ScheduleRule(kind="homing", on_appear=True, jitter_s=0)], clock=clock)
+    driver = _driver(sch, fake, stale_after_s=100)
+    (ev,) = driver.tick()
+    assert ev.due.aid == "press-7" and ev.check_id is not None
+    clock.t += 101
+    assert driver.tick() == [] and driver.in_flight() == {}
+    (p,) = driver.plan()
+    assert p.attempt == 1 and p.at is not None and p.at > clock.t
+    fake.finish(ev.check_id)  # late: ignored, the retry stays planned
+    driver.check_finished({"check_id": ev.check_id, "outcome": "ok"})
+    assert driver.plan() == [p]
+
+
+def test_driver_keeps_a_result_that_beats_the_start_call() -> None:
+    """The result may arrive before ``start_check`` has returned its id to the driver."""
+    clock = Clock(T0)
+    sch = Scheduler([ScheduleRule(kind="self_check", every_s=H, jitter_s=0)], clock=clock)
+    holder: list[ScheduleDriver] = []
+
+    def start(aid: str, kind: str) -> str:
+        holder[0].check_finished({"check_id": "quick", "outcome": "ok"})
+        return "quick"
+
+    driver = ScheduleDriver(sch, start_check=start, present=lambda: [("a", "absolute")])
+    holder.append(driver)
+    (ev,) = driver.tick()
+    assert ev.check_id == "quick" and driver.in_flight() == {}
+    (p,) = driver.plan()
+    assert not p.in_flight and p.attempt == 0 and p.at == pytest.approx(T0 + H)
+
+
+@pytest.mark.parametrize(
+    ("refusal", "attempt", "code"),
+    [
+        (CheckBusy("busy", check_id="x"), 1, "busy"),
+        (ActuatorAbsent("gone"), 1, "absent"),
+        (UnknownActuator("never seen"), 1, "unknown_actuator"),
+        (ServiceUnavailable("full", code="queue_full"), 1, "queue_full"),
+        (CheckRefused("why not"), 1, "refused"),
+        # not applicable is not retried: it waits for the next regular time
+        (CheckNotApplicable("wrong sensor", code="wrong_sensor"), 0, "wrong_sensor"),
+    ],
+)
+def test_driver_maps_each_refusal(refusal: CheckRefused, attempt: int, code: str) -> None:
+    clock = Clock(T0)
+    sch = Scheduler([ScheduleRule(kind="self_check", every_s=H, jitter_s=0)], clock=clock)
+
+    def start(aid: str, kind: str) -> str:
+        raise refusal
+
+    driver = ScheduleDriver(sch, start_check=start, present=lambda: [("a", "absolute")])
+    (ev,) = driver.tick()
+    assert ev.check_id is None and ev.refused == code
+    (p,) = driver.plan()
+    assert p.attempt == attempt and not p.in_flight
+    if attempt:
+        assert p.at is not None and T0 + 60.0 <= p.at <= T0 + 60.0 * 1.2
+    else:
+        assert p.at == pytest.approx(T0 + H)
+
+
+def test_driver_of_the_settings_thread_starts_and_stops(fake: FakePort) -> None:
+    s = Settings(schedule={"rules": [{"kind": "homing", "on_appear": True, "jitter_s": 0}],
+                           "tick_s": 0.01})  # fmt: skip
+    (rule,) = rules_of(s)
+    assert rule.kind == "homing" and rule.on_appear and rule.every_s is None
+    planned = ScheduleDriver.from_settings(s)
+    assert planned is not None and ScheduleDriver.from_settings(Settings()) is None
+    driver = _driver(planned.scheduler, fake, tick_s=planned.tick_s)
+    driver.start()
+    try:
+        assert fake.wait_started(1, 10.0)
+    finally:
+        driver.close()
+    assert fake.started == [("press-7", "homing")]
+    (p,) = driver.plan()
+    assert p.aid == "press-7" and p.in_flight
+
+
+def test_schedule_settings_refuse_rules_that_never_fire() -> None:
+    with pytest.raises(ValueError, match="every_s, cron or on_appear"):
+        Settings(schedule={"rules": [{"kind": "self_check"}]})
+    with pytest.raises(ValueError, match="exclude"):
+        Settings(schedule={"rules": [{"every_h": 1, "cron": "* * * * *"}]})
+    with pytest.raises(ValueError):
+        Settings(schedule={"rules": [{"cron": "61 * * * *"}]})
+    with pytest.raises(ValueError, match="retry_max_s"):
+        Settings(schedule={"retry_base_s": 100, "retry_max_s": 10})
+    s = Settings(schedule={"rules": [{"match": "press-*", "every_h": 8}]})
+    assert rules_of(s)[0].every_s == 8 * H

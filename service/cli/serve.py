@@ -25,7 +25,7 @@ from collections.abc import Callable
 from types import FrameType
 from typing import Any
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from ..core.errors import CheckRefused
 from ..protocol.zenoh_config import add_zenoh_arguments
@@ -150,7 +150,7 @@ def describe_settings(s: Settings) -> list[str]:
     out: list[str] = []
     for name, field in type(s).model_fields.items():
         value = getattr(s, name)
-        if hasattr(value, "model_fields"):
+        if isinstance(value, BaseModel):  # a section (not hasattr: deprecated on instances)
             out.append(f"[{name}]  # {(type(value).__doc__ or '').strip().splitlines()[0]}")
             for sub_name, sub_field in type(value).model_fields.items():
                 v = getattr(value, sub_name)
