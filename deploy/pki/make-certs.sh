@@ -37,23 +37,37 @@ die() { echo "make-certs.sh: $*" >&2; exit 2; }
 name_ok() { [[ "$1" =~ ^[A-Za-z0-9_-]{1,64}$ ]] || die "name '$1' must match [A-Za-z0-9_-]{1,64}"; }
 
 while [ $# -gt 0 ]; do
-  case "$1" in
-    -o) out=${2:?}; shift 2 ;;
-    -r) name_ok "${2:?}"; router=$2; shift 2 ;;
-    -H) hosts+=("${2:?}"); shift 2 ;;
-    -s) name_ok "${2:?}"; clients+=("service-$2:standstill-service-$2"); shift 2 ;;
-    -a) name_ok "${2:?}"; clients+=("adapter-$2:standstill-adapter-$2"); shift 2 ;;
-    -p) name_ok "${2:?}"; clients+=("operator-$2:standstill-operator-$2"); shift 2 ;;
-    -n) [[ "${2:?}" =~ ^[A-Za-z0-9_.-]{1,64}$ ]] || die "CN '$2' must match [A-Za-z0-9_.-]{1,64}"
-        clients+=("$2:$2"); shift 2 ;;
-    --days) days=${2:?}; shift 2 ;;
-    --ca-days) ca_days=${2:?}; shift 2 ;;
-    --force) force=1; shift ;;
+  opt=$1
+  case "$opt" in
+    --force) force=1; shift; continue ;;
     -h|--help) sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
-    *) die "unknown argument '$1' (see --help)" ;;
+    -o|-r|-H|-s|-a|-p|-n|--days|--ca-days) [ $# -ge 2 ] || die "$opt needs a value" ;;
+    *) die "unknown argument '$opt' (see --help)" ;;
+  esac
+  val=$2
+  shift 2
+  case "$opt" in
+    -o) out=$val ;;
+    -r) name_ok "$val"; router=$val ;;
+    -H) hosts+=("$val") ;;
+    -s) name_ok "$val"; clients+=("service-$val:standstill-service-$val") ;;
+    -a) name_ok "$val"; clients+=("adapter-$val:standstill-adapter-$val") ;;
+    -p) name_ok "$val"; clients+=("operator-$val:standstill-operator-$val") ;;
+    -n) [[ "$val" =~ ^[A-Za-z0-9_.-]{1,64}$ ]] || die "CN '$val' must match [A-Za-z0-9_.-]{1,64}"
+        clients+=("$val:$val") ;;
+    --days) days=$val ;;
+    --ca-days) ca_days=$val ;;
   esac
 done
-[[ "$days" =~ ^[0-9]+$ && "$ca_days" =~ ^[0-9]+$ ]] || die "--days and --ca-days take a number"
+[[ "$days" =~ ^[1-9][0-9]*$ && "$ca_days" =~ ^[1-9][0-9]*$ ]] || die "--days and --ca-days take a number"
+[ ${#hosts[@]} -eq 0 ] || [ -n "$router" ] || die "-H needs -r NAME (the router certificate)"
+san="DNS:localhost,IP:127.0.0.1,IP:::1"
+for h in "${hosts[@]}"; do
+  if [[ "$h" =~ ^[0-9.]+$ || "$h" =~ ^[0-9A-Fa-f:]*:[0-9A-Fa-f:.]*$ ]]; then san="$san,IP:$h"
+  elif [[ "$h" =~ ^[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?$ ]]; then san="$san,DNS:$h"
+  else die "host '$h' is neither a DNS name nor an IP address"
+  fi
+done
 command -v openssl >/dev/null || die "openssl not found"
 
 umask 077
@@ -116,16 +130,7 @@ issue() {  # issue STEM CN EKU [SAN]
 }
 
 if [ -n "$router" ]; then
-  san="DNS:localhost,IP:127.0.0.1,IP:::1"
-  for h in "${hosts[@]}"; do
-    if [[ "$h" =~ ^[0-9.]+$ || "$h" == *:* ]]; then san="$san,IP:$h"
-    elif [[ "$h" =~ ^[A-Za-z0-9.-]+$ ]]; then san="$san,DNS:$h"
-    else die "host '$h' is neither a DNS name nor an IP address"
-    fi
-  done
   issue "router-$router" "standstill-router-$router" "serverAuth, clientAuth" "$san"
-elif [ ${#hosts[@]} -gt 0 ]; then
-  die "-H needs -r NAME (the router certificate)"
 fi
 for c in "${clients[@]}"; do
   issue "${c%%:*}" "${c#*:}" "clientAuth"
