@@ -76,11 +76,18 @@ from .sim.characterise import describe
 from .sim.config import PlantConfig, SensorConfig, reference_bench
 from .sim.fleet import PlantFleet
 
-__all__ = ["ActuatorSpec", "AdapterSettings", "PlantAdapter", "describe_cached"]
+__all__ = [
+    "ActuatorSpec",
+    "AdapterSettings",
+    "PlantAdapter",
+    "LoopStats",
+    "describe_cached",
+]
 
 log = logging.getLogger(__name__)
 
 _RING = 8192
+
 _MAX_REQUEST_BYTES = 4096
 _KEEP_CHECKS = 32
 
@@ -401,6 +408,7 @@ class PlantAdapter:
         self.overruns = 0
         self.max_lag_s = 0.0
         self._query_thread: threading.Thread | None = None
+        self._decls: list[Any] = []
         self._open = False
         self.loop = LoopStats()
         self._ticks_us: list[float] = []
@@ -418,6 +426,7 @@ class PlantAdapter:
         try:
             for s in self.served:
                 self._declare(s)
+            self._declare_inbound()
             for s in self.served:
                 s.token = self.session.liveliness().declare_token(self.keys.token(s.aid))
         except Exception:
@@ -457,19 +466,22 @@ class PlantAdapter:
             express=True,
         )
         s.decls += [
-            ses.declare_subscriber(
-                k.valves(aid), self._callback(s, k.valves(aid), decode_valves, "valves")
-            ),
-            ses.declare_subscriber(
-                k.window_request(aid),
-                self._callback(s, k.window_request(aid), decode_window_request, "window_requests"),
-            ),
-            ses.declare_subscriber(
-                k.release(aid), self._callback(s, k.release(aid), decode_release, "releases")
-            ),
             ses.declare_queryable(k.info(aid), self._on_query(s, "info")),
             ses.declare_queryable(k.stats(aid), self._on_query(s, "stats")),
         ]
+
+    def _declare_inbound(self) -> None:
+        """One wildcard subscriber per inbound key (``<prefix>/*/valves`` ...) for every
+        served actuator: one callback thread each, rather than one per actuator and key
+        (fifty actuators would otherwise make 150 threads contend for the GIL)."""
+        pre, ses = self.keys.prefix, self.session
+        for suffix, decode, name in (
+            ("valves", decode_valves, "valves"),
+            ("window/request", decode_window_request, "window_requests"),
+            ("valves/release", decode_release, "releases"),
+        ):
+            key = f"{pre}/*/{suffix}"
+            self._decls.append(ses.declare_subscriber(key, self._callback(suffix, decode, name)))
 
     def _on_query(self, s: _Served, what: str) -> Callable[[zenoh.Query], None]:
         def on_query(q: zenoh.Query) -> None:
@@ -493,6 +505,8 @@ class PlantAdapter:
         if self._query_thread is not None:
             self._query_thread.join(2.0)
             self._query_thread = None
+        undeclare(*self._decls)
+        self._decls = []
         for s in self.served:
             undeclare(*s.decls, *s.pubs.values())
             s.decls, s.pubs, s.put_pressure = [], {}, None
@@ -506,10 +520,18 @@ class PlantAdapter:
 
     # ----------------------------------------------------------- callbacks
     def _callback(
-        self, s: _Served, key: str, decode: Callable[[bytes], Inbound], name: str
+        self, suffix: str, decode: Callable[[bytes], Inbound], name: str
     ) -> Callable[[zenoh.Sample], None]:
+        head = len(self.keys.prefix) + 1
+        tail = len(suffix) + 1
+        by_aid = self._by_aid
+
         def on_sample(sample: zenoh.Sample) -> None:
             arrival = self.clock()
+            key = str(sample.key_expr)
+            s = by_aid.get(key[head:-tail])
+            if s is None:
+                return  # another adapter's actuator
             try:
                 raw = sample.payload.to_bytes()
                 if len(raw) > _MAX_REQUEST_BYTES:
@@ -673,21 +695,34 @@ class PlantAdapter:
         event is their pressure sample are integrated in bulk and sampled by the
         fleet's vectorised sensor model; the others go through the adapter core.
         """
-        due = self._due <= t_next + 1e-12
-        fast = due & (self._quiet > t_next + 1e-12)
+        eps = 1e-12
+        due = self._due <= t_next + eps
+        fast = due & (self._quiet > t_next + eps)
         slow = np.flatnonzero(due & ~fast).tolist()
         served = self.served
         fleet = self.fleet
-        fast_idx = np.flatnonzero(fast)
+        quiet = self._quiet
         slow_events = []
         with self._lock:
+            # Actuators with events: integrate up to the tick through the core (commands
+            # switch at their arrival); those left with nothing but their pressure
+            # sample join the bulk path.
+            emit: list[int] = []
+            joined: list[int] = []
             for i in slow:
-                served[i].core.advance_to(t_next)
+                core = served[i].core
+                core.advance_to(t_next)
+                q = core.quiet_until()
+                quiet[i] = q
+                (joined if q > t_next + eps else emit).append(i)
+            fast_idx = np.flatnonzero(fast)
+            if joined:
+                fast_idx = np.concatenate((fast_idx, np.array(joined, dtype=np.int64)))
             if fast_idx.size:
                 fleet.advance_all_to(t_next, fast_idx)
                 pp, pn = fleet.measure_pressures(fast_idx)
                 p_ps, p_ns = pp.tolist(), pn.tolist()
-            for i in slow:
+            for i in emit:
                 core = served[i].core
                 events = list(core.outbox)
                 core.outbox.clear()
@@ -695,7 +730,7 @@ class PlantAdapter:
                 events += core.outbox
                 core.outbox.clear()
                 slow_events.append((served[i], events))
-                self._quiet[i] = core.quiet_until()
+                quiet[i] = core.quiet_until()
                 self._due[i] = core.next_due()
         if fast_idx.size:
             head = f'{{"t":{t_next!r},"seq":'

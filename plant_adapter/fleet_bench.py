@@ -1,0 +1,278 @@
+"""Real-time factor of the simulated plant adapter serving N actuators, over Zenoh.
+
+For each N this starts, on loopback (peers, multicast scouting off):
+
+* the plant adapter, ``standstill plant --count N`` in a subprocess (the
+  deployment), every actuator with its own seeded position and offset;
+* in this process, an *echo service*: it asks every actuator for a window and,
+  once granted, answers each pressure sample with a valve command (a 3 Hz,
+  ±0.3 V excitation about the valves' neutral, ``valid_for_s`` 20 ms), as a
+  check does; Zenoh callbacks queue, one worker thread publishes, as the
+  service does. ``--idle`` sends nothing (the actuators rest, vented);
+* with ``--load``, a CPU burner process on top (a busy loop at normal priority).
+
+After ``--seconds`` it reads every actuator's ``stats`` (the adapter's
+``real_time_factor``, loop timing, overruns, and per check the late ticks:
+pressure samples between the first command and the release with no unexpired
+command applied), releases, and stops the plant. It prints one row per N.
+
+    python -m plant_adapter.fleet_bench [--n 1 10 20 50] [--seconds 10] [--load] [--idle]
+
+``python -m plant_adapter.sim.plant --fleet 1 10 20 50`` runs the same.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from service.protocol.zenoh_config import ZenohOptions, build_config
+
+__all__ = ["run_row", "main"]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (``/proc/<pid>/stat``)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@contextmanager
+def _process(args: Sequence[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(list(args), cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(10.0)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(10.0)
+
+
+class _Echo:
+    """The echo service: windows, then one command per pressure sample."""
+
+    def __init__(self, session: zenoh.Session, aids: list[str], send: bool) -> None:
+        self.session = session
+        self.send = send
+        self.granted: set[str] = set()
+        self.samples = 0
+        self._q: queue.SimpleQueue[tuple[str, float, int] | None] = queue.SimpleQueue()
+        self._pubs = {
+            a: session.declare_publisher(
+                f"plant/{a}/valves",
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                priority=zenoh.Priority.REAL_TIME,
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=True,
+            )
+            for a in aids
+        }
+        self._subs = [
+            session.declare_subscriber("plant/*/pressure", self._on_pressure),
+            session.declare_subscriber("plant/*/window", self._on_window),
+        ]
+        self._worker = threading.Thread(target=self._work, daemon=True)
+        self._worker.start()
+
+    def _on_window(self, smp: zenoh.Sample) -> None:
+        obj = json.loads(smp.payload.to_bytes())
+        if obj.get("granted"):
+            self.granted.add(str(smp.key_expr).split("/")[1])
+
+    def _on_pressure(self, smp: zenoh.Sample) -> None:
+        self.samples += 1
+        if self.send:
+            obj = json.loads(smp.payload.to_bytes())
+            self._q.put((str(smp.key_expr).split("/")[1], obj["t"], obj["seq"]))
+
+    def _work(self) -> None:
+        w = 2.0 * math.pi * 3.0
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            aid, t, seq = item
+            if aid not in self.granted:
+                continue
+            du = 0.3 * math.sin(w * t)
+            self._pubs[aid].put(
+                f'{{"t":{t!r},"seq":{seq},"u_p":{5.0 + du!r},"u_n":{5.0 - du!r},'
+                '"valid_for_s":0.02}'
+            )
+
+    def request(self, aid: str, check_id: str) -> None:
+        self.session.put(
+            f"plant/{aid}/window/request",
+            json.dumps({"check_id": check_id, "duration_s": 3600.0}),
+        )
+
+    def release(self, aid: str, check_id: str, t: float) -> None:
+        self.session.put(
+            f"plant/{aid}/valves/release",
+            json.dumps({"t": t, "check_id": check_id, "reason": "bench over"}),
+        )
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._worker.join(2.0)
+        for d in (*self._subs, *self._pubs.values()):
+            d.undeclare()  # type: ignore[attr-defined]
+
+
+def _stats(session: zenoh.Session, aid: str) -> dict[str, Any]:
+    for r in session.get(f"plant/{aid}/stats", timeout=10.0):
+        if r.ok is not None:
+            out: dict[str, Any] = json.loads(r.ok.payload.to_bytes())
+            return out
+    raise RuntimeError(f"no stats from {aid}")
+
+
+def run_row(n: int, seconds: float, load: bool, idle: bool, tmp: Path) -> dict[str, Any]:
+    """One row: N actuators for ``seconds`` of wall time."""
+    port = _free_port()
+    aids = [f"ax-{i}" for i in range(n)] if n > 1 else ["ax"]
+    plant_args = [
+        sys.executable, "-m", "plant_adapter.cli", "--count", str(n), "--aid", "ax",
+        "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "-m", "peer",
+        "--report-interval-s", str(max(1.0, seconds / 2.0)),
+    ]  # fmt: skip
+    conf = build_config(
+        ZenohOptions(mode="peer", connect=[f"tcp/127.0.0.1:{port}"], no_multicast_scouting=True)
+    )
+    with (
+        _process(plant_args, tmp / f"plant-{n}.log") as plant,
+        zenoh.open(conf) as session,
+    ):
+        deadline = time.monotonic() + 60.0
+        want = {f"plant/{a}" for a in aids}
+        while True:
+            have = {
+                str(r.ok.key_expr)
+                for r in session.liveliness().get("plant/*", timeout=2.0)
+                if r.ok is not None
+            }
+            if want <= have:
+                break
+            if time.monotonic() > deadline or plant.poll() is not None:
+                raise RuntimeError(f"the plant did not start; see {tmp}/plant-{n}.log")
+            time.sleep(0.2)
+        echo = _Echo(session, aids, send=not idle)
+        burner = (
+            subprocess.Popen([sys.executable, "-c", f"import time\nt=time.time()+{seconds + 5}\n"
+                              "while time.time()<t: pass"])
+            if load
+            else None
+        )  # fmt: skip
+        try:
+            if not idle:
+                for a in aids:
+                    echo.request(a, f"bench-{a}")
+                t_grant = time.monotonic() + 10.0
+                while len(echo.granted) < n and time.monotonic() < t_grant:
+                    time.sleep(0.05)
+            time.sleep(1.0)  # settle
+            cpu0, w0 = _cpu_s(plant.pid), time.monotonic()
+            samples0 = echo.samples
+            time.sleep(seconds)
+            cpu, wall = _cpu_s(plant.pid) - cpu0, time.monotonic() - w0
+            samples = echo.samples - samples0
+            stats = {a: _stats(session, a) for a in aids}
+            for a in aids:
+                echo.release(a, f"bench-{a}", stats[a]["t"])
+        finally:
+            if burner is not None:
+                burner.kill()
+                burner.wait()
+            echo.close()
+    st0 = stats[aids[0]]
+    late = ticks = 0
+    for a in aids:
+        acc = stats[a]["checks"].get(f"bench-{a}", {}).get("account", {})
+        late += int(acc.get("late_ticks", 0))
+        ticks += int(acc.get("ticks", 0))
+    lp = st0["loop"]
+    return {
+        "n": n,
+        "load": load,
+        "idle": idle,
+        "real_time_factor": st0["real_time_factor"],
+        "capacity": lp.get("capacity"),
+        "busy_fraction": lp.get("busy_fraction"),
+        "tick_median_us": lp.get("tick_us", {}).get("median"),
+        "tick_p99_us": lp.get("tick_us", {}).get("p99"),
+        "overruns": st0["overruns"],
+        "plant_cpu": cpu / wall,
+        "samples_per_s": samples / wall,
+        "late_ticks": late,
+        "ticks": ticks,
+        "granted": len(echo.granted),
+    }
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the table (module docstring)."""
+    ap = argparse.ArgumentParser(prog="python -m plant_adapter.fleet_bench", description=__doc__)
+    ap.add_argument("--n", type=int, nargs="+", default=[1, 10, 20, 50])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--load", action="store_true", help="a CPU burner process on top")
+    ap.add_argument("--idle", action="store_true", help="no windows, no commands")
+    ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    args = ap.parse_args(argv)
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for n in args.n:
+            rows.append(run_row(n, args.seconds, args.load, args.idle, Path(d)))
+            r = rows[-1]
+            print(  # noqa: T201 - the bench's output
+                f"N={r['n']:3d} {'idle' if r['idle'] else 'checking'}"
+                f"{' +load' if r['load'] else ''}: real-time factor "
+                f"{_fmt(r['real_time_factor'], '.3f')}, capacity {_fmt(r['capacity'], '.2f')}×, "
+                f"tick median {_fmt(r['tick_median_us'], '.0f')} µs p99 "
+                f"{_fmt(r['tick_p99_us'], '.0f')} µs, overruns {r['overruns']}, plant CPU "
+                f"{r['plant_cpu']:.2f} core, {r['samples_per_s']:.0f} samples/s received, "
+                f"late ticks {r['late_ticks']} of {r['ticks']}, granted {r['granted']}",
+                flush=True,
+            )
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
