@@ -72,7 +72,7 @@ def test_rebuilt_tables_remove_the_valve_ratio_bias() -> None:
 def test_cli_run_table_and_service_settings(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from service.cli import main
     from service.core.params import actuator_from_description
-    from service.service_settings import deep_merge, load_settings
+    from service.settings import Settings
 
     for side, err in (("p", 0.02), ("n", -0.01)):
         rc = main(["characterise", "run", "--valve", side, "--gain-error", str(err),
@@ -82,8 +82,9 @@ def test_cli_run_table_and_service_settings(tmp_path) -> None:  # type: ignore[n
     assert main(["characterise", "table", "--aid", "press-7", "--run-p",
                  str(tmp_path / "run_p.csv"), "--run-n", str(tmp_path / "run_n.csv"),
                  "--out", str(out)]) == 0  # fmt: skip
-    settings = load_settings(str(out))
-    desc = deep_merge(describe(reference_bench()), settings.description_overrides["press-7"])
+    settings = Settings.load(out)  # the snippet is a settings file of its own
+    desc = settings.actuators.description_for("press-7", describe(reference_bench()))
+    assert settings.actuators.description_for("other", {"aid": "other"}) == {"aid": "other"}
     params = actuator_from_description(desc)
     truth = np.asarray(
         characterise_valve(reference_bench().valve_p.with_gain_error(0.02), PS, PE, TS)["qm_kg_s"]

@@ -13,8 +13,8 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-from collections import Counter
-from collections.abc import Sequence
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +37,9 @@ __all__ = ["History", "CalibrationRefused", "CALIBRATION_KIND"]
 log = logging.getLogger(__name__)
 
 CALIBRATION_KIND = "pycnometer"
+RECENT_RECORDED = 4096
+"""Ids of the latest results written that :meth:`History.wait_recorded` remembers (more
+than the lifecycle keeps finished checks in memory)."""
 
 
 class CalibrationRefused(CheckRefused):
@@ -74,6 +77,10 @@ class History:
         self.unrecorded = 0
         self.hooks: dict[str, list[Any]] = {"recorded": []}
         """``recorded``: called with each stored :class:`CheckFinished` (scheduler, tests)."""
+        self._written = threading.Condition()
+        self._recent: OrderedDict[str, None] = OrderedDict()
+        self._waiters: dict[str, list[Callable[[], None]]] = {}
+        self._closed = False
 
     # ------------------------------------------------------------ lifetime
     def attach(self, svc: StandstillService) -> None:
@@ -115,6 +122,13 @@ class History:
         if self._writer is not None:
             self._writer.join(10.0)
             self._writer = None
+        with self._written:
+            self._closed = True
+            waiters, self._waiters = self._waiters, {}
+            self._written.notify_all()
+        for fns in waiters.values():
+            for fn in fns:
+                fn()
         if self.store is not None and self._given is None:
             self.store.close()
             self.store = None
@@ -141,6 +155,44 @@ class History:
                 log.exception("history %s of %s not recorded", what, _check_id(ev))
                 with self._lock:
                     self.unrecorded += 1
+            if what == "result":
+                self._done(_check_id(ev))
+
+    def _done(self, check_id: str) -> None:
+        """The result of ``check_id`` is written (or could not be): wake who waits for it."""
+        with self._written:
+            self._recent[check_id] = None
+            while len(self._recent) > RECENT_RECORDED:
+                self._recent.popitem(last=False)
+            fns = self._waiters.pop(check_id, [])
+            self._written.notify_all()
+        for fn in fns:
+            try:
+                fn()
+            except Exception:
+                log.exception("a wait for the record of %s failed", check_id)
+
+    def wait_recorded(self, check_id: str, timeout_s: float) -> bool:
+        """Wait until the result of the finished check ``check_id`` is in the store.
+
+        Results are written on the history's own thread, after the check's end was
+        published; whoever reads the store because a check has finished (the REST API
+        after ``diag/<aid>/result``) waits here first. Only for a check that has
+        finished (or is about to): False after ``timeout_s`` otherwise.
+        """
+        with self._written:
+            return self._written.wait_for(
+                lambda: self._closed or check_id in self._recent, timeout_s
+            )
+
+    def when_recorded(self, check_id: str, fn: Callable[[], None]) -> None:
+        """Call ``fn`` once the result of the finished check ``check_id`` is in the store
+        (at once if it is; from the history's thread otherwise)."""
+        with self._written:
+            if not (self._closed or check_id in self._recent):
+                self._waiters.setdefault(check_id, []).append(fn)
+                return
+        fn()
 
     def _write(self, what: str, ev: Any) -> None:
         store = self.store

@@ -35,6 +35,9 @@ __all__ = ["LocalPort", "actuator_view", "check_view"]
 
 log = logging.getLogger(__name__)
 
+_RECORD_WAIT_S = 5.0
+"""Longest wait for the history to write a finished check before it is shown."""
+
 
 def _iso(t: datetime | None) -> str | None:
     return iso_utc(t) if t is not None else None
@@ -105,6 +108,10 @@ class LocalPort:
         rec = lc.get(check_id)
         if rec is None:
             return None
+        h = self._history()
+        if rec.result is not None and h is not None:
+            # finished: show it once its record (trace, offset, history) can be read
+            h.wait_recorded(check_id, _RECORD_WAIT_S)
         return check_view(rec, lc.queue_position(check_id))
 
     def queue(self) -> Sequence[CheckView]:
@@ -124,6 +131,14 @@ class LocalPort:
         if rec is None:
             raise UnknownCheck(f"no check {check_id!r} is held")
         ended = threading.Event()
+        h = self._history()
+
+        def end(result: CheckResult) -> None:
+            # the result once it is in the history, so that what it names can be read
+            if h is not None:
+                h.when_recorded(check_id, lambda: on_end(result))
+            else:
+                on_end(result)
 
         def live(ev: LiveUpdate) -> None:
             if ev.check_id == check_id and not ended.is_set():
@@ -132,7 +147,7 @@ class LocalPort:
         def finished(ev: CheckFinished) -> None:
             if ev.result.check_id == check_id and not ended.is_set():
                 ended.set()
-                on_end(ev.result)
+                end(ev.result)
 
         bus = self.svc.bus
         un_live = bus.subscribe("live", live)
@@ -140,7 +155,7 @@ class LocalPort:
         rec = lc.get(check_id) if lc is not None else None
         if rec is not None and rec.result is not None and not ended.is_set():
             ended.set()
-            on_end(rec.result)
+            end(rec.result)
 
         def unsubscribe() -> None:
             un_live()
