@@ -54,7 +54,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from service.protocol.zenoh_config import add_zenoh_arguments, build_config, options_from_args
+from service.protocol.zenoh_config import (
+    add_zenoh_arguments,
+    build_config,
+    log_listening,
+    options_from_args,
+)
 
 from .sim.adapter_core import LinkSettings
 from .zenoh_adapter import ActuatorSpec, AdapterSettings, PlantAdapter
@@ -305,6 +310,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
         sys.setswitchinterval(args.switch_interval_s)
     try:
         with zenoh.open(conf) as session, PlantAdapter(session, settings) as adapter:
+            log_listening(session, log, "standstill plant")
             adapter.run(stop)
     finally:
         sys.setswitchinterval(old_switch)
