@@ -21,7 +21,7 @@ with ``{"attack": <who>}``, and the tests count the tagged items.
 Besides the receivers, the router's own session watches what passes its
 ingress: a ``**`` subscriber for remote publications, a liveliness subscriber
 for tokens, and matching listeners for subscribers and queryables that only an
-attacker's declaration would match. ``test_the_detectors_see_what_is_allowed``
+attacker's declaration would match. ``test_the_barriers_and_detectors_see_what_is_allowed``
 shows each of them reporting an allowed message or declaration.
 """
 
