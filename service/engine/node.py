@@ -41,6 +41,7 @@ from ..protocol.codec import encode
 from ..protocol.handles import undeclare
 from ..protocol.keys import DiagKeys, PlantKeys
 from . import health as policy
+from .driver import CheckDriver
 from .events import (
     CheckFinished,
     CheckQueued,
@@ -50,7 +51,7 @@ from .events import (
     LiveUpdate,
 )
 from .lifecycle import Lifecycle
-from .realtime import EngineEvent, LoopSettings, RealTimeLoop, Slot
+from .realtime import EngineEvent, LoopSettings, RealTimeLoop
 from .registry import Registry
 
 __all__ = ["ZenohNode", "LinkError", "fetch_description", "MAX_DESCRIPTION_BYTES"]
@@ -138,7 +139,7 @@ class ZenohNode:
         describe_timeout_s: float = 5.0,
         health_interval_s: float = 10.0,
         loop_settings: LoopSettings | None = None,
-        step_hook: Callable[[Slot], None] | None = None,
+        step_hook: Callable[[CheckDriver], None] | None = None,
     ) -> None:
         self.session = session
         self.instance = instance

@@ -33,10 +33,11 @@ from ..protocol.codec import DropCounter
 from ..protocol.zenoh_config import ZenohOptions, build_config
 from ..settings import Settings
 from . import health as policy
+from .driver import CheckDriver
 from .events import EventBus
 from .lifecycle import Admission, CheckRecord, Lifecycle
 from .node import ZenohNode
-from .realtime import LoadReport, LoopSettings, Slot
+from .realtime import LoadReport, LoopSettings
 from .registry import ActuatorStatus, Registry
 
 __all__ = ["StandstillService", "build_service", "zenoh_options", "ServiceMetrics"]
@@ -89,7 +90,7 @@ class StandstillService:
         settings: Settings | None = None,
         zenoh_config: zenoh.Config | None = None,
         check_config: CheckConfig | None = None,
-        step_hook: Callable[[Slot], None] | None = None,
+        step_hook: Callable[[CheckDriver], None] | None = None,
     ) -> None:
         self.settings = s = settings or Settings()
         self._zconf = zenoh_config

@@ -1,0 +1,367 @@
+"""One check driven over a :class:`~service.link.PollingLink`, by whoever owns the clock.
+
+:class:`CheckDriver` is what both paths share: the real-time loop steps one per
+active check against the wall clock over Zenoh channels
+(:mod:`service.engine.zenoh_link`), and :func:`service.runner.run_check` steps one
+in plant time over the in-process simulated plant. Around the pure
+:class:`~service.core.check.StandstillCheck` it owns the window wait, the
+timeouts, the batching of samples that piled up, the command deadlines and the
+release.
+
+Real time is judged by the plant clock, never by arrival alone:
+
+* **lateness** of a sample is how much later than the best case it was
+  processed: ``(now − t) − min(now − t)`` over the check;
+* a batch of samples that piled up (a host stall) is processed in order and
+  only the newest command is sent (the older ones would reach the valves after
+  their successor); the check is told, so its estimator integrates the flows
+  the valves really kept (:meth:`~service.core.check.StandstillCheck.command_superseded`);
+* a stall is ridden through while the last command sent is still within its
+  deadline (``t + valid_for_s``). Once the deadline has passed — in plant time
+  between two commands, or against the plant clock for the command about to
+  go — the adapter has put the valves at neutral, so the flows the estimator
+  assumed were not delivered: the check aborts for **overload** (with the
+  controlled restore) and is never reported ok.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from ..core.check import CheckConfig, CheckReport, StandstillCheck
+from ..core.params import ActuatorParams
+from ..core.types import CheckKind, PositionSample, PressureSample, ValveCommand, WindowState
+from ..link import PollingLink
+
+__all__ = [
+    "CheckJob",
+    "DriverSettings",
+    "CheckDriver",
+    "DriverEvent",
+    "SlotStarted",
+    "SlotDrove",
+    "LiveSample",
+    "SlotFinished",
+]
+
+
+@dataclass(frozen=True)
+class CheckJob:
+    """What a driver needs to run one check."""
+
+    check_id: str
+    aid: str
+    kind: CheckKind
+    params: ActuatorParams
+    config: CheckConfig
+    window_timeout_s: float = 5.0
+    """Give up when the window is not granted within this time (the driver's clock)."""
+    silence_timeout_s: float = 0.25
+    """Abort (stale, no restore) after this long without any pressure sample."""
+    window_duration_s: float = 20.0
+    """Window length asked for."""
+
+
+@dataclass(frozen=True)
+class DriverSettings:
+    live_rate_hz: float = 50.0
+    """``diag/<aid>/live`` rate per check (PROTOCOL.md: at most 50 Hz)."""
+
+
+@dataclass(frozen=True)
+class SlotStarted:
+    """The driver took the check: subscribed and asked for the window."""
+
+    check_id: str
+    aid: str
+
+
+@dataclass(frozen=True)
+class SlotDrove:
+    """The check sent its first valve command (health becomes CHECK_FUNCTION)."""
+
+    check_id: str
+    aid: str
+
+
+@dataclass(frozen=True)
+class LiveSample:
+    """One ``diag/<aid>/live`` sample."""
+
+    check_id: str
+    aid: str
+    t: float
+    y_hat: float
+    criterion: float
+    force_n: float
+    p_t: float
+    phase: str
+
+
+@dataclass(frozen=True)
+class SlotFinished:
+    """The check ended and its valves were released."""
+
+    check_id: str
+    aid: str
+    report: CheckReport
+    link: dict[str, int]
+    """Transport counters: samples, commands sent and superseded, lateness (µs)."""
+    dropped: dict[str, int]
+    """Payloads dropped per ``key|reason``."""
+
+
+DriverEvent = SlotStarted | SlotDrove | LiveSample | SlotFinished
+
+_REQUESTED, _RUNNING, _ENDED = 0, 1, 2
+
+
+class CheckDriver:
+    """One check over one link (module docstring).
+
+    Parameters
+    ----------
+    link : PollingLink
+        The actuator, opened by the driver (subscribed, window asked for).
+    job : CheckJob
+        The check.
+    emit : callable
+        Where :data:`DriverEvent` messages go (must not block).
+    clock : callable
+        The driver's clock: the wall in the loop, plant time in-process. :meth:`step`
+        takes its ``now`` from it unless the caller passes one.
+    settings : DriverSettings, optional
+        Knobs.
+    on_step : callable, optional
+        Called with the check after every processed pressure sample (in-process runs).
+    """
+
+    def __init__(
+        self,
+        link: PollingLink,
+        job: CheckJob,
+        emit: Callable[[DriverEvent], None],
+        clock: Callable[[], float],
+        settings: DriverSettings | None = None,
+        on_step: Callable[[StandstillCheck], None] | None = None,
+    ) -> None:
+        self.link = link
+        self.job = job
+        self.check_id = job.check_id
+        self.aid = job.aid
+        self._emit = emit
+        self._on_step = on_step
+        st = settings or DriverSettings()
+        self.check = StandstillCheck(job.params, job.config, job.check_id, job.kind)
+        self.period = job.params.sample_period_s
+        self.state = _REQUESTED
+        self._clock = clock
+        link.open(job.check_id, job.window_duration_s)
+        self.created = now = clock()
+        self._last_pressure = now
+        self._floor = math.inf  # min(now − t): best transport + pickup delay seen
+        self._last_poll = now
+        self._late_max = 0.0
+        self._own_lag = 0.0  # longest gap between two polls that found samples waiting
+        self._last_t = -math.inf  # plant time of the newest pressure sample processed
+        self._last_sent: ValveCommand | None = None
+        self._drove = False
+        self._live_dt = 1.0 / st.live_rate_hz
+        self._next_live = -math.inf
+        self._cancel: tuple[str, bool] | None = None
+        self.release_reason = ""
+        self.counters = {
+            "pressure": 0,
+            "position": 0,
+            "window": 0,
+            "commands_sent": 0,
+            "commands_superseded": 0,
+            "batches": 0,
+            "max_batch": 0,
+            "lateness_max_us": 0,
+            "own_lag_max_us": 0,
+            "overload_aborts": 0,
+        }
+        self.lateness: list[float] = []
+        """Lateness of every processed pressure sample (s); the loop drains it."""
+
+    # ------------------------------------------------------------ control
+    @property
+    def ended(self) -> bool:
+        return self.state == _ENDED
+
+    def cancel(self, reason: str, restore: bool = True) -> None:
+        """Abort at the next step: with the controlled restore if ``restore`` and the data
+        still flows, else release at once."""
+        if self._cancel is None:
+            self._cancel = (reason, restore)
+
+    def next_due(self) -> float:
+        """Clock time the next pressure sample is expected (``-inf``: unknown, poll)."""
+        if self.state != _RUNNING or self._floor == math.inf:
+            return -math.inf
+        return self._last_t + self.period + self._floor
+
+    # --------------------------------------------------------------- step
+    def step(self, now: float | None = None) -> int:
+        """Drain the link and step the check; return the pressure samples processed."""
+        if self.state == _ENDED:
+            return 0
+        check = self.check
+        if self._cancel is not None and not check.finished:
+            reason, restore = self._cancel
+            check.abort(reason, restore=restore if self.state == _RUNNING else False)
+        pressure, side = self.link.drain()
+        if now is None:
+            now = self._clock()
+        n = 0
+        if pressure:
+            n = self._process(pressure, side, now)
+        elif side:
+            self._feed_side(side, math.inf)
+        self._last_poll = now
+        if self.state == _REQUESTED:
+            if check.finished:
+                self._end()
+            elif now - self.created > self.job.window_timeout_s:
+                check.abort(f"window not granted within {self.job.window_timeout_s:.1f} s")
+                self._end()
+            return n
+        if not check.finished and now - self._last_pressure > self.job.silence_timeout_s:
+            check.abort(
+                f"stale: no pressure sample for {now - self._last_pressure:.2f} s",
+                restore=False,
+            )
+        if check.finished:
+            self._end()
+        return n
+
+    def _feed_side(self, events: list[PositionSample | WindowState], upto: float) -> None:
+        """Feed side events with ``t <= upto`` (they are in plant-time order)."""
+        check = self.check
+        i = 0
+        c = self.counters
+        for ev in events:
+            if ev.t > upto:
+                break
+            i += 1
+            if isinstance(ev, PositionSample):
+                c["position"] += 1
+                check.on_position(ev)
+            else:
+                c["window"] += 1
+                if self.state == _REQUESTED:
+                    if ev.granted:
+                        self.state = _RUNNING
+                        check.on_window(True, ev.load_n)
+                else:
+                    check.on_window(ev.granted, ev.load_n)
+        del events[:i]
+
+    def _process(
+        self,
+        batch: list[PressureSample],
+        side: list[PositionSample | WindowState],
+        now: float,
+    ) -> int:
+        check = self.check
+        cmd_late = 0.0
+        cmd: ValveCommand | None = None
+        # The loop's own share of the delay: the samples arrived after the previous poll.
+        gap = now - self._last_poll
+        if gap > self._own_lag:
+            self._own_lag = gap
+        self._last_pressure = now
+        c = self.counters
+        c["batches"] += 1
+        nb = len(batch)
+        c["pressure"] += nb
+        if nb > c["max_batch"]:
+            c["max_batch"] = nb
+        lateness = self.lateness
+        on_step = self._on_step
+        for s in batch:
+            if side:
+                self._feed_side(side, s.t)
+            if self.state != _RUNNING:
+                continue  # before the grant the check takes only position samples
+            delay = now - s.t
+            if delay < self._floor:
+                self._floor = delay
+            late = delay - self._floor
+            lateness.append(late)
+            if late > self._late_max:
+                self._late_max = late
+            cmd_late = late
+            if s.t > self._last_t:
+                self._last_t = s.t
+            new = check.on_pressure(s)
+            if new is not None:
+                if cmd is not None:
+                    c["commands_superseded"] += 1
+                    check.command_superseded(cmd)
+                cmd = new
+            if on_step is not None:
+                on_step(check)
+        if side:
+            self._feed_side(side, math.inf)
+        if cmd is not None and not check.finished:
+            self._send(cmd, cmd_late)
+        if self.state == _RUNNING and self._last_t >= self._next_live:
+            self._next_live = self._last_t + self._live_dt
+            st = check.live()
+            if st is not None:
+                self._emit(LiveSample(self.check_id, self.aid, *st))
+        return nb
+
+    def _send(self, cmd: ValveCommand, late: float) -> None:
+        """Send ``cmd`` unless the valves can no longer have done what the estimator assumed.
+
+        Judged in plant time first: if the plant sampled ``cmd``'s sample after the
+        previous command's deadline, the adapter held the valves at neutral in between.
+        Then against the plant clock as the best transport delay lets us know it: a
+        command whose sample is ``late`` by about its whole deadline reaches a plant whose
+        clock runs with the wall after that deadline. Either way the flows the estimator
+        integrated were not delivered: abort (with the controlled restore)."""
+        prev = self._last_sent
+        if prev is not None and cmd.t > prev.t + prev.valid_for_s:
+            why = (
+                f"the valves were at neutral for {(cmd.t - prev.t - prev.valid_for_s) * 1e3:.0f}"
+                f" ms: no command reached them within its {prev.valid_for_s * 1e3:.0f} ms "
+                "deadline"
+            )
+        elif late > cmd.valid_for_s - self.period:
+            why = (
+                f"the sample answered was {late * 1e3:.0f} ms late against the plant clock: its "
+                f"command would miss its {cmd.valid_for_s * 1e3:.0f} ms deadline"
+            )
+        else:
+            self.link.send_valves(cmd)
+            self._last_sent = cmd
+            self.counters["commands_sent"] += 1
+            if not self._drove:
+                self._drove = True
+                self._emit(SlotDrove(self.check_id, self.aid))
+            return
+        self.counters["overload_aborts"] += 1
+        self.check.abort(
+            f"overload: {why} (the loop's own longest wait {self._own_lag * 1e3:.0f} ms); "
+            "the estimate cannot be trusted",
+            restore=True,
+        )
+
+    def _end(self) -> None:
+        report = self.check.report()
+        reason = report.reason or "check finished"
+        self.link.release(
+            self._last_t if self._last_t > -math.inf else 0.0, self.check_id, reason[:500]
+        )
+        self.link.close()
+        self.state = _ENDED
+        self.release_reason = reason
+        c = dict(self.counters)
+        c["lateness_max_us"] = int(self._late_max * 1e6)
+        c["own_lag_max_us"] = int(self._own_lag * 1e6)
+        self._emit(SlotFinished(self.check_id, self.aid, report, c, self.link.drops.snapshot()))
