@@ -60,6 +60,7 @@ SERVICE_PUTS = ("plant/x/valves", "plant/x/valves/release", "plant/x/window/requ
 SERVICE_DIAG_PUTS = ("diag/x/result", "diag/x/health", "diag/x/live", "diag/x/offset")
 ADAPTER_PUTS = ("plant/x/pressure", "plant/x/position", "plant/x/window")
 RECEIVED_KEYS = SERVICE_PUTS + ADAPTER_PUTS + ("diag/x/health",)
+API = "diag/service/diag-1/api"  # the service's own API (its REST process, other instances)
 
 
 @dataclass
@@ -235,6 +236,10 @@ def net(pki: Pki) -> Iterator[PlantNet]:
         def latest(q: zenoh.Query) -> None:
             q.reply("diag/x/result/latest", json.dumps({"from": "service"}))
 
+        def api(q: zenoh.Query) -> None:
+            seen.service_asked((str(q.key_expr), str(q.parameters)))
+            q.reply(q.key_expr, json.dumps({"from": "service", "api": True}))
+
         keep += [a.declare_subscriber(k, _samples(seen.adapter)) for k in SERVICE_PUTS]
         keep += [s.declare_subscriber(k, _samples(seen.service)) for k in ADAPTER_PUTS]
         keep += [
@@ -242,6 +247,7 @@ def net(pki: Pki) -> Iterator[PlantNet]:
             a.declare_queryable("plant/x/info", info),
             s.declare_queryable("diag/*/check", check),
             s.declare_queryable("diag/*/result/latest", latest),
+            s.declare_queryable(API + "/**", api),
             s.liveliness().declare_subscriber(
                 "plant/*", _tokens(seen.service_tokens), history=True
             ),
@@ -342,9 +348,13 @@ def test_the_roles_work_through_the_router(net: PlantNet) -> None:
     assert latest == [{"from": "service"}]
     info = [payload_of(r) for r in n.service.get("plant/x/info", timeout=WAIT_S)]
     assert info == [{"from": "adapter"}]
-    # a service instance is authorised to start a check too
+    # a service instance is authorised to start a check too, and to call another's API
     check = [payload_of(r) for r in n.service.get("diag/x/check?kind=self_check")]
     assert check == [{"from": "service", "state": "queued"}]
+    with n.client("service", n.pki.main / "service-diag-1.crt") as web:
+        reply = [payload_of(r) for r in web.get(f"{API}/status?t={tag}", timeout=WAIT_S)]
+    assert reply == [{"from": "service", "api": True}]
+    assert seen.service_asked.wait_for(lambda kv: kv[0] == f"{API}/status" and tag in kv[1])
     assert clients_of(n, "queryable/diag/*/check") == {str(n.service.info.zid())}
     assert clients_of(n, "queryable/plant/x/info") == {str(n.adapter.info.zid())}
 
@@ -420,9 +430,9 @@ def test_a_certificate_with_an_unknown_cn_gets_nothing_through(net: PlantNet) ->
         "intruder",
         puts=SERVICE_PUTS + SERVICE_DIAG_PUTS + ADAPTER_PUTS,
         tokens=["plant/evil-intruder", "diag/service/evil-intruder"],
-        queryables=["plant/*/info", "diag/*/check", "diag/*/result/latest"],
+        queryables=["plant/*/info", "diag/*/check", "diag/*/result/latest", API + "/**"],
         subscribers=["**", "plant/*/valves", "diag/**"],
-        gets=["diag/x/check?kind=homing", "diag/*/result/latest", "plant/x/info"],
+        gets=["diag/x/check?kind=homing", "diag/*/result/latest", "plant/x/info", API + "/x"],
     )
     close_and_wait(n, ses)
     n.markers(secrets.token_hex(4))
@@ -440,15 +450,16 @@ def test_an_adapter_cannot_act_as_the_service(net: PlantNet) -> None:
         "adapter",
         puts=SERVICE_PUTS + SERVICE_DIAG_PUTS,
         tokens=["diag/service/evil-adapter"],
-        queryables=["diag/*/check", "diag/*/result/latest"],
+        queryables=["diag/*/check", "diag/*/result/latest", API + "/**"],
         subscribers=["diag/**"],
-        gets=["diag/x/check?kind=homing", "diag/*/result/latest"],
+        gets=["diag/x/check?kind=homing", "diag/*/result/latest", API + "/x"],
     )
     fence(n, ses, "plant/fence/pressure")
     # still connected, its declarations processed: the service alone answers
     service = {str(n.service.info.zid())}
     assert clients_of(n, "queryable/diag/*/check") == service
     assert clients_of(n, "queryable/diag/*/result/latest") == service
+    assert clients_of(n, f"queryable/{API}/**") == service
     check = [payload_of(r) for r in n.operator.get("diag/x/check?kind=homing&who=op")]
     assert check == [{"from": "service", "state": "queued"}]
     latest = [payload_of(r) for r in n.operator.get("diag/*/result/latest", timeout=WAIT_S)]
@@ -478,5 +489,26 @@ def test_a_service_cannot_act_as_an_adapter(net: PlantNet) -> None:
     close_and_wait(n, ses)
     n.markers(secrets.token_hex(4))
     assert n.counts_from("service") == dict.fromkeys(n.counts_from("service"), 0)
+    assert got.items == []
+    del decls
+
+
+def test_an_operator_starts_checks_but_cannot_call_the_service_api(net: PlantNet) -> None:
+    """The operator identity: checks and results, yes; the service's API, publishing, no."""
+    n = net
+    ses = n.client("operator", n.pki.main / "operator-ops.crt")
+    decls, got = attack(
+        ses,
+        "operator",
+        puts=SERVICE_PUTS + SERVICE_DIAG_PUTS + ADAPTER_PUTS,
+        tokens=["plant/evil-operator", "diag/service/evil-operator"],
+        queryables=["plant/*/info", "diag/*/check", API + "/**"],
+        gets=[API + "/x", API + "/calibrations/revert"],
+    )
+    check = [payload_of(r) for r in ses.get("diag/x/check?kind=homing&who=ops", timeout=WAIT_S)]
+    assert check == [{"from": "service", "state": "queued"}]
+    close_and_wait(n, ses)
+    n.markers(secrets.token_hex(4))
+    assert n.counts_from("operator") == dict.fromkeys(n.counts_from("operator"), 0)
     assert got.items == []
     del decls
