@@ -348,11 +348,21 @@ def test_the_roles_work_through_the_router(net: PlantNet) -> None:
     assert latest == [{"from": "service"}]
     info = [payload_of(r) for r in n.service.get("plant/x/info", timeout=WAIT_S)]
     assert info == [{"from": "adapter"}]
-    # a service instance is authorised to start a check too, and to call another's API
+    # a service identity (another instance, or the REST process) may start a check, call
+    # the service's API and follow its results
     check = [payload_of(r) for r in n.service.get("diag/x/check?kind=self_check")]
     assert check == [{"from": "service", "state": "queued"}]
     with n.client("service", n.pki.main / "service-diag-1.crt") as web:
         reply = [payload_of(r) for r in web.get(f"{API}/status?t={tag}", timeout=WAIT_S)]
+        live: Events[tuple[str, dict[str, Any]]] = Events()
+        sub = web.declare_subscriber("diag/x/live", _samples(live))
+        matched: Events[bool] = Events()
+        pub = n.service.declare_publisher("diag/x/live")
+        ml = pub.declare_matching_listener(lambda st: matched(bool(st.matching)))
+        assert matched.wait_for(equals(True), WAIT_S)
+        pub.put(json.dumps({"t": 1.0, "tag": tag}))
+        assert live.wait_for(equals(("diag/x/live", {"t": 1.0, "tag": tag})), WAIT_S)
+        del sub, ml, pub
     assert reply == [{"from": "service", "api": True}]
     assert seen.service_asked.wait_for(lambda kv: kv[0] == f"{API}/status" and tag in kv[1])
     assert clients_of(n, "queryable/diag/*/check") == {str(n.service.info.zid())}
