@@ -208,7 +208,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
         with contextlib.ExitStack() as stack:
             svc = stack.enter_context(build_service(settings))
             locators = listening_locators(svc.session)
-            log.info("service %s listening on %s", settings.instance, ", ".join(locators) or "-")
             if settings.http.enabled:
                 web = stack.enter_context(WebProcess(args, settings, locators))
                 log.info("REST API and dashboard on %s/ (process %d)", web.url, web.pid)

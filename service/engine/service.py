@@ -30,7 +30,7 @@ from ..core.errors import UnknownCheck
 from ..core.params import ActuatorParams
 from ..core.results import CheckResult
 from ..protocol.codec import DropCounter
-from ..protocol.zenoh_config import ZenohOptions, build_config
+from ..protocol.zenoh_config import ZenohOptions, build_config, log_listening
 from ..settings import Settings
 from . import health as policy
 from .driver import CheckDriver
@@ -53,7 +53,7 @@ def zenoh_options(settings: Settings) -> ZenohOptions:
         mode=z.mode,
         connect=z.connect,
         listen=z.listen,
-        no_multicast_scouting=not z.multicast_scouting,
+        multicast_scouting=z.multicast_scouting,
     )
 
 
@@ -123,6 +123,7 @@ class StandstillService:
             sys.setswitchinterval(s.engine.switch_interval_s)
         conf = self._zconf if self._zconf is not None else build_config(zenoh_options(s))
         self._session = self._stack.enter_context(zenoh.open(conf))
+        log_listening(self._session, log, f"standstill service {s.instance}")
         try:
             self._build()
         except Exception:
