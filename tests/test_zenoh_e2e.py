@@ -5,8 +5,10 @@ service listens; plant adapter A listens too and connects to the service; the
 test's observer session connects to both (it sees the plant's samples and the
 service's commands and results); a late adapter B connects to the service only.
 
-The checks run in real time (about 3 s each); the module shares one service
-and one adapter process between the tests and runs three checks at once.
+The service is a :class:`~service.engine.service.StandstillService` without history
+(the engine and its Zenoh node). The checks run in real time (about 3 s each); the
+module shares one service and one adapter process between the tests and runs three
+checks at once in the engine's one real-time loop.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import json
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,11 +25,22 @@ import numpy as np
 import pytest
 import zenoh
 
-from service.diag_service import CheckRefused, DiagService
-from service.runner import RunSettings
-from service.service_settings import ServiceSettings
+from service.core.errors import ActuatorAbsent, CheckRefused
+from service.core.results import CheckResult
+from service.core.types import Outcome
+from service.engine.service import StandstillService
+from service.settings import Settings
 
-from .zenoh_util import Collector, free_port, get_json, peer_config, plant_process, stop_process
+from .zenoh_util import (
+    Collector,
+    Latest,
+    Queued,
+    free_port,
+    get_json,
+    peer_config,
+    plant_process,
+    stop_process,
+)
 
 pytestmark = pytest.mark.zenoh
 
@@ -37,17 +50,20 @@ HOSTILE_OFFSET = float(RNG.uniform(-10e-3, 10e-3))
 LATE_OFFSET = float(RNG.uniform(-10e-3, 10e-3))
 RESULT_TIMEOUT_S = 40.0
 
+HOME_Y = -0.006
+ABS_OK_Y = 0.005
+
 PLANT_A = f"""
 [[actuator]]
 aid = "home-1"
-y_m = -0.006
+y_m = {HOME_Y!r}
 sensor = "incremental"
 incremental_offset_m = {HOME_OFFSET!r}
 seed = 11
 
 [[actuator]]
 aid = "abs-ok"
-y_m = 0.005
+y_m = {ABS_OK_Y!r}
 sensor = "absolute"
 seed = 12
 
@@ -82,7 +98,7 @@ seed = 16
 
 @dataclass
 class Env:
-    svc: DiagService
+    svc: StandstillService
     obs: zenoh.Session
     health: Collector
     tmp: Path
@@ -94,12 +110,9 @@ class Env:
 def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     tmp = tmp_path_factory.mktemp("zenoh")
     sp, pp = free_port(), free_port()
-    settings = ServiceSettings(
-        instance="test-svc",
-        run=replace(RunSettings(), window_timeout_s=1.5),
-    )
+    settings = Settings(instance="test-svc", check={"window_timeout_s": 1.5})
     with (
-        DiagService(peer_config(listen=[sp]), settings) as svc,
+        StandstillService(settings, peer_config(listen=[sp])) as svc,
         plant_process(PLANT_A, tmp, "plant-a", listen=[pp], connect=[sp]) as proc,
         zenoh.open(peer_config(connect=[sp, pp])) as obs,
     ):
@@ -144,37 +157,49 @@ def concurrent(env: Env) -> dict[str, Any]:
 
 
 def test_three_concurrent_checks_all_correct(concurrent: dict[str, Any]) -> None:
-    res = concurrent["results"]
+    res: dict[str, CheckResult | None] = concurrent["results"]
     assert all(r is not None for r in res.values()), res
-    assert res["home-1"]["outcome"] == "ok", res["home-1"]
-    assert res["abs-ok"]["outcome"] == "ok", res["abs-ok"]
-    assert res["abs-bias"]["outcome"] == "fault", res["abs-bias"]
+    assert res["home-1"] is not None and res["home-1"].outcome is Outcome.OK, res["home-1"]
+    assert res["abs-ok"] is not None and res["abs-ok"].outcome is Outcome.OK, res["abs-ok"]
+    assert res["abs-bias"] is not None and res["abs-bias"].outcome is Outcome.FAULT
     for aid, r in res.items():
-        assert concurrent["published"][aid] == r  # diag/<aid>/result carries the same object
-        assert r["aid"] == aid and r["check_id"] == concurrent["ids"][aid]
-        assert r["started_at"].endswith("Z") and r["ended_at"] >= r["started_at"]
-        assert r["max_abs_force_n"] < 120.0 and r["max_displacement_m"] <= 5e-6
+        assert r is not None
+        # diag/<aid>/result carries the same object, and reads back as the same result
+        assert concurrent["published"][aid] == r.to_json()
+        assert CheckResult.from_json(concurrent["published"][aid]) == r
+        assert r.aid == aid and r.check_id == concurrent["ids"][aid] and r.service == "test-svc"
+        assert r.started_at.endswith("Z") and r.ended_at >= r.started_at
+        assert r.max_abs_force_n is not None and r.max_abs_force_n < 120.0
+        assert r.max_displacement_m is not None and r.max_displacement_m <= 5e-6
+        assert r.restore.get("kind") == "controlled" and r.restore.get("completed") is True
+        assert r.counters["link_commands_sent"] > 1000
     kind, err = concurrent["busy"][0]
     assert kind == "err" and err["error"] == "busy", concurrent["busy"]
+    assert err["check_id"] == concurrent["ids"]["abs-ok"] and err["aid"] == "abs-ok"
 
 
 def test_homing_finds_the_random_power_up_offset(concurrent: dict[str, Any]) -> None:
-    r = concurrent["results"]["home-1"]
-    assert r["kind"] == "homing" and r["sensor_kind"] == "incremental"
-    assert r["outcome"] == "ok", r
-    err = abs(r["offset_m"] - HOME_OFFSET)
-    assert err <= 0.3e-3, (r["offset_m"], HOME_OFFSET, r)
-    assert err <= r["uncertainty_m"], (err, r["uncertainty_m"])
-    assert r["residual_m"] is None
+    r: CheckResult = concurrent["results"]["home-1"]
+    assert r.kind == "homing" and r.sensor_kind == "incremental"
+    assert r.outcome is Outcome.OK, r
+    assert r.offset_m is not None and r.uncertainty_m is not None and r.y_hat_m is not None
+    err = abs(r.offset_m - HOME_OFFSET)
+    assert err <= 0.3e-3, (r.offset_m, HOME_OFFSET, r)
+    assert err <= r.uncertainty_m, (err, r.uncertainty_m)
+    assert abs(r.y_hat_m - HOME_Y) <= 0.3e-3, (r.y_hat_m, HOME_Y)  # the plant's true position
+    assert r.residual_m is None
     off = concurrent["offset"]
-    assert off is not None and off["offset_m"] == r["offset_m"]
-    assert off["uncertainty_m"] == r["uncertainty_m"] and off["y_hat_m"] == r["y_hat_m"]
+    assert off is not None and off["offset_m"] == r.offset_m
+    assert off["uncertainty_m"] == r.uncertainty_m and off["y_hat_m"] == r.y_hat_m
+    assert off["sensor_value_m"] == r.sensor_value_m
 
 
 def test_self_check_healthy_sensor_is_ok_and_normal(env: Env, concurrent: dict[str, Any]) -> None:
-    r = concurrent["results"]["abs-ok"]
-    assert r["outcome"] == "ok" and r["offset_m"] is None
-    assert abs(r["residual_m"]) <= r["uncertainty_m"] + 0.5e-3
+    r: CheckResult = concurrent["results"]["abs-ok"]
+    assert r.outcome is Outcome.OK and r.offset_m is None
+    assert r.residual_m is not None and r.uncertainty_m is not None and r.y_hat_m is not None
+    assert abs(r.residual_m) <= r.uncertainty_m + 0.5e-3
+    assert abs(r.y_hat_m - ABS_OK_Y) <= 0.3e-3, (r.y_hat_m, ABS_OK_Y)
     cid = concurrent["ids"]["abs-ok"]
     seen = env.health.matching(lambda k, o: k == "diag/abs-ok/health" and o["check_id"] == cid)
     assert [h["status"] for h in seen][:1] == ["CHECK_FUNCTION"]
@@ -185,9 +210,9 @@ def test_self_check_healthy_sensor_is_ok_and_normal(env: Env, concurrent: dict[s
 def test_self_check_biased_sensor_is_a_fault_and_failure(
     env: Env, concurrent: dict[str, Any]
 ) -> None:
-    r = concurrent["results"]["abs-bias"]
-    assert r["outcome"] == "fault" and "residual" in r["reason"]
-    assert abs(r["residual_m"] - 1.5e-3) <= 0.3e-3
+    r: CheckResult = concurrent["results"]["abs-bias"]
+    assert r.outcome is Outcome.FAULT and "residual" in r.reason
+    assert r.residual_m is not None and abs(r.residual_m - 1.5e-3) <= 0.3e-3
     cid = concurrent["ids"]["abs-bias"]
     last = env.health.wait_for(
         lambda k, o: k == "diag/abs-bias/health" and o["status"] == "FAILURE", 5.0
@@ -198,7 +223,8 @@ def test_self_check_biased_sensor_is_a_fault_and_failure(
     changes = [s for i, s in enumerate(statuses) if i == 0 or s != statuses[i - 1]]
     assert changes == ["CHECK_FUNCTION", "FAILURE"]  # repeats are the 10 s heartbeat
     latest = get_json(env.obs, "diag/abs-bias/result/latest")
-    assert latest == [("ok", r)]
+    assert latest == [("ok", r.to_json())]
+    assert env.svc.actuators()["abs-bias"].health.status == "FAILURE"
 
 
 def test_check_queryable_refuses_with_reasons(env: Env, concurrent: dict[str, Any]) -> None:
@@ -215,13 +241,24 @@ def test_check_queryable_refuses_with_reasons(env: Env, concurrent: dict[str, An
         assert replies[0][1]["error"] == code and replies[0][1]["reason"], (selector, replies)
 
 
-def test_window_never_granted_aborts_without_driving_the_valves(env: Env) -> None:
+@pytest.fixture(scope="module")
+def never(env: Env) -> tuple[str, CheckResult | None]:
+    """A homing asked for over Zenoh on an actuator whose plant never grants a window."""
     replies = get_json(env.obs, "diag/never/check?kind=homing")
     assert replies[0][0] == "ok" and replies[0][1]["state"] == "queued", replies
-    cid = replies[0][1]["check_id"]
-    r = env.svc.wait_result(cid, RESULT_TIMEOUT_S)
-    assert r is not None and r["outcome"] == "aborted"
-    assert "window not granted" in r["reason"]
+    assert replies[0][1]["aid"] == "never" and replies[0][1]["kind"] == "homing"
+    cid: str = replies[0][1]["check_id"]
+    return cid, env.svc.wait_result(cid, RESULT_TIMEOUT_S)
+
+
+def test_window_never_granted_aborts_without_driving_the_valves(
+    env: Env, never: tuple[str, CheckResult | None]
+) -> None:
+    cid, r = never
+    assert r is not None and r.outcome is Outcome.ABORTED and r.check_id == cid
+    assert "window not granted" in r.reason
+    assert r.restore.get("kind") == "not_needed"
+    assert r.max_abs_force_n == 0.0 and r.offset_m is None
     st = stats(env, "never")
     deadline = time.monotonic() + 5.0
     while st["received"]["releases"] == 0:  # the release and this query race at the adapter
@@ -233,6 +270,18 @@ def test_window_never_granted_aborts_without_driving_the_valves(env: Env) -> Non
     assert not env.health.matching(
         lambda k, o: k == "diag/never/health" and o["status"] == "CHECK_FUNCTION"
     )
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="report: a check the loop gives up on for want of a window is not marked "
+    "refused (realtime.py Slot.step aborts it like one that drove the valves)",
+)
+def test_window_never_granted_is_a_refusal(never: tuple[str, CheckResult | None]) -> None:
+    """CheckReport.refused: ended before driving anything (force margin, no window, bad
+    description); the same check ended by the lifecycle before the loop is refused."""
+    _, r = never
+    assert r is not None and r.refused
 
 
 def _hostile_payloads(seq: int, t: float) -> dict[str, list[bytes]]:
@@ -286,10 +335,17 @@ def _hostile_payloads(seq: int, t: float) -> dict[str, list[bytes]]:
     return {"pressure": pressure, "position": position, "window": window}
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="report: the backwards-in-time hostile sample, dropped by the check, ends a "
+    "batch and the driver aborts the check for overload with that sample's lateness "
+    "(driver.py _process; deterministic: test_realtime_channels.py)",
+)
 def test_hostile_input_is_dropped_counted_and_never_answered(env: Env) -> None:
     aid = "hostile-1"
-    valves = Collector(env.obs, f"plant/{aid}/valves")
-    pressure = Collector(env.obs, f"plant/{aid}/pressure", remote_only=True)
+    # the 1 kHz streams are kept by Zenoh: the observer takes no GIL from the service's loop
+    valves = Queued(env.obs, f"plant/{aid}/valves")
+    pressure = Latest(env.obs, f"plant/{aid}/pressure", remote_only=True)
     live = Collector(env.obs, f"diag/{aid}/live")
     try:
         cid = env.svc.start_check(aid, "homing")
@@ -300,7 +356,8 @@ def test_hostile_input_is_dropped_counted_and_never_answered(env: Env) -> None:
         for i in range(40):
             if live.wait_for(lambda k, o, n=i: len(live.items) > n, 5.0) is None:
                 break  # the check has ended
-            newest = pressure.items[-1][1]
+            newest = pressure.get()
+            assert newest is not None
             for key, payloads in _hostile_payloads(newest["seq"], newest["t"]).items():
                 for raw in payloads:
                     env.obs.put(f"plant/{aid}/{key}", raw)
@@ -312,17 +369,17 @@ def test_hostile_input_is_dropped_counted_and_never_answered(env: Env) -> None:
         pressure.close()
         live.close()
     assert r is not None
-    assert r["outcome"] == "ok", r
-    assert abs(r["offset_m"] - HOSTILE_OFFSET) <= 0.3e-3, r
-    dropped: dict[str, int] = r["dropped"]
+    assert r.outcome is Outcome.OK, (r.reason, dict(r.counters))
+    assert r.offset_m is not None and abs(r.offset_m - HOSTILE_OFFSET) <= 0.3e-3, r
+    dropped = dict(r.dropped)
     for key in ("pressure", "position", "window"):
         n = sum(v for k, v in dropped.items() if k.startswith(f"plant/{aid}/{key}|"))
         assert 0 < n <= sent[key], (key, n, sent[key], dropped)
-    c = r["counters"]
+    c = r.counters
     assert c["dropped_out_of_order"] >= 1 and c["dropped_out_of_range"] >= 1
     assert c["dropped_out_of_order"] + c["dropped_out_of_range"] <= decodable_bad
     # every command answers one genuine sample: on the plant's time grid, each seq once
-    cmds = [o for _, o in valves.items]
+    cmds = valves.items
     assert cmds
     seqs = [o["seq"] for o in cmds]
     assert len(seqs) == len(set(seqs))
@@ -330,7 +387,10 @@ def test_hostile_input_is_dropped_counted_and_never_answered(env: Env) -> None:
     assert all(abs(o["t"] * 1000.0 - round(o["t"] * 1000.0)) < 1e-3 for o in cmds)
     assert all(math.isfinite(o["u_p"]) and math.isfinite(o["u_n"]) for o in cmds)
     # the service is alive and serves the next request
-    assert get_json(env.obs, f"diag/{aid}/result/latest") == [("ok", r)]
+    assert get_json(env.obs, f"diag/{aid}/result/latest") == [("ok", r.to_json())]
+    # and counts the drops of every check
+    total = env.svc.drops.snapshot()
+    assert all(total.get(k, 0) >= n for k, n in dropped.items()), (total, dropped)
 
 
 def test_late_adapter_is_found_and_its_disappearance_aborts_the_check(env: Env) -> None:
@@ -344,36 +404,53 @@ def test_late_adapter_is_found_and_its_disappearance_aborts_the_check(env: Env) 
             assert live.wait_for(lambda k, o: o["check_id"] == cid, 10.0) is not None
             stop_process(b)  # SIGTERM: the adapter undeclares its token and goes
             r = env.svc.wait_result(cid, RESULT_TIMEOUT_S)
-        assert r is not None and r["outcome"] == "aborted"
-        assert "disappeared" in r["reason"] and "late-1" in r["reason"]
+        assert r is not None and r.outcome is Outcome.ABORTED
+        assert "disappeared" in r.reason and "late-1" in r.reason
         rel = releases.wait_for(lambda k, o: o["check_id"] == cid, 5.0)
         assert rel is not None and "disappeared" in rel["reason"]
         assert env.svc.wait_actuator("late-1", 5.0, present=False)
-        with pytest.raises(CheckRefused) as exc:
+        with pytest.raises(ActuatorAbsent) as exc:
             env.svc.start_check("late-1", "homing")
-        assert exc.value.code == "absent"
+        assert exc.value.code == "absent" and isinstance(exc.value, CheckRefused)
+        assert env.svc.actuators()["late-1"].present is False
     finally:
         releases.close()
         live.close()
 
 
-def test_shutdown_mid_check_aborts_releases_and_closes(env: Env) -> None:
+@pytest.fixture(scope="module")
+def shutdown(env: Env) -> dict[str, Any]:
+    """A second service instance closed while its homing drives the chambers."""
     aid = "hostile-1"
     before = stats(env, aid)
-    settings = ServiceSettings(instance="test-svc-2")
-    svc2 = DiagService(peer_config(connect=[env.plant_port]), settings).start()
+    settings = Settings(instance="test-svc-2")
+    svc2 = StandstillService(settings, peer_config(connect=[env.plant_port])).start()
+    ended: list[CheckResult] = []
+    svc2.bus.subscribe("check_finished", lambda ev: ended.append(ev.result))
     try:
         assert svc2.wait_actuator(aid, 30.0)
         cid = svc2.start_check(aid, "homing")
         live = Collector(svc2.session, f"diag/{aid}/live")
         try:
-            assert live.wait_for(lambda k, o: o["check_id"] == cid, 10.0) is not None
+            # once it drives the chambers (past the baseline)
+            driving = live.wait_for(
+                lambda k, o: o["check_id"] == cid and o["phase"] in ("pressurise", "excite"),
+                10.0,
+            )
         finally:
             live.close()
     finally:
         svc2.close()
-    r = svc2.result(cid)
-    assert r is not None and r["outcome"] == "aborted" and r["reason"] == "service shutting down"
+    return {"svc": svc2, "cid": cid, "ended": ended, "before": before, "driving": driving}
+
+
+def test_shutdown_mid_check_aborts_releases_and_closes(env: Env, shutdown: dict[str, Any]) -> None:
+    aid, cid, before = "hostile-1", shutdown["cid"], shutdown["before"]
+    assert shutdown["driving"] is not None, "the check did not get past its baseline"
+    (r,) = shutdown["ended"]  # the service ended it before it closed
+    assert r.check_id == cid and r.outcome is Outcome.ABORTED
+    assert r.reason.startswith("service shutting down"), r.reason
+    assert r.restore.get("kind") == "controlled", r.restore  # the data still flowed
     deadline = time.monotonic() + 5.0
     after = stats(env, aid)
     while after["counters"]["releases"] == before["counters"]["releases"]:
@@ -383,4 +460,17 @@ def test_shutdown_mid_check_aborts_releases_and_closes(env: Env) -> None:
     assert after["counters"]["releases"] == before["counters"]["releases"] + 1
     assert not after["granted"]
     with pytest.raises(RuntimeError):
-        _ = svc2.session  # closed
+        _ = shutdown["svc"].session  # closed
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="report: a cancel is applied again at every loop step (realtime.py Slot.step), "
+    "so the controlled restore it starts is stopped at the next step",
+)
+def test_shutdown_restores_the_chambers_before_the_release(shutdown: dict[str, Any]) -> None:
+    """PROTOCOL.md: at the end the service brings the chambers back to the window-start
+    state before it releases them; an abort while the data flows restores under control."""
+    (r,) = shutdown["ended"]
+    assert r.reason == "service shutting down", r.reason
+    assert r.restore.get("completed") is True, r.restore

@@ -146,3 +146,50 @@ def get_json(session: zenoh.Session, selector: str, timeout_s: float = 5.0) -> l
             except ValueError:
                 out.append(("err", {"error": r.err.payload.to_string()}))
     return out
+
+
+class Latest:
+    """The newest JSON sample of a key, kept by Zenoh itself (a ring of one): no Python runs
+    per sample, so a 1 kHz stream costs the process under test nothing."""
+
+    def __init__(self, session: zenoh.Session, key: str, remote_only: bool = False) -> None:
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._sub = session.declare_subscriber(
+            key, zenoh.handlers.RingChannel(1), allowed_origin=origin
+        )
+        self._last: dict[str, Any] | None = None
+
+    def get(self) -> dict[str, Any] | None:
+        """The newest sample (the last one seen if none came since); None if none ever came."""
+        s = self._sub.try_recv()
+        if s is not None:
+            obj = json.loads(s.payload.to_bytes())
+            if isinstance(obj, dict):
+                self._last = obj
+        return self._last
+
+    def close(self) -> None:
+        self._sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+class Queued:
+    """Every JSON sample of a key, queued by Zenoh (a FIFO) and decoded when asked for: no
+    Python runs per sample while the test waits."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int = 1 << 16) -> None:
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self.items: list[dict[str, Any]] = []
+
+    def drain(self) -> list[dict[str, Any]]:
+        """Everything received so far, in order."""
+        while True:
+            s = self._sub.try_recv()
+            if s is None:
+                return self.items
+            obj = json.loads(s.payload.to_bytes())
+            if isinstance(obj, dict):
+                self.items.append(obj)
+
+    def close(self) -> None:
+        self.drain()
+        self._sub.undeclare()  # type: ignore[no-untyped-call]
