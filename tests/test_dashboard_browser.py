@@ -1,7 +1,9 @@
 """The dashboard in headless Chromium, on the real service and a simulated plant.
 
-The page is served by uvicorn on a loopback port; the service runs in this
-process over Zenoh, the plant adapter in a subprocess. The test refuses a
+The page is served by uvicorn on a loopback port in front of the service's in-process
+port (:class:`~service.engine.local_port.LocalPort`); the service
+(:func:`~service.engine.service.build_service`, with its history) runs in this process
+over Zenoh, the plant adapter in a subprocess. The test refuses a
 check without a token, enters the token, starts a homing from the actuator
 table, watches it live and checks the result the page shows, its redrawn plots
 and its row in the history. Needs Debian's Chromium (/usr/bin/chromium) and the
@@ -13,12 +15,10 @@ from __future__ import annotations
 import os
 import re
 from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from pydantic import SecretStr
 
 CHROMIUM = Path("/usr/bin/chromium")
 if not CHROMIUM.exists():
@@ -31,12 +31,10 @@ sync_api = pytest.importorskip(
 )
 
 from service.api import create_app  # noqa: E402
-from service.api.facade import DiagServiceFacade  # noqa: E402
 from service.api.server import HttpServer  # noqa: E402
-from service.diag_service import DiagService  # noqa: E402
-from service.runner import RunSettings  # noqa: E402
-from service.service_settings import ServiceSettings  # noqa: E402
-from service.settings import StandstillSettings  # noqa: E402
+from service.engine.local_port import LocalPort  # noqa: E402
+from service.engine.service import build_service  # noqa: E402
+from service.settings import Settings  # noqa: E402
 
 from .zenoh_util import free_port, peer_config, plant_process  # noqa: E402
 
@@ -73,18 +71,19 @@ seed = 32
 def base_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     tmp = tmp_path_factory.mktemp("browser")
     sp = free_port()
-    svc_settings = ServiceSettings(
-        instance="browser", run=replace(RunSettings(), window_timeout_s=1.5)
+    settings = Settings(
+        instance="browser",
+        check={"window_timeout_s": 1.5},
+        store={"path": tmp / "checks.sqlite3"},
+        http={"tokens": [TOKEN], "port": 0},
     )
-    api_settings = StandstillSettings(db_path=tmp / "checks.sqlite3", tokens=[SecretStr(TOKEN)])
     with (
-        DiagService(peer_config(listen=[sp]), svc_settings) as svc,
+        build_service(settings, peer_config(listen=[sp])) as svc,
         plant_process(PLANT, tmp, "plant", listen=[], connect=[sp]) as proc,
-        DiagServiceFacade(svc) as facade,
     ):
         for aid in ("home-ui", "abs-ui"):
             assert svc.wait_actuator(aid, 60.0), f"{aid} not discovered ({proc.poll()=})"
-        with HttpServer(create_app(api_settings, facade), "127.0.0.1", 0) as http:
+        with HttpServer(create_app(settings, LocalPort(svc)), "127.0.0.1", 0) as http:
             yield http.url
 
 
