@@ -357,11 +357,6 @@ def test_out_of_order_pressure_samples_are_dropped_by_the_check(plant: FakePlant
     assert ev.trace["t"] == pytest.approx([T0 + k * DT for k in range(1, 6)])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report: the driver takes the lateness of the last sample of a batch, even one "
-    "the check drops, for the command of the newest accepted sample (driver.py _process)",
-)
 def test_a_stale_replayed_sample_does_not_make_the_command_late(plant: FakePlant) -> None:
     """A sample from 50 ms ago (replayed, or the plant's queue) ends the batch; the check
     drops it; the command answers sample 4 on time and must go out."""
@@ -377,11 +372,6 @@ def test_a_stale_replayed_sample_does_not_make_the_command_late(plant: FakePlant
     assert [o["seq"] for o in plant.valves.matching(lambda k, o: True)] == [4]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report: a sample the check drops still moves the driver's plant clock "
-    "(best delay, newest t), so genuine samples after it look late (driver.py _process)",
-)
 def test_a_dropped_sample_does_not_move_the_plant_clock(plant: FakePlant) -> None:
     """A forged sample 30 ms in the future with an old seq: the check drops it as out of
     order; the genuine samples after it are on time and must be answered."""

@@ -224,12 +224,6 @@ def test_runner_in_process_answers_every_sample() -> None:
     assert rep.counters["link_commands_sent"] == rep.counters["commands"] - 1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report: a cancel is applied again at every driver step (driver.py "
-    "CheckDriver.step), so its controlled restore is stopped at once: 'actuator gone; "
-    "restore stopped: actuator gone'",
-)
 def test_runner_cancel_aborts_with_the_reason_and_releases() -> None:
     link = SimLink(reference_bench(), y0=0.0, seed=1)
     n = {"calls": 0}

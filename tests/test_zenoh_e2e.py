@@ -272,11 +272,6 @@ def test_window_never_granted_aborts_without_driving_the_valves(
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report: a check the loop gives up on for want of a window is not marked "
-    "refused (realtime.py Slot.step aborts it like one that drove the valves)",
-)
 def test_window_never_granted_is_a_refusal(never: tuple[str, CheckResult | None]) -> None:
     """CheckReport.refused: ended before driving anything (force margin, no window, bad
     description); the same check ended by the lifecycle before the loop is refused."""
@@ -335,12 +330,6 @@ def _hostile_payloads(seq: int, t: float) -> dict[str, list[bytes]]:
     return {"pressure": pressure, "position": position, "window": window}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report: the backwards-in-time hostile sample, dropped by the check, ends a "
-    "batch and the driver aborts the check for overload with that sample's lateness "
-    "(driver.py _process; deterministic: test_realtime_channels.py)",
-)
 def test_hostile_input_is_dropped_counted_and_never_answered(env: Env) -> None:
     aid = "hostile-1"
     # the 1 kHz streams are kept by Zenoh: the observer takes no GIL from the service's loop
@@ -463,11 +452,6 @@ def test_shutdown_mid_check_aborts_releases_and_closes(env: Env, shutdown: dict[
         _ = shutdown["svc"].session  # closed
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report: a cancel is applied again at every loop step (realtime.py Slot.step), "
-    "so the controlled restore it starts is stopped at the next step",
-)
 def test_shutdown_restores_the_chambers_before_the_release(shutdown: dict[str, Any]) -> None:
     """PROTOCOL.md: at the end the service brings the chambers back to the window-start
     state before it releases them; an abort while the data flows restores under control."""

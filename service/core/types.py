@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Literal
+from typing import Literal, NamedTuple
 
 __all__ = [
     "PressureSample",
@@ -65,9 +65,11 @@ class WindowState:
     load_n: float | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class ValveCommand:
-    """``plant/<aid>/valves``: answers the pressure sample (t, seq)."""
+class ValveCommand(NamedTuple):
+    """``plant/<aid>/valves``: answers the pressure sample (t, seq).
+
+    A named tuple: one is built per pressure sample, at a third of a frozen
+    dataclass's cost."""
 
     t: float
     seq: int

@@ -171,6 +171,7 @@ class CheckDriver:
         self._live_dt = 1.0 / st.live_rate_hz
         self._next_live = -math.inf
         self._cancel: tuple[str, bool] | None = None
+        self._cancelled = False
         self.release_reason = ""
         self.counters = {
             "pressure": 0,
@@ -194,9 +195,11 @@ class CheckDriver:
 
     def cancel(self, reason: str, restore: bool = True) -> None:
         """Abort at the next step: with the controlled restore if ``restore`` and the data
-        still flows, else release at once."""
-        if self._cancel is None:
-            self._cancel = (reason, restore)
+        still flows, else release at once. A later cancel without restore still cuts a
+        restore short (the data is gone); one with restore is ignored."""
+        if self._cancelled and restore:
+            return
+        self._cancel = (reason, restore)
 
     def next_due(self) -> float:
         """Clock time the next pressure sample is expected (``-inf``: unknown, poll)."""
@@ -210,8 +213,10 @@ class CheckDriver:
         if self.state == _ENDED:
             return 0
         check = self.check
-        if self._cancel is not None and not check.finished:
+        if self._cancel is not None:
             reason, restore = self._cancel
+            self._cancel = None  # once: a second abort would cut the restore short
+            self._cancelled = True
             check.abort(reason, restore=restore if self.state == _RUNNING else False)
         pressure, side = self.link.drain()
         if now is None:
@@ -287,17 +292,21 @@ class CheckDriver:
                 self._feed_side(side, s.t)
             if self.state != _RUNNING:
                 continue  # before the grant the check takes only position samples
-            delay = now - s.t
-            if delay < self._floor:
-                self._floor = delay
-            late = delay - self._floor
-            lateness.append(late)
-            if late > self._late_max:
-                self._late_max = late
-            cmd_late = late
-            if s.t > self._last_t:
-                self._last_t = s.t
             new = check.on_pressure(s)
+            if check.last_t == s.t:
+                # accepted (a sample the check drops — replayed, out of order, malformed —
+                # says nothing about the plant's clock)
+                delay = now - s.t
+                if delay < self._floor:
+                    self._floor = delay
+                late = delay - self._floor
+                lateness.append(late)
+                if late > self._late_max:
+                    self._late_max = late
+                if s.t > self._last_t:
+                    self._last_t = s.t
+                if new is not None:
+                    cmd_late = late
             if new is not None:
                 if cmd is not None:
                     c["commands_superseded"] += 1

@@ -51,6 +51,9 @@ __all__ = ["StandstillCheck"]
 
 _RESTORE_SETTLE_S = 0.05
 """The restore holds p_T0 this long after its ramp before the check finishes."""
+# module-level aliases: an enum member lookup costs more than a global on the hot path
+_BASELINE, _PRESSURISE, _EXCITE = Phase.BASELINE, Phase.PRESSURISE, Phase.EXCITE
+_RESTORE, _DONE, _ABORTED = Phase.RESTORE, Phase.DONE, Phase.ABORTED
 
 
 class StandstillCheck:
@@ -110,10 +113,13 @@ class StandstillCheck:
         else:
             self.diff_f = LevantDifferentiator.from_bounds(l_f, sample_period=dt)
             self.diff_pt = LevantDifferentiator.from_bounds(l_pt, sample_period=dt)
-        self.phase = Phase.BASELINE
+        self.phase = _BASELINE
+        self.finished = False
+        """The check has ended (DONE or ABORTED); the runner then releases."""
         self.outcome: Outcome | None = None
         self.reason = ""
         self.refused = False
+        self._excited = False
         self.counters = {
             "samples": 0,
             "dropped_nonfinite": 0,
@@ -147,6 +153,8 @@ class StandstillCheck:
         self._ramp_dur = 0.0
         self._unobs_since: float | None = None
         self._hist: deque[tuple[float, float]] = deque()
+        self._hmax: deque[tuple[float, float]] = deque()
+        self._hmin: deque[tuple[float, float]] = deque()
         self.converged_at: float | None = None
         self._settle_end: float | None = None
         self._settle_vals: list[float] = []
@@ -170,9 +178,14 @@ class StandstillCheck:
         self._p_t = 0.0
 
     # ------------------------------------------------------------------ inputs
+    def _set_phase(self, phase: Phase) -> None:
+        self.phase = phase
+        self.finished = phase is _DONE or phase is _ABORTED
+
     @property
-    def finished(self) -> bool:
-        return self.phase in (Phase.DONE, Phase.ABORTED)
+    def last_t(self) -> float | None:
+        """Plant time of the newest pressure sample the check accepted."""
+        return self._last_t
 
     @property
     def aborting(self) -> bool:
@@ -216,7 +229,7 @@ class StandstillCheck:
             if not self.finished:
                 self.abort("window revoked by the plant", restore=False)
             return
-        if self.phase is Phase.BASELINE and load_n is not None:
+        if self.phase is _BASELINE and load_n is not None:
             self.load_n = load_n
 
     def command_superseded(self, cmd: ValveCommand) -> None:
@@ -243,13 +256,13 @@ class StandstillCheck:
             return
         if self._aborting:
             # a second breach while restoring: stop driving at once
-            self.phase = Phase.ABORTED
+            self._set_phase(_ABORTED)
             self.reason = f"{self.reason}; restore stopped: {reason}"
             self.restore_info.update(completed=False, stopped_by=reason)
             return
         self.outcome = Outcome.ABORTED
         self.reason = reason
-        drove = self.phase in (Phase.PRESSURISE, Phase.EXCITE, Phase.RESTORE)
+        drove = self.phase in (_PRESSURISE, _EXCITE, _RESTORE)
         if restore is None:
             restore = self.config.abort_restore and self.config.guards.enforce
         if drove and restore and self._last_t is not None:
@@ -259,7 +272,7 @@ class StandstillCheck:
             self._start_restore(self._p_t, self.config.abort_restore_rate_pa_s)
             self.restore_info = {"kind": "controlled", "completed": False}
             return
-        self.phase = Phase.ABORTED
+        self._set_phase(_ABORTED)
         self.restore_info = (
             {"kind": "immediate", "completed": False} if drove else {"kind": "not_needed"}
         )
@@ -335,7 +348,7 @@ class StandstillCheck:
             dforce = self.diff_f.update(force, s.t)
             dpt = self.diff_pt.update(p_t, s.t)
 
-        if self.phase is Phase.BASELINE:
+        if self.phase is _BASELINE:
             return self._baseline(s, force, p_t, dforce, dpt)
 
         z1 = force - self.f0
@@ -365,7 +378,7 @@ class StandstillCheck:
 
         # Estimate ŷ from what the previous commands produced (frozen once final).
         est = self.estimator
-        if self.phase is Phase.RESTORE:
+        if self.phase is _RESTORE:
             y_hat, crit, crit_n = self.y_hat, 0.0, 0.0
         elif est is not None:
             y_hat = est.update(dt, s.p_p, s.p_n)
@@ -376,7 +389,7 @@ class StandstillCheck:
             assert self.observer is not None
             step = self.observer.update(dt, dforce, dpt, z1, z2, dp_d)  # eq. 50 / 58
             y_hat, crit, crit_n = step.y_hat, step.criterion, step.criterion_n
-        if self.phase in (Phase.PRESSURISE, Phase.EXCITE):
+        if self.phase in (_PRESSURISE, _EXCITE):
             a = min(1.0, dt / 0.05)  # 50 ms average of |q̂_A² − q̂_T²|
             self._crit_avg += a * (abs(crit) - self._crit_avg)
             self._watch_observability(s.t, math.sqrt(self._crit_avg) * self.model.b2)
@@ -456,22 +469,23 @@ class StandstillCheck:
             self._tau = 0.0
             if ex.ramp_rate_pa_s is None:
                 self._ramp_dur = 0.0
-                self.phase = Phase.EXCITE
+                self._set_phase(_EXCITE)
                 self._started_excite_t = s.t
             else:
                 self._ramp_dur = ramp_duration(self.p_t0, ex.a0_pa, ex.ramp_rate_pa_s)
-                self.phase = Phase.PRESSURISE
+                self._set_phase(_PRESSURISE)
+            self._excited = True
         return cmd
 
     def _trajectory(self) -> tuple[float, float]:
         """(p_T^d, dp_T^d/dτ) at trajectory time τ."""
         ex = self.config.excitation
         tau = self._tau
-        if self.phase is Phase.PRESSURISE:
+        if self.phase is _PRESSURISE:
             return half_cosine(self.p_t0, ex.a0_pa, self._ramp_dur, tau)
-        if self.phase is Phase.EXCITE:
+        if self.phase is _EXCITE:
             return sine(ex.a0_pa, ex.amplitude_pa, ex.omega_rad_s, tau - self._ramp_dur)
-        if self.phase is Phase.RESTORE:
+        if self.phase is _RESTORE:
             return half_cosine(
                 self._restore_from, self.p_t0, self._restore_dur, tau - self._restore_tau0
             )
@@ -493,15 +507,28 @@ class StandstillCheck:
 
     def _advance_phase(self, t: float, y_hat: float, p_t: float, z1: float) -> None:
         cfg, ex = self.config, self.config.excitation
-        if self.phase is Phase.PRESSURISE and self._tau >= self._ramp_dur:
-            self.phase = Phase.EXCITE
+        if self.phase is _PRESSURISE and self._tau >= self._ramp_dur:
+            self._set_phase(_EXCITE)
             self._started_excite_t = t
-        if self.phase is Phase.EXCITE:
+        if self.phase is _EXCITE:
             period = ex.period_s
             excite_t = t - self._started_excite_t
-            self._hist.append((t, y_hat))
-            while self._hist and self._hist[0][0] < t - period:
-                self._hist.popleft()
+            hist, hmax, hmin = self._hist, self._hmax, self._hmin
+            hist.append((t, y_hat))
+            # monotone deques: the window's max and min in O(1) per sample
+            while hmax and hmax[-1][1] <= y_hat:
+                hmax.pop()
+            hmax.append((t, y_hat))
+            while hmin and hmin[-1][1] >= y_hat:
+                hmin.pop()
+            hmin.append((t, y_hat))
+            t_old = t - period
+            while hist[0][0] < t_old:
+                hist.popleft()
+            while hmax[0][0] < t_old:
+                hmax.popleft()
+            while hmin[0][0] < t_old:
+                hmin.popleft()
             idx = int((self._tau - self._ramp_dur) / period)
             est = self.estimator
             if idx > self._period_index:
@@ -511,8 +538,7 @@ class StandstillCheck:
                     if self._batch_from == idx:
                         est.discard_periods()  # batches start after convergence
             if self.converged_at is None and excite_t >= cfg.min_excite_s:
-                ys = [y for _, y in self._hist]
-                if max(ys) - min(ys) <= cfg.convergence_band_m:
+                if hmax[0][1] - hmin[0][1] <= cfg.convergence_band_m:
                     self.converged_at = t
                     if isinstance(est, PycnometerEstimator):
                         # whole periods only: from the next boundary, settle_periods of them
@@ -543,9 +569,9 @@ class StandstillCheck:
                     self._start_restore(ex.a0_pa, cfg.restore_rate_pa_s)
                     self.restore_info = {"kind": "controlled", "completed": False}
                 else:
-                    self.phase = Phase.DONE
+                    self._set_phase(_DONE)
                     self._finalise()
-        elif self.phase is Phase.RESTORE:
+        elif self.phase is _RESTORE:
             done = self._tau - self._restore_tau0 >= self._restore_dur + _RESTORE_SETTLE_S
             over = (
                 self._aborting
@@ -560,14 +586,14 @@ class StandstillCheck:
                     force_error_n=z1,
                 )
                 if self._aborting:
-                    self.phase = Phase.ABORTED
+                    self._set_phase(_ABORTED)
                     if not done:
                         self.reason += (
                             f"; restore cut at its {cfg.abort_restore_max_s:.1f} s bound "
                             f"(p_T {(p_t - self.p_t0) / 1e5:+.2f} bar from the start)"
                         )
                 else:
-                    self.phase = Phase.DONE
+                    self._set_phase(_DONE)
                     self._finalise()
 
     def _finish_estimate(self) -> None:
@@ -588,7 +614,7 @@ class StandstillCheck:
         self._restore_t0 = self._last_t if self._last_t is not None else 0.0
         self._restore_from = p_from
         self._restore_dur = ramp_duration(p_from, self.p_t0, rate)
-        self.phase = Phase.RESTORE
+        self._set_phase(_RESTORE)
 
     def _finalise(self) -> None:
         self.outcome = Outcome.OK  # refined by evaluation against the sensor
@@ -617,7 +643,7 @@ class StandstillCheck:
     @property
     def y_hat(self) -> float:
         """The active estimate ŷ (absolute, m)."""
-        if self.phase is Phase.RESTORE or self.phase is Phase.ABORTED:
+        if self.phase is _RESTORE or self.phase is _ABORTED:
             if self.y_final is not None:
                 return self.y_final
             if self._y_frozen is not None:
@@ -629,7 +655,7 @@ class StandstillCheck:
 
     @property
     def y_hat_centred(self) -> float:
-        if self.phase is Phase.RESTORE:
+        if self.phase is _RESTORE:
             return self.y_hat - self.model.y_c
         if self.estimator is not None:
             return self.estimator.y_hat_centred
@@ -696,6 +722,9 @@ class StandstillCheck:
         restore = dict(self.restore_info) if self.restore_info else (
             {"kind": "immediate", "completed": False} if drove else {"kind": "not_needed"}
         )
+        # Refused: it ended before exciting anything (only held the chambers, or never got
+        # its window); it says nothing about the actuator.
+        refused = self.refused or (outcome is Outcome.ABORTED and not self._excited)
         return CheckReport(
             check_id=self.check_id,
             aid=self.params.aid,
@@ -716,7 +745,7 @@ class StandstillCheck:
             else None,
             counters=dict(self.counters),
             trace=self.trace,
-            refused=self.refused,
+            refused=refused,
             f0_n=self.f0 if self.pos0 is not None else None,
             load_n=self.load_n,
             margin_n=self.margin if self.pos0 is not None else None,
