@@ -27,6 +27,7 @@ __all__ = [
     "ActuatorView",
     "CheckView",
     "Readiness",
+    "PortEvent",
     "PortMetrics",
     "LiveSample",
     "Unsubscribe",
@@ -72,6 +73,21 @@ class CheckView:
     phase: str | None = None
     position: int | None = None
     """Place in the admission queue (0: next), while queued."""
+    result: CheckResult | None = None
+
+
+@dataclass(frozen=True)
+class PortEvent:
+    """Something changed for an actuator: its health, its check's state, a result.
+
+    ``kind`` is ``"health"`` (``health`` set), ``"state"`` (``check``: queued with its
+    position, running, finished) or ``"result"`` (``result`` set).
+    """
+
+    kind: str
+    aid: str
+    health: Health | None = None
+    check: CheckView | None = None
     result: CheckResult | None = None
 
 
@@ -191,6 +207,10 @@ class ServicePort(Protocol):
 
     def schedule_plan(self) -> list[PlannedCheck] | None:
         """The planned checks, or None when no schedule is configured."""
+        ...
+
+    def subscribe_events(self, on_event: Callable[[PortEvent], None]) -> Unsubscribe:
+        """Be told of every health change, check state change and result (any thread)."""
         ...
 
 

@@ -18,11 +18,12 @@ from ..port import (
     CheckView,
     HistoryReader,
     LiveSample,
+    PortEvent,
     PortMetrics,
     Readiness,
     Unsubscribe,
 )
-from .events import CheckFinished, LiveUpdate
+from .events import CheckFinished, CheckQueued, CheckStarted, HealthChanged, LiveUpdate
 from .history import History
 from .lifecycle import CheckRecord
 from .registry import ActuatorStatus
@@ -232,3 +233,30 @@ class LocalPort:
     def schedule_plan(self) -> list[PlannedCheck] | None:
         d = self._driver()
         return d.plan() if d is not None else None
+
+    def subscribe_events(self, on_event: Callable[[PortEvent], None]) -> Unsubscribe:
+        bus = self.svc.bus
+
+        def health(ev: HealthChanged) -> None:
+            on_event(PortEvent("health", ev.aid, health=ev.health))
+
+        def state(ev: CheckQueued | CheckStarted) -> None:
+            view = self.get_check(ev.check_id)
+            if view is not None:
+                on_event(PortEvent("state", ev.aid, check=view))
+
+        def finished(ev: CheckFinished) -> None:
+            on_event(PortEvent("result", ev.result.aid, result=ev.result))
+
+        uns = [
+            bus.subscribe("health", health),
+            bus.subscribe("check_queued", state),
+            bus.subscribe("check_started", state),
+            bus.subscribe("check_finished", finished),
+        ]
+
+        def unsubscribe() -> None:
+            for u in uns:
+                u()
+
+        return unsubscribe

@@ -31,12 +31,13 @@ from ..core.errors import (
     refusal_from_json,
 )
 from ..core.params import ActuatorParams, actuator_from_description
-from ..core.results import CheckResult
+from ..core.results import HEALTH_NAMES, CheckResult, Health
 from ..port import (
     ActuatorView,
     CheckView,
     HistoryReader,
     LiveSample,
+    PortEvent,
     PortMetrics,
     Readiness,
     Unsubscribe,
@@ -266,6 +267,59 @@ class RemotePort:
     def schedule_plan(self) -> list[PlannedCheck] | None:
         d = self.call("schedule", cached=True)
         return [PlannedCheck(**p) for p in d] if d is not None else None
+
+    def subscribe_events(self, on_event: Callable[[PortEvent], None]) -> Unsubscribe:
+        """Follows ``diag/*/health``, ``/state`` and ``/result`` of the service."""
+        k = self.dkeys
+
+        def parse(smp: zenoh.Sample) -> tuple[str, Any] | None:
+            try:
+                obj = json.loads(smp.payload.to_bytes())
+            except ValueError:
+                return None
+            return (str(smp.key_expr), obj) if isinstance(obj, dict) else None
+
+        def on_health(smp: zenoh.Sample) -> None:
+            got = parse(smp)
+            if got is None:
+                return
+            _, o = got
+            status = o.get("status")
+            if status in HEALTH_NAMES and isinstance(o.get("aid"), str):
+                on_event(PortEvent("health", o["aid"], health=Health(
+                    status, str(o.get("reason") or ""), o.get("check_id"))))
+
+        def on_state(smp: zenoh.Sample) -> None:
+            got = parse(smp)
+            if got is None:
+                return
+            _, o = got
+            try:
+                view = CheckView(
+                    check_id=str(o["check_id"]), aid=str(o["aid"]), kind=str(o["kind"]),
+                    state=o["state"], queued_at=str(o.get("time") or ""),
+                    position=o.get("position") if isinstance(o.get("position"), int) else None,
+                )
+            except KeyError:
+                return
+            on_event(PortEvent("state", view.aid, check=view))
+
+        def on_result(smp: zenoh.Sample) -> None:
+            got = parse(smp)
+            if got is None:
+                return
+            try:
+                res = CheckResult.from_json(got[1])
+            except ValueError:
+                return
+            on_event(PortEvent("result", res.aid, result=res))
+
+        decls = [
+            self.session.declare_subscriber(f"{k.prefix}/*/health", on_health),
+            self.session.declare_subscriber(f"{k.prefix}/*/state", on_state),
+            self.session.declare_subscriber(f"{k.prefix}/*/result", on_result),
+        ]
+        return lambda: undeclare(*decls)
 
 
 class RemoteHistory:
