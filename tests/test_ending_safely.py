@@ -18,6 +18,17 @@ from service.runner import run_check
 pytestmark = pytest.mark.slow
 
 
+def _run_on(link: SimLink, seconds: float) -> float:
+    """Let the plant (and its controller) run on for ``seconds``; the largest |y − y(now)|."""
+    y = link.true_y
+    worst = 0.0
+    t_end = link.t + seconds
+    while link.t < t_end:
+        link.next_event(0.1)
+        worst = max(worst, abs(link.true_y - y))
+    return worst
+
+
 def _run_cancelled(y0: float, phase: Phase, after_s: float) -> tuple[SimLink, object]:
     link = SimLink(reference_bench(), y0=y0, seed=3)
     state: dict[str, float] = {}
@@ -59,10 +70,9 @@ def test_cancel_restores_then_releases_without_motion(
     assert abs(restore["force_error_n"]) < 10.0
     assert report.max_abs_force_n < 0.9 * report.margin_n  # type: ignore[attr-defined]
     assert report.offset_m is None  # type: ignore[attr-defined]
-    y_release = link.true_y
-    link.core.advance_to(link.t + 1.0)
+    assert abs(link.true_y - y0) <= 5e-6  # at the release
+    assert _run_on(link, 1.0) <= 5e-6  # and for a second after it
     assert abs(link.true_y - y0) <= 5e-6
-    assert abs(y_release - y0) <= 5e-6
     assert link.released_reasons and "cancelled" in link.released_reasons[-1]
 
 
@@ -94,5 +104,5 @@ def test_abort_before_driving_needs_no_restore() -> None:
     report = run_check(link, project_config(), "homing", "c3", cancel=lambda: "stop at once")
     assert report.outcome is Outcome.ABORTED
     assert report.restore.get("kind") == "not_needed"
-    link.core.advance_to(link.t + 1.0)
+    assert _run_on(link, 1.0) <= 5e-6
     assert abs(link.true_y - 0.01) <= 5e-6
