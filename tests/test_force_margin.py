@@ -124,5 +124,5 @@ def test_the_vented_default_is_unchanged() -> None:
     rep = run_check(link, project_config(), "homing", "m5")
     assert rep.outcome is Outcome.OK
     assert rep.f0_n is not None and abs(rep.f0_n) < 15.0  # vented: sensor offsets only
-    assert rep.load_n is None
+    assert rep.load_n in (None, 0.0)  # the simulated adapter declares its (zero) load
     assert rep.margin_n == pytest.approx(_stated_bound(link) - abs(rep.f0_n))
