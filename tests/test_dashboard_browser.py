@@ -8,6 +8,10 @@ check without a token, enters the token, starts a homing from the actuator
 table, watches it live and checks the result the page shows, its redrawn plots
 and its row in the history. Needs Debian's Chromium (/usr/bin/chromium) and the
 ``playwright`` package (its driver only; no browser download).
+
+The API docs (``/docs``, ``/redoc``) are rendered with the network off: every request
+that leaves the app's own origin is aborted and counted (none may be made), in front
+of a scripted port (:class:`tests.fake_service.FakePort`; the docs need no engine).
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -36,6 +41,7 @@ from service.engine.local_port import LocalPort  # noqa: E402
 from service.engine.service import build_service  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
+from .fake_service import FakePort  # noqa: E402
 from .zenoh_util import free_port, peer_config, plant_process  # noqa: E402
 
 pytestmark = pytest.mark.zenoh
@@ -157,4 +163,70 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
             page.screenshot(path=str(shot_dir / "dashboard.png"), full_page=True)
         finally:
             browser.close()
+    assert problems == []
+
+
+@pytest.fixture(scope="module")
+def docs_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    tmp = tmp_path_factory.mktemp("docs")
+    settings = Settings(instance="docs", store={"path": tmp / "checks.sqlite3"})
+    with (
+        FakePort(settings) as port,
+        HttpServer(create_app(settings, port), "127.0.0.1", 0) as http,
+    ):
+        yield http.url
+
+
+@pytest.mark.parametrize(
+    ("path", "rendered"),
+    [
+        # Swagger UI: the title from the OpenAPI document, and its operations
+        ("/docs", ".swagger-ui .info .title"),
+        # ReDoc: the API's title in its own heading
+        ("/redoc", "[role=main] h1, .api-info h1"),
+    ],
+)
+def test_api_docs_render_with_the_network_off(
+    docs_url: str, path: str, rendered: str, tmp_path: Path
+) -> None:
+    outside: list[str] = []
+    problems: list[str] = []
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        try:
+            context = browser.new_context(viewport={"width": 1200, "height": 900})
+
+            def gate(route: Any) -> None:
+                url = route.request.url
+                if url.startswith(docs_url + "/"):
+                    route.continue_()
+                else:  # the network is off: nothing but the app itself answers
+                    outside.append(url)
+                    route.abort("internetdisconnected")
+
+            context.route("**/*", gate)
+            page = context.new_page()
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.goto(docs_url + path)
+            title = page.locator(rendered).first
+            sync_api.expect(title).to_contain_text("standstill", timeout=20_000)
+            if path == "/docs":
+                ops = page.locator(".swagger-ui .opblock")
+                sync_api.expect(ops.first).to_be_visible(timeout=10_000)
+                assert ops.count() >= 10, ops.count()
+                sync_api.expect(
+                    page.locator(".swagger-ui .opblock-summary-path", has_text="/offset").first
+                ).to_be_visible()
+            else:
+                sync_api.expect(
+                    page.get_by_text("/api/v1/actuators/{aid}/offset").first
+                ).to_be_attached(timeout=10_000)
+            shot_dir = Path(os.environ.get("STANDSTILL_SCREENSHOTS", str(tmp_path)))
+            shot_dir.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(shot_dir / f"api{path.replace('/', '-')}.png"))
+        finally:
+            browser.close()
+    assert outside == [], outside
     assert problems == []

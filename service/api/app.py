@@ -14,7 +14,12 @@ from importlib import resources
 from pathlib import Path
 
 from fastapi import FastAPI, Request, Response
-from fastapi.responses import FileResponse
+from fastapi.openapi.docs import (
+    get_redoc_html,
+    get_swagger_ui_html,
+    get_swagger_ui_oauth2_redirect_html,
+)
+from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
@@ -86,6 +91,8 @@ def create_app(settings: Settings, port: ServicePort) -> FastAPI:
         summary="Pneumatic piston position at standstill: homing and sensor self-checks.",
         description=_DESCRIPTION,
         generate_unique_id_function=_operation_id,
+        docs_url=None,  # served below from the vendored assets, not from a CDN
+        redoc_url=None,
         openapi_tags=[
             {"name": "actuators", "description": "Actuators, their health and history."},
             {"name": "checks", "description": "Checks: state, result, trace, plots, live."},
@@ -121,9 +128,82 @@ def create_app(settings: Settings, port: ServicePort) -> FastAPI:
             return FileResponse(
                 index, media_type="text/html", headers={"Cache-Control": "no-cache"}
             )
+
+        _add_docs(app, web)
     else:
-        log.warning("dashboard files not found; serving the API only")
+        log.warning("dashboard files not found; serving the API only (no /docs, no /redoc)")
     return app
+
+
+def _add_docs(app: FastAPI, web: Path) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` from ``web/static/vendor/``: they work offline.
+
+    FastAPI's own pages load their scripts from a CDN (and ReDoc its fonts from Google);
+    these use the vendored copies (``VENDORED.md`` beside them), Swagger UI's validator
+    badge is off (it would call out too), and a Content-Security-Policy keeps the pages to
+    this app (ReDoc's bundle links its maker's logo from a CDN: the browser never asks).
+    """
+    vendor = web / "static" / "vendor"
+    if (
+        not (vendor / "swagger-ui" / "swagger-ui-bundle.js").is_file()
+        or not (vendor / "redoc" / "redoc.standalone.js").is_file()
+    ):
+        log.warning("the vendored API docs assets are missing under %s; no /docs, /redoc", vendor)
+        return
+    openapi_url = app.openapi_url or "/openapi.json"
+    title = f"{app.title} API"
+    favicon = "/static/vendor/swagger-ui/favicon-32x32.png"
+    oauth2_redirect = "/docs/oauth2-redirect"
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger_ui() -> HTMLResponse:
+        return _same_origin(
+            get_swagger_ui_html(
+                openapi_url=openapi_url,
+                title=title,
+                swagger_js_url="/static/vendor/swagger-ui/swagger-ui-bundle.js",
+                swagger_css_url="/static/vendor/swagger-ui/swagger-ui.css",
+                swagger_favicon_url=favicon,
+                oauth2_redirect_url=oauth2_redirect,
+                swagger_ui_parameters={"validatorUrl": None},
+            )
+        )
+
+    @app.get(oauth2_redirect, include_in_schema=False)
+    def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return _same_origin(
+            get_redoc_html(
+                openapi_url=openapi_url,
+                title=title,
+                redoc_js_url="/static/vendor/redoc/redoc.standalone.js",
+                redoc_favicon_url=favicon,
+                with_google_fonts=False,
+            ),
+            hide=_REDOC_LOGO,
+        )
+
+
+DOCS_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data:; font-src 'self' data:; connect-src 'self'; "
+    "worker-src 'self' blob:; frame-ancestors 'self'"
+)
+"""The docs pages load nothing from anywhere but this app (inline script and style are
+FastAPI's page and the bundles' own; ReDoc runs its search in a ``blob:`` worker)."""
+
+_REDOC_LOGO = 'a[href^="https://redocly.com"] img'
+
+
+def _same_origin(page: HTMLResponse, hide: str | None = None) -> HTMLResponse:
+    """``page`` with :data:`DOCS_CSP`; ``hide`` a CSS selector of what it cannot show."""
+    body = bytes(page.body).decode()
+    if hide is not None:
+        body = body.replace("</head>", f"<style>{hide} {{ display: none; }}</style>\n</head>", 1)
+    return HTMLResponse(body, headers={"Content-Security-Policy": DOCS_CSP})
 
 
 def _route_template(request: Request) -> str:
