@@ -57,6 +57,7 @@ from service.port import (
     CheckView,
     HistoryReader,
     LiveSample,
+    PortEvent,
     PortMetrics,
     Readiness,
     Unsubscribe,
@@ -535,3 +536,30 @@ class FakePort:
 
     def schedule_plan(self) -> list[PlannedCheck] | None:
         return self._driver.plan() if self._driver is not None else None
+
+    def subscribe_events(self, on_event: Callable[[PortEvent], None]) -> Unsubscribe:
+        """Health, check state and results from the fake's bus, as LocalPort tells them."""
+
+        def health(ev: HealthChanged) -> None:
+            on_event(PortEvent("health", ev.aid, health=ev.health))
+
+        def state(ev: CheckQueued | CheckStarted) -> None:
+            view = self.get_check(ev.check_id)
+            if view is not None:
+                on_event(PortEvent("state", ev.aid, check=view))
+
+        def finished(ev: CheckFinished) -> None:
+            on_event(PortEvent("result", ev.result.aid, result=ev.result))
+
+        uns = [
+            self.bus.subscribe("health", health),
+            self.bus.subscribe("check_queued", state),
+            self.bus.subscribe("check_started", state),
+            self.bus.subscribe("check_finished", finished),
+        ]
+
+        def unsubscribe() -> None:
+            for u in uns:
+                u()
+
+        return unsubscribe

@@ -115,6 +115,19 @@ class ResultOut(BaseModel):
     refused: bool = Field(
         default=False, description="Ended without exciting: it could not be run safely."
     )
+    resolution_m: float | None = Field(
+        default=None, description="Homing: the position sensor's declared resolution, m/count."
+    )
+    offset_counts: int | None = Field(
+        default=None,
+        description="Homing: the offset in encoder counts (absolute counts = encoder counts + "
+        "offset_counts).",
+    )
+    home_offset_counts: int | None = Field(
+        default=None,
+        description="Homing: CiA 402 home offset (0x607C) for homing method 37 with the piston "
+        "where the check found it (docs/integration.md).",
+    )
 
 
 class ActuatorOut(BaseModel):
@@ -239,6 +252,11 @@ class OffsetOut(BaseModel):
                     "sensor_value_m": -0.0173,
                     "y_hat_m": -0.00993,
                     "ended_at": "2026-11-02T08:00:03.130Z",
+                    "resolution_m": 1e-6,
+                    "offset_counts": 7370,
+                    "home_offset_counts": -9930,
+                    "uncertainty_counts": 195.0,
+                    "sensor_counts": -17300,
                 }
             ]
         }
@@ -246,11 +264,34 @@ class OffsetOut(BaseModel):
 
     aid: str
     check_id: str
-    offset_m: float
-    uncertainty_m: float | None = None
+    offset_m: float = Field(description="Absolute position = sensor value + offset_m, m.")
+    uncertainty_m: float | None = Field(
+        default=None, description="Half-width of a 95 % interval of the offset, m."
+    )
     sensor_value_m: float | None = None
     y_hat_m: float | None = None
     ended_at: str | None = None
+    resolution_m: float | None = Field(
+        default=None, description="The position sensor's declared resolution, m per count."
+    )
+    offset_counts: int | None = Field(
+        default=None,
+        description="The offset in encoder counts: absolute counts = encoder counts + "
+        "offset_counts (nearest count of offset_m / resolution_m).",
+    )
+    home_offset_counts: int | None = Field(
+        default=None,
+        description="CiA 402 home offset (0x607C, INTEGER32) for homing method 37 (on the "
+        "current position) with the piston still where the check found it: the drive then "
+        "reports the absolute position in counts. Homing later, at encoder count n: "
+        "n + offset_counts. See docs/integration.md.",
+    )
+    uncertainty_counts: float | None = Field(
+        default=None, description="uncertainty_m in counts."
+    )
+    sensor_counts: int | None = Field(
+        default=None, description="The encoder's count during the check (sensor_value_m / r)."
+    )
 
 
 class TraceOut(BaseModel):

@@ -15,6 +15,7 @@ from datetime import UTC, datetime
 from typing import Any, Literal, cast, get_args
 
 from .check.report import CheckReport
+from .drive_offset import drive_offset
 from .types import CheckKind, Outcome
 
 __all__ = [
@@ -42,6 +43,10 @@ def _finite(v: Any) -> float | None:
         return None
     f = float(v)
     return f if math.isfinite(f) else None
+
+
+def _int(v: Any) -> int | None:
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
 
 
 @dataclass(frozen=True)
@@ -100,10 +105,31 @@ class CheckResult:
     """The instance that ran the check."""
     counters: Mapping[str, int] = field(default_factory=dict)
     dropped: Mapping[str, int] = field(default_factory=dict)
+    resolution_m: float | None = None
+    """The position sensor's declared resolution (m per count), for the counts below."""
+    offset_counts: int | None = None
+    """Homing: ``offset_m`` in encoder counts (:mod:`~service.core.drive_offset`)."""
+    home_offset_counts: int | None = None
+    """Homing: CiA 402 0x607C for method 37 at the position found (:mod:`.drive_offset`)."""
 
     @property
     def ok(self) -> bool:
         return self.outcome is Outcome.OK
+
+    def with_counts(self, resolution_m: float | None) -> CheckResult:
+        """This result with its offset in counts, given the sensor's resolution.
+
+        Only a homing with an offset gets them; otherwise the result is returned as it is.
+        """
+        d = drive_offset(self.offset_m, self.sensor_value_m, resolution_m, self.uncertainty_m)
+        if d is None:
+            return self
+        return replace(
+            self,
+            resolution_m=d.resolution_m,
+            offset_counts=d.offset_counts,
+            home_offset_counts=d.home_offset_counts,
+        )
 
     @classmethod
     def from_report(
@@ -212,6 +238,9 @@ class CheckResult:
                     for k, v in dict(d.get("dropped") or {}).items()
                     if isinstance(v, int)
                 },
+                resolution_m=_finite(d.get("resolution_m")),
+                offset_counts=_int(d.get("offset_counts")),
+                home_offset_counts=_int(d.get("home_offset_counts")),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"not a result object: {exc}") from None

@@ -413,6 +413,12 @@ class Lifecycle:
                 log.error("loop finished unknown check %s", ev.check_id)
                 return
             self._in_loop.pop(ev.check_id, None)
+            a = self.registry.get(rec.aid)
+            resolution = (
+                a.params.position_sensor.resolution_m
+                if a is not None and a.params is not None
+                else None
+            )
         result = CheckResult.from_report(
             report,
             rec.started_at or ended,
@@ -422,7 +428,8 @@ class Lifecycle:
             calibration_version=rec.calibration_version,
             dropped=dict(ev.dropped),
         )
-        result = replace(result, counters=counters)
+        # a homing's offset also in encoder counts (CiA 402 home offset), once, here
+        result = replace(result, counters=counters).with_counts(resolution)
         self._record_end(rec, result, report)
 
     def _finish_unrun(self, rec: CheckRecord, reason: str, refused: bool) -> None:

@@ -301,6 +301,10 @@ class ZenohNode:
                     "uncertainty_m": r.uncertainty_m,
                     "sensor_value_m": r.sensor_value_m,
                     "y_hat_m": r.y_hat_m,
+                    # added fields (PROTOCOL.md allows them): the same in encoder counts
+                    "resolution_m": r.resolution_m,
+                    "offset_counts": r.offset_counts,
+                    "home_offset_counts": r.home_offset_counts,
                 },
             )
         self.publish(

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Path, Query, Response
 
@@ -27,7 +28,7 @@ from ..views import (
     known_actuator,
 )
 
-__all__ = ["router", "AidPath", "history_page"]
+__all__ = ["router", "AidPath", "history_page", "offset_counts"]
 
 router = APIRouter(prefix="/actuators", tags=["actuators"], dependencies=[ReadAccess])
 
@@ -206,6 +207,7 @@ def latest_offset(ctx: CtxDep, aid: AidPath) -> OffsetOut:
     if rec is None or rec.offset_m is None:
         raise ApiError(404, "no_offset", f"{aid} has no successful homing yet", {"aid": aid})
     res = rec.result or {}
+    counts = offset_counts(res)
     return OffsetOut(
         aid=aid,
         check_id=rec.check_id,
@@ -214,4 +216,25 @@ def latest_offset(ctx: CtxDep, aid: AidPath) -> OffsetOut:
         sensor_value_m=res.get("sensor_value_m"),
         y_hat_m=res.get("y_hat_m"),
         ended_at=rec.ended_at,
+        **counts,
     )
+
+
+def offset_counts(result: Mapping[str, Any]) -> dict[str, Any]:
+    """The counts of a stored homing result (computed once, when it ended); empty if none.
+
+    Results recorded before the counts existed have none: they are left out, not guessed.
+    """
+    res_m = result.get("resolution_m")
+    off = result.get("offset_counts")
+    home = result.get("home_offset_counts")
+    if not isinstance(res_m, (int, float)) or not isinstance(off, int) or res_m <= 0:
+        return {}
+    u = result.get("uncertainty_m")
+    return {
+        "resolution_m": float(res_m),
+        "offset_counts": off,
+        "home_offset_counts": home if isinstance(home, int) else None,
+        "uncertainty_counts": float(u) / float(res_m) if isinstance(u, (int, float)) else None,
+        "sensor_counts": home - off if isinstance(home, int) else None,
+    }
