@@ -40,12 +40,20 @@ keyword arguments > environment > file > defaults.
     kind = "homing"
     on_appear = true
 
+    [opcua]                           # in the REST process; off by default
+    enabled = true
+    endpoint = "opc.tcp://10.0.0.5:4840/standstill/"
+    certificate = "/etc/standstill/pki/opcua/server-diag-1.pem"
+    private_key = "/etc/standstill/pki/opcua/server-diag-1-key.pem"
+    trust = ["/etc/standstill/pki/opcua/ca.pem"]
+
 Every field is documented here once (``standstill settings`` prints them all).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import json
 import os
 import re
@@ -53,6 +61,7 @@ import socket
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, cast
+from urllib.parse import urlparse
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import (
@@ -80,6 +89,8 @@ __all__ = [
     "ScheduleRuleSettings",
     "ScheduleSettings",
     "ZenohSettings",
+    "OpcUaSettings",
+    "is_loopback_host",
     "default_instance",
     "deep_merge",
     "replace_nested",
@@ -403,6 +414,89 @@ class ZenohSettings(_Section):
     multicast_scouting: bool = Field(default=False, description="Multicast scouting.")
 
 
+def is_loopback_host(host: str | None) -> bool:
+    """Is ``host`` (of a URL) a loopback address? Only literal addresses and ``localhost``."""
+    if host is None:
+        return False
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a name: it may resolve anywhere
+
+
+class OpcUaSettings(_Section):
+    """The OPC UA server beside REST (in `standstill web`): one DI-shaped object per actuator."""
+
+    enabled: bool = Field(default=False, description="Run the OPC UA server.")
+    endpoint: str = Field(
+        default="opc.tcp://127.0.0.1:4840/standstill/",
+        description="Endpoint URL to listen on. The None security policy is offered only on "
+        "a loopback host; anywhere else Basic256Sha256 Sign & Encrypt alone.",
+    )
+    application_uri: str | None = Field(
+        default=None,
+        description="ApplicationUri (must be the URI SAN of `certificate`; "
+        "default `urn:standstill:opcua:<instance>`).",
+    )
+    namespace_uri: str = Field(
+        default="urn:standstill:actuators", description="Namespace of the actuator objects."
+    )
+    certificate: Path | None = Field(
+        default=None,
+        description="The server's application instance certificate (PEM `.pem` or DER), from "
+        "deploy/pki/make-opcua-certs.sh -S NAME.",
+    )
+    private_key: Path | None = Field(
+        default=None, description="Its private key (PEM `.pem` or DER)."
+    )
+    trust: list[Path] = Field(
+        default_factory=list,
+        description="Trusted certificates: CA certificates (or directories of them) that sign "
+        "the clients' application and user certificates. Others are refused.",
+    )
+    crl: list[Path] = Field(
+        default_factory=list, description="Certificate revocation lists (files or directories)."
+    )
+    users: dict[str, SecretStr] = Field(
+        default_factory=dict,
+        description="User name → password of the users who may start checks "
+        '(environment: JSON, e.g. `{"operator": "..."}`).',
+    )
+    certificate_users: bool = Field(
+        default=True,
+        description="An X.509 user identity token whose certificate `trust` vouches for may "
+        "start checks (its user name is the certificate's CN).",
+    )
+    anonymous: bool = Field(
+        default=True,
+        description="Anonymous sessions may browse, read and subscribe (never start checks).",
+    )
+    resync_s: float = Field(
+        default=5.0,
+        gt=0,
+        le=3600,
+        description="Re-read every actuator from the service this often, s.",
+    )
+
+    @model_validator(mode="after")
+    def _secure_off_loopback(self) -> OpcUaSettings:
+        url = urlparse(self.endpoint)
+        if url.scheme != "opc.tcp" or not url.hostname or url.port is None:
+            raise ValueError(f"endpoint must be opc.tcp://HOST:PORT/..., got {self.endpoint!r}")
+        if (self.certificate is None) != (self.private_key is None):
+            raise ValueError("certificate and private_key go together")
+        if self.enabled and not is_loopback_host(url.hostname):
+            if self.certificate is None or not self.trust:
+                raise ValueError(
+                    f"an OPC UA endpoint off loopback ({url.hostname}) needs certificate, "
+                    "private_key and trust (Basic256Sha256 Sign & Encrypt only; "
+                    "deploy/pki/make-opcua-certs.sh)"
+                )
+        return self
+
+
 class Settings(BaseSettings):
     """Everything a standstill service reads from its configuration (module docstring)."""
 
@@ -423,6 +517,7 @@ class Settings(BaseSettings):
     store: StoreSettings = Field(default_factory=StoreSettings)
     schedule: ScheduleSettings = Field(default_factory=ScheduleSettings)
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    opcua: OpcUaSettings = Field(default_factory=OpcUaSettings)
 
     @field_validator("instance")
     @classmethod
