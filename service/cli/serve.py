@@ -311,6 +311,10 @@ def cmd_web(args: argparse.Namespace) -> int:
                 HttpServer(create_app(settings, port), settings.http.host, settings.http.port)
             )
             log.info("REST API and dashboard of %s on %s/", settings.instance, http.url)
+            if settings.opcua.enabled:  # here, never in the real-time engine's process
+                from ..opcua import OpcUaServer
+
+                stack.enter_context(OpcUaServer(settings, port))
             stop.wait()
 
     _run_until_signal(body)

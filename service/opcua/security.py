@@ -24,6 +24,7 @@ from typing import Any
 from urllib.parse import urlparse
 
 from asyncua import ua
+from asyncua.crypto import uacrypto
 from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User, UserRole
 from asyncua.crypto.truststore import TrustStore
 from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
@@ -33,6 +34,7 @@ from cryptography import x509
 from ..settings import OpcUaSettings, is_loopback_host
 
 __all__ = [
+    "FileTrustStore",
     "Permissions",
     "UserCertificate",
     "Users",
@@ -147,15 +149,69 @@ class Users(UserManager):  # type: ignore[misc]  # asyncua is Any to mypy
         return User(role=UserRole.User, name=name)
 
 
+class FileTrustStore(TrustStore):  # type: ignore[misc]  # asyncua is Any to mypy
+    """asyncua's trust store, whose locations may also be single files.
+
+    In a directory, every ``*.pem``/``*.der`` that is a certificate (or a CRL) counts;
+    anything else there (a private key beside its CA, say) is skipped with a warning.
+    """
+
+    async def _load_trust_location(self, location: Path) -> list[x509.Certificate]:
+        files = [location] if location.is_file() else sorted(location.glob("*.*"))
+        certs: list[x509.Certificate] = []
+        for f in files:
+            if f.suffix.lower() not in (".pem", ".der", ".crt"):
+                continue
+            try:
+                certs.append(await uacrypto.load_certificate(f, _fmt(f)))
+            except ValueError:
+                if f == location:
+                    raise ValueError(f"opcua: {f} is not a certificate") from None
+                log.warning("opcua: %s is not a certificate; not trusted", f)
+        return certs
+
+    async def _load_crl_location(self, location: Path) -> list[x509.RevokedCertificate]:
+        files = [location] if location.is_file() else sorted(location.glob("*.*"))
+        revoked: list[x509.RevokedCertificate] = []
+        for f in files:
+            data = f.read_bytes()
+            try:
+                crl = (
+                    x509.load_der_x509_crl(data)
+                    if f.suffix.lower() == ".der"
+                    else x509.load_pem_x509_crl(data)
+                )
+            except ValueError:
+                log.warning("opcua: %s is not a certificate revocation list", f)
+                continue
+            revoked.extend(crl)
+        return revoked
+
+
+def _fmt(f: Path) -> str:
+    return "der" if f.suffix.lower() == ".der" else "pem"
+
+
 async def load_trust(s: OpcUaSettings) -> TrustStore | None:
-    """The trust store of ``s.trust`` and ``s.crl`` (None when nothing is trusted)."""
+    """The trust store of ``s.trust`` and ``s.crl`` (None when nothing is trusted).
+
+    Raises
+    ------
+    FileNotFoundError, ValueError
+        A location that does not exist, or no certificate in them all.
+    """
     if not s.trust:
         return None
     for p in [*s.trust, *s.crl]:
         if not Path(p).exists():
             raise FileNotFoundError(f"opcua: {p} does not exist")
-    store = TrustStore(list(s.trust), list(s.crl))
-    await store.load()
+    store = FileTrustStore([Path(p) for p in s.trust], [Path(p) for p in s.crl])
+    try:
+        await store.load()
+    except ValueError as exc:
+        if "empty store" in str(exc):
+            raise ValueError(f"opcua: no certificate in trust {s.trust}") from None
+        raise
     return store
 
 
