@@ -7,7 +7,9 @@
 * ``plant`` — the simulated plant adapter (``plant_adapter.cli``);
 * ``characterise`` — valve tables from characterisation runs, ``characterise.py``;
 * ``router`` — a Zenoh router (``service.router``), when present;
-* ``settings`` — print every setting with its default and description.
+* ``settings`` — print every setting with its default and description;
+* ``status``, ``run``, ``history`` — a terminal client of a running service's REST API,
+  ``client.py``.
 
 Only ``demo`` and ``sim.py`` compose the service with the simulator.
 """
@@ -28,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     from plant_adapter.cli import add_plant_parser
 
     from .characterise import add_characterise_parser
+    from .client import add_client_parsers
     from .demo import add_demo_parser
     from .serve import add_serve_parser, add_settings_parser, add_web_parser
     from .sim import add_sim_parsers
@@ -41,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_plant_parser(sub)
     add_characterise_parser(sub)
     add_settings_parser(sub)
+    add_client_parsers(sub)
     with contextlib.suppress(ImportError):  # the router command, where installed
         importlib.import_module("service.router").add_router_parser(sub)
     return ap
