@@ -105,6 +105,9 @@ class LinkPoller:
         self._t = 0.0
         self._silent_since: float | None = None
         self._peeked: list[Event] = []
+        self._started = False
+        self.max_step_s = 0.02
+        """The clock advances at most this much per event."""
 
     def clock(self) -> float:
         if self._silent_since is None:
@@ -116,6 +119,7 @@ class LinkPoller:
         ev = self.link.next_event(self.timeout_s)  # the plant's clock, before the driver's
         if ev is not None:
             self._t = ev.t
+            self._started = True
             self._peeked.append(ev)
 
     def drain(self) -> tuple[list[PressureSample], list[SideEvent]]:
@@ -126,7 +130,9 @@ class LinkPoller:
             return [], []
         self._silent_since = None
         if ev.t > self._t:
-            self._t = ev.t
+            # a lone event far ahead (forged, or a wrong clock) must not move the clock
+            self._t = min(ev.t, self._t + self.max_step_s) if self._started else ev.t
+            self._started = True
         if isinstance(ev, PressureSample):
             return [ev], []
         return [], [ev]

@@ -36,8 +36,15 @@ class GuardSettings:
     restore_force_fraction: float = 0.97
     """During the controlled restore after an abort, stop driving (release at once) when
     |F − F0| exceeds this fraction of the margin."""
+    outlier_force_n: float = 25.0
+    """A pressure sample whose force is this far off its one-step prediction is held back
+    until the next sample confirms it (a lone outlier is dropped, never acted on)."""
+    outlier_pressure_pa: float = 2.0e4
+    """The same for the mean pressure p_T, Pa (a chamber moves ≲ 0.2 bar per ms under the
+    valves' full flow)."""
     motion_threshold_m: float = 5e-6
-    """Abort when the position sensor moves more than this from its baseline value."""
+    """Abort when the position sensor moves more than this from its baseline value (on two
+    samples in a row: one alone is held as a suspect)."""
     max_gap_s: float = 0.05
     """Abort when the plant clock jumps by more than this between two pressure samples."""
     max_bad_samples: int = 20

@@ -130,6 +130,12 @@ class StandstillCheck:
             "governor_samples": 0,
             "limited_samples": 0,
             "superseded": 0,
+            "suspect_samples": 0,
+            "dropped_outliers": 0,
+            "dropped_position_out_of_order": 0,
+            "dropped_position_ahead": 0,
+            "dropped_position_outlier": 0,
+            "suspect_position": 0,
         }
         self.trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS}
         self._t0: float | None = None
@@ -176,6 +182,11 @@ class StandstillCheck:
         self._live: tuple[float, float, float, float, float, str] | None = None
         self._force = 0.0
         self._p_t = 0.0
+        self._slope_f = 0.0
+        self._slope_pt = 0.0
+        self._pending: PressureSample | None = None
+        self._pos_suspect: float | None = None
+        self._pos_ahead = 0
 
     # ------------------------------------------------------------------ inputs
     def _set_phase(self, phase: Phase) -> None:
@@ -199,29 +210,49 @@ class StandstillCheck:
         return self._last_t - self._t0
 
     def on_position(self, sample: PositionSample) -> None:
-        v = sample.value
-        if not (isinstance(v, float) and math.isfinite(v) and math.isfinite(sample.t)):
-            self.counters["dropped_nonfinite"] += 1
+        """A position sample: held to the pressure stream's rules (finite, in time order,
+        not ahead of the plant clock), and a motion needs two samples to be believed."""
+        v, t = sample.value, sample.t
+        c = self.counters
+        if not (isinstance(v, float) and math.isfinite(v) and math.isfinite(t)):
+            c["dropped_nonfinite"] += 1
             return
-        self.position = v
-        self._last_pos_t = sample.t
+        if self._last_pos_t is not None and t <= self._last_pos_t:
+            c["dropped_position_out_of_order"] += 1
+            return
         g = self.config.guards
-        if (
-            g.enforce
-            and self._last_t is not None
-            and not self.finished
-            and sample.t - self._last_t > g.max_gap_s
-        ):
-            self.abort(
-                f"stale: no pressure sample for {(sample.t - self._last_t) * 1e3:.0f} ms",
-                restore=False,
-            )
+        if self._last_t is not None and t - self._last_t > g.max_gap_s and not self.finished:
+            # ahead of the pressure stream: a forged or stale-clock sample, or the pressure
+            # stream has stopped; two in a row say the latter
+            self._pos_ahead += 1
+            c["dropped_position_ahead"] += 1
+            if g.enforce and self._pos_ahead >= 2:
+                self.abort(
+                    f"stale: no pressure sample for {(t - self._last_t) * 1e3:.0f} ms",
+                    restore=False,
+                )
             return
+        self._pos_ahead = 0
         if self.pos0 is not None and not self.finished:
             disp = abs(v - self.pos0)
-            self.max_disp = max(self.max_disp, disp)
-            if g.enforce and disp > g.motion_threshold_m:
+            if disp > g.motion_threshold_m and g.enforce:
+                if self._pos_suspect is None:
+                    self._pos_suspect = v  # believed once the next sample agrees
+                    c["suspect_position"] += 1
+                    self._last_pos_t = t
+                    return
+                self._pos_suspect = None
+                self.position = v
+                self._last_pos_t = t
+                self.max_disp = max(self.max_disp, disp)
                 self.abort(f"motion: the position sensor moved {disp * 1e6:.1f} µm")
+                return
+            if self._pos_suspect is not None:
+                self._pos_suspect = None
+                c["dropped_position_outlier"] += 1
+            self.max_disp = max(self.max_disp, disp)
+        self.position = v
+        self._last_pos_t = t
 
     def on_window(self, granted: bool, load_n: float | None = None) -> None:
         """A window message: the grant state and the plant's declared load (v1.1)."""
@@ -302,7 +333,14 @@ class StandstillCheck:
         return True
 
     def on_pressure(self, s: PressureSample) -> ValveCommand | None:
-        """Process one pressure sample; return the valve command answering it (or None)."""
+        """Process one pressure sample; return the valve command answering it (or None).
+
+        No single sample decides anything: one that jumps away from the trend (a gap in
+        the plant clock, or a force or mean pressure off its one-step prediction by more
+        than ``outlier_*``) is held back. If the next sample is on the old trend, the held
+        one was a lone outlier: dropped and counted, never acted on. If the next one is off
+        the trend too, the change is real: both are processed in order (the guards judge
+        them) and only the newer command goes out. The decision costs one sample period."""
         if self.finished:
             return None
         if not self._valid(s):
@@ -311,6 +349,42 @@ class StandstillCheck:
                 self.abort(f"{self._bad_run} consecutive bad pressure samples", restore=False)
             return None
         self._bad_run = 0
+        if self._last_t is None or not self.config.guards.enforce:
+            return self._step(s)
+        pend = self._pending
+        if not self._suspect(s):
+            if pend is not None:
+                self._pending = None
+                self.counters["dropped_outliers"] += 1
+            return self._step(s)
+        if pend is None:
+            self._pending = s
+            self.counters["suspect_samples"] += 1
+            return None
+        self._pending = None  # two in a row: the change is real
+        first = self._step(pend)
+        if self.finished:
+            return None
+        second = self._step(s)
+        if first is not None and second is not None:
+            self.command_superseded(first)  # only the newer command goes out
+        return second
+
+    def _suspect(self, s: PressureSample) -> bool:
+        g = self.config.guards
+        last_t = self._last_t
+        assert last_t is not None
+        dt = s.t - last_t
+        if dt > g.max_gap_s:
+            return True
+        force = self._area * (s.p_p - s.p_n)
+        p_t = 0.5 * (s.p_p + s.p_n)
+        # one-step prediction from the last two accepted samples
+        f_pred = self._force + self._slope_f * dt
+        pt_pred = self._p_t + self._slope_pt * dt
+        return abs(force - f_pred) > g.outlier_force_n or abs(p_t - pt_pred) > g.outlier_pressure_pa
+
+    def _step(self, s: PressureSample) -> ValveCommand | None:
         g = self.config.guards
         dt = 0.0
         if self._last_t is not None:
@@ -339,6 +413,9 @@ class StandstillCheck:
 
         force = self._area * (s.p_p - s.p_n)  # eq. 4
         p_t = 0.5 * (s.p_p + s.p_n)  # eq. 13
+        if dt > 0.0:
+            self._slope_f = (force - self._force) / dt
+            self._slope_pt = (p_t - self._p_t) / dt
         self._force, self._p_t = force, p_t
         if dt == 0.0:
             self.diff_f.reset(force, s.t)
