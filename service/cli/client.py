@@ -187,6 +187,16 @@ def summary(r: Mapping[str, Any]) -> str:
     return " · ".join(parts)
 
 
+def brief(r: Mapping[str, Any]) -> str:
+    """A result in a table cell: kind, outcome, and its one number that matters."""
+    s = f"{r.get('kind')} {r.get('outcome')}"
+    if r.get("offset_m") is not None:
+        return f"{s}, offset {mm(r['offset_m'])} mm"
+    if r.get("residual_m") is not None:
+        return f"{s}, residual {mm(r['residual_m'])} mm"
+    return s
+
+
 def _console(args: argparse.Namespace, stderr: bool = False) -> Console:
     return Console(
         stderr=stderr,
@@ -222,7 +232,7 @@ def cmd_status(args: argparse.Namespace, api: Api) -> int:
             f"{h['ne107']['letter']} {h['status']}",
             a.get("sensor_kind") or "—",
             a.get("active_check_id") or "—",
-            summary(last).split(" · ", 1)[-1] if last else "—",
+            brief(last) if last else "—",
             h.get("reason") or "",
         )
     out.print(t)
