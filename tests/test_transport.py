@@ -220,8 +220,11 @@ def test_runner_in_process_answers_every_sample() -> None:
     assert rep.outcome.value == "ok" and rep.y_hat_m is not None
     assert abs(rep.y_hat_m - link.true_y) <= 0.3e-3
     assert rep.counters["link_max_batch"] == 1 and rep.counters["link_commands_superseded"] == 0
-    # every command is sent but the one of the last sample, which ends the check
-    assert rep.counters["link_commands_sent"] == rep.counters["commands"] - 1
+    # every command is sent but the one of the last sample, which ends the check, and
+    # those the check itself superseded (a suspect sample confirmed by the next)
+    c = rep.counters
+    assert c["link_commands_sent"] == c["commands"] - 1 - c["superseded"]
+    assert c["superseded"] == c["suspect_samples"] - c["dropped_outliers"]
 
 
 def test_runner_cancel_aborts_with_the_reason_and_releases() -> None:
