@@ -59,9 +59,17 @@ class CalibrationPoint:
     encoder_m: float
 
 
+MAX_RATIO_ERROR = 0.10
+"""The largest valve-pair ratio error a calibration may correct."""
+
+
 @dataclass(frozen=True)
 class Calibration:
-    """A fitted calibration with its 1-σ uncertainties."""
+    """A fitted calibration with its 1-σ uncertainties.
+
+    Physically plausible by construction: ``|ratio_error| ≤ MAX_RATIO_ERROR`` (a valve
+    pair whose flows differ by more than 10 % is a fault to repair, not to calibrate),
+    finite values, and an offset within a metre."""
 
     ratio_error: float
     dead_volume_error_m3: float
@@ -72,6 +80,21 @@ class Calibration:
     points: int
     condition: float
     residual_rms_m: float
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not math.isfinite(v) and f.name != "condition":
+                raise ParameterError(f"calibration {f.name} must be finite, got {v!r}")
+        if abs(self.ratio_error) > MAX_RATIO_ERROR:
+            raise ParameterError(
+                f"calibration ratio_error {self.ratio_error:+.3f} is beyond ±{MAX_RATIO_ERROR:.0%}:"
+                " the valves differ too much to calibrate (inspect them)"
+            )
+        if abs(self.offset_m) > 1.0:
+            raise ParameterError(f"calibration offset_m {self.offset_m!r} is beyond ±1 m")
+        if self.points < 1:
+            raise ParameterError("a calibration needs at least one point")
 
     @property
     def calibration_ratio(self) -> float:

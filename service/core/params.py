@@ -38,6 +38,10 @@ __all__ = [
 ]
 
 AID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+MAX_SUPPLY_PA = 5.0e6
+"""No pneumatic supply exceeds 50 bar absolute."""
+MAX_DEAD_TO_SWEPT = 50.0
+"""A dead volume beyond this many swept volumes makes y unobservable (eq. 41)."""
 SensorKind = Literal["incremental", "absolute"]
 FloatArray = NDArray[np.float64]
 
@@ -267,6 +271,24 @@ class ActuatorParams:
         pe = _positive("exhaust_pressure_pa", self.exhaust_pressure_pa)
         if not pe < ps:
             raise ParameterError("exhaust_pressure_pa must be below supply_pressure_pa")
+        if ps > MAX_SUPPLY_PA:
+            raise ParameterError(f"supply_pressure_pa {ps!r} is beyond {MAX_SUPPLY_PA:.0f} Pa")
+        c = self.cylinder
+        # Plausibility (a description is input too): the pneumatic force cannot exceed
+        # S·(p_s − p_e), so a larger stated breakaway bound would switch the guard off.
+        f_max = c.piston_area_m2 * (ps - pe)
+        if c.static_friction_min_n > f_max:
+            raise ParameterError(
+                f"cylinder.static_friction_min_n {c.static_friction_min_n:.1f} N is beyond "
+                f"S·(p_s − p_e) = {f_max:.1f} N, the largest force the chambers can make"
+            )
+        swept = c.piston_area_m2 * 2.0 * c.half_stroke_m
+        for name, dv in (("p", c.dead_volume_p_m3), ("n", c.dead_volume_n_m3)):
+            if dv > MAX_DEAD_TO_SWEPT * swept:
+                raise ParameterError(
+                    f"cylinder.dead_volume_{name}_m3 {dv!r} is more than {MAX_DEAD_TO_SWEPT:.0f} "
+                    f"times the swept volume {swept:.3g} m³: the position is then unobservable"
+                )
         if self.protocol != 1:
             raise ParameterError(f"unsupported protocol version {self.protocol!r} (this is 1)")
 
