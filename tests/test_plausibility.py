@@ -55,11 +55,17 @@ def test_implausible_descriptions_are_refused_with_the_reason(
 
 
 def _cal(**kw: float) -> dict[str, Any]:
-    base = dict(
-        ratio_error=0.06, dead_volume_error_m3=0.0, offset_m=0.001, sigma_ratio=0.002,
-        sigma_dead_volume_m3=0.0, sigma_offset_m=1e-5, points=3, condition=10.0,
-        residual_rms_m=1e-5,
-    )
+    base: dict[str, Any] = {
+        "ratio_error": 0.06,
+        "dead_volume_error_m3": 0.0,
+        "offset_m": 0.001,
+        "sigma_ratio": 0.002,
+        "sigma_dead_volume_m3": 0.0,
+        "sigma_offset_m": 1e-5,
+        "points": 3,
+        "condition": 10.0,
+        "residual_rms_m": 1e-5,
+    }
     base.update(kw)
     return base
 
@@ -71,7 +77,12 @@ def test_a_plausible_calibration_round_trips() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("ratio_error", 1.51), ("ratio_error", -0.2), ("offset_m", 3.0), ("sigma_ratio", float("nan"))],
+    [
+        ("ratio_error", 1.51),
+        ("ratio_error", -0.2),
+        ("offset_m", 3.0),
+        ("sigma_ratio", float("nan")),
+    ],
 )
 def test_implausible_calibrations_are_refused(field: str, value: float) -> None:
     with pytest.raises(ParameterError):
