@@ -1,0 +1,164 @@
+"""The vectorised fleet against the scalar plant: same physics, same trajectories, per-actuator
+parameters; and the adapter core on a fleet slot behaves as on a one-run plant."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from plant_adapter.sim import fleet as fleet_mod
+from plant_adapter.sim.adapter_core import LinkSettings, SimActuator, initial_state
+from plant_adapter.sim.config import PlantConfig, reference_bench
+from plant_adapter.sim.fleet import PlantFleet
+from plant_adapter.sim.plant import SimulatedPlant
+from service.core.types import PressureSample, ValveCommand
+
+STATES = ("y", "v", "p_p", "p_n", "m_p", "m_n", "T_p", "T_n", "spool_p", "spool_n")
+
+
+def _configs() -> list[PlantConfig]:
+    """Four actuators that differ in every kind of parameter."""
+    base = reference_bench()
+    return [
+        base.with_changes(integration_dt_s=2e-4),
+        base.with_changes(
+            integration_dt_s=1e-4,
+            valve_p__gain_error=0.03,
+            valve_n__gain_error_exhaust=-0.02,
+            cylinder__dead_volume_n_m3=2.2e-5,
+            supply_pressure_pa=6.5e5,
+            sensors__offset_p_pa=400.0,
+            sensors__pressure_noise_sigma_pa=600.0,
+        ),
+        base.with_changes(
+            integration_dt_s=5e-4,
+            friction__static_n=90.0,
+            friction__coulomb_n=60.0,
+            gas__heat_transfer_w_m2k=35.0,
+            gas__supply_temperature_k=303.15,
+            valve_p__centre_leakage_l_min_anr=20.0,
+            valve_n__spool_frequency_hz=80.0,
+            external_force_n=-120.0,  # beyond this one's 90 N breakaway: it slides
+        ),
+        base.with_changes(
+            integration_dt_s=2e-4,
+            cylinder__moving_mass_kg=12.0,
+            exhaust_pressure_pa=0.98e5,
+            sensors__offset_n_pa=-250.0,
+        ),
+    ]
+
+
+def test_fleet_follows_the_scalar_plants_to_rounding() -> None:
+    cfgs = _configs()
+    y0 = [-0.02, 0.0, 0.012, 0.02]
+    seeds = [5, 6, 7, 8]
+    fleet = PlantFleet(cfgs, y0=y0, seeds=seeds)
+    singles = [SimulatedPlant(c, y0=y, seed=s) for c, y, s in zip(cfgs, y0, seeds, strict=True)]
+    rng = np.random.default_rng(3)
+    for pl in singles[:2]:
+        pl.set_external_force(40.0)
+    fleet.set_external_force_one(0, 40.0)
+    fleet.set_external_force_one(1, 40.0)
+    readings = []
+    for tick in range(1500):
+        for k, pl in enumerate(singles):
+            # each actuator switches its valves at its own sub-tick instants
+            cuts = np.sort(rng.uniform(0.0, 1e-3, rng.integers(0, 3)))
+            t = 0.0
+            for c in [*cuts, 1e-3]:
+                u = 5.0 + (2.0 - k * 0.7) * math.sin(0.02 * tick + k) + rng.normal(0.0, 0.3)
+                pl.set_valves(u, 10.0 - u)
+                fleet.set_valves_one(k, u, 10.0 - u)
+                pl.advance(c - t)
+                fleet.record(k, c - t)
+                t = c
+        pp, pn = fleet.measure_pressures()
+        for k, pl in enumerate(singles):
+            sp, sn = pl.measure_pressures()
+            readings.append((pp[k] - sp[0], pn[k] - sn[0]))
+    for name in STATES:
+        single = np.array([getattr(pl, name)[0] for pl in singles])
+        np.testing.assert_allclose(getattr(fleet, name), single, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(fleet.stuck, [pl.stuck[0] for pl in singles])
+    assert np.max(np.abs(readings)) == 0.0  # the same sensor model and noise streams
+    np.testing.assert_allclose(fleet.t, 1.5, rtol=1e-12)
+    # the runs really differ: the pistons moved, each its own way
+    assert np.all(np.abs(fleet.y - np.array(y0)) > 1e-3)
+    assert np.ptp(fleet.y - np.array(y0)) > 1e-3 and np.ptp(fleet.p_p) > 1e4
+
+
+def test_bulk_scheduling_and_sensors_equal_the_per_actuator_ones() -> None:
+    cfgs = _configs()
+    a = PlantFleet(cfgs, y0=0.001, seeds=11)
+    b = PlantFleet(cfgs, y0=0.001, seeds=11)
+    idx = np.array([0, 2, 3], dtype=np.int64)
+    for tick in range(200):
+        u = 5.0 + 0.8 * math.sin(0.05 * tick)
+        for k in range(4):
+            a.set_valves_one(k, u, 10.0 - u)
+            b.set_valves_one(k, u, 10.0 - u)
+        t_end = (tick + 1) * 1e-3
+        a.advance_all_to(t_end, idx)
+        for k in idx.tolist():
+            b.record(k, t_end - (b.t[k]))
+        pa = a.measure_pressures(idx)
+        pb = [b.measure_pressures_one(k) for k in idx.tolist()]
+        np.testing.assert_array_equal(np.column_stack(pa), np.array(pb))
+    np.testing.assert_array_equal(a.p_p, b.p_p)
+    assert a.t[1] == 0.0 and a.p_p[1] == cfgs[1].exhaust_pressure_pa  # left alone
+
+
+def test_uncompiled_kernel_gives_the_compiled_result() -> None:
+    if not fleet_mod.HAVE_NUMBA:
+        pytest.skip("numba missing: the kernel runs uncompiled anyway")
+    cfgs = _configs()
+    f = PlantFleet(cfgs, y0=-0.005, seeds=1, u_p0=7.0, u_n0=3.0)
+    prm, st, zc = f._prm.copy(), f._st.copy(), f._zc.copy()
+    for k in range(4):
+        f.record(k, 7e-4)
+        f.record(k, 3e-4)
+    seg_n, seg = f._seg_n.copy(), f._seg.copy()
+    fleet_mod._run_segments.py_func(prm, st, zc, seg_n, seg)  # type: ignore[attr-defined]
+    f.flush()
+    np.testing.assert_array_equal(st, f._st)
+    assert not np.array_equal(st[:, 4], f._prm[:, 15])  # the chambers did fill
+
+
+def test_adapter_core_on_a_fleet_slot_emits_what_it_does_on_a_scalar_plant() -> None:
+    cfg = reference_bench().with_changes(external_force_n=-300.0)
+    settings = LinkSettings(
+        grant_delay_s=0.0,
+        idle_mode="hold",
+        idle_integration_dt_s=1e-3,
+        active_integration_dt_s=2e-4,
+    )
+    p_p0, p_n0, u_p0, u_n0 = initial_state(cfg, settings, 0.015)
+    fleet = PlantFleet(
+        [cfg, reference_bench()], y0=[0.015, 0.0], seeds=[9, 1],
+        p_p0=[p_p0, 1.013e5], p_n0=[p_n0, 1.013e5], u_p0=[u_p0, 5.0], u_n0=[u_n0, 5.0],
+    )  # fmt: skip
+    on_slot = SimActuator(cfg, y0=0.015, seed=9, settings=settings, plant=fleet.slot(0))
+    scalar = SimActuator(cfg, y0=0.015, seed=9, settings=settings)
+    streams: list[list[tuple[float, ...]]] = [[], []]
+    for core, out in ((on_slot, streams[0]), (scalar, streams[1])):
+        core.request_window("c", 5.0)
+        t = 0.0
+        while t < 1.2:
+            core.advance_to(core.next_due())
+            for ev in core.emit_due():
+                if isinstance(ev, PressureSample):
+                    out.append((ev.t, ev.p_p, ev.p_n))
+                    if 0.05 < ev.t < 0.6 and not 0.3 < ev.t < 0.35:  # a 50 ms gap: hold
+                        du = 0.2 * math.sin(2 * math.pi * 3 * ev.t)
+                        cmd = ValveCommand(ev.t, ev.seq, u_p0 + du, u_n0 - du, 0.02)
+                        core.submit(cmd, ev.t + 4e-4)
+            t = core.t
+    assert len(streams[0]) > 1000
+    assert streams[0] == streams[1]
+    for core in (on_slot, scalar):  # the deadline held, the silence handed back
+        assert core.counters["holds"] == 2 and core.released_reasons == ["no command for 0.5 s"]
+    acc = on_slot.accounts["c"]
+    assert acc.late_ticks > 0 and acc.ticks > acc.late_ticks
