@@ -30,10 +30,10 @@ from service.core.errors import (
     UnknownActuator,
 )
 from service.core.results import CheckResult
+from service.engine.events import CheckFinished
 from service.opcua import OpcUaServer, refusal_status
 from service.opcua.security import endpoint_is_loopback, security_policies
 from service.opcua.space import DEVICE_HEALTH, PARAMETERS, leak_values
-from service.port import PortEvent
 from service.settings import Settings
 
 from .fake_service import FakePort
@@ -348,7 +348,7 @@ def test_leak_flows_are_shown_when_a_result_carries_them(env: Env) -> None:
             assert await _children(leaks) == set()  # nothing to show: nothing made up
             fields = {f.name: getattr(plain, f.name) for f in dataclasses.fields(plain)}
             leaky = LeakyResult(**{**fields, "check_id": "leaky1"}, leak_p_l_min=2.1)
-            env.server._on_event(PortEvent("result", "abs-leak", result=leaky))
+            env.fake.bus.publish(CheckFinished(leaky, {}))  # told through the port
             await watch.wait_for("id", lambda ch: ch.value == "leaky1", 5.0)
             assert await _children(leaks) == {"leak_p_l_min", "leak_n_l_min"}
             p = await read(c, idx, "abs-leak.ParameterSet.Leaks.leak_p_l_min")
@@ -356,7 +356,7 @@ def test_leak_flows_are_shown_when_a_result_carries_them(env: Env) -> None:
             assert p.Value.Value == pytest.approx(2.1) and p.StatusCode.value == 0
             assert n.StatusCode.value == ua.StatusCodes.BadNoData  # the result had none
             # a later result without leak fields: the variables stay, with no value
-            env.server._on_event(PortEvent("result", "abs-leak", result=plain))
+            env.fake.bus.publish(CheckFinished(plain, {}))
             await watch.wait_for("id", lambda ch: ch.value == cid.check_id, 5.0, after=2)
             p = await read(c, idx, "abs-leak.ParameterSet.Leaks.leak_p_l_min")
             assert p.StatusCode.value == ua.StatusCodes.BadNoData and p.Value.Value is None
@@ -366,3 +366,46 @@ def test_leak_flows_are_shown_when_a_result_carries_them(env: Env) -> None:
 
 async def _children(n: Any) -> set[str]:
     return {(await ch.read_browse_name()).Name for ch in await n.get_children()}
+
+
+# ------------------------------------------------------------------ queue
+def test_the_queue_state_and_position_follow_the_admission_queue(tmp_path: Path) -> None:
+    url = f"opc.tcp://127.0.0.1:{free_port()}/standstill/"
+    settings = Settings(
+        instance="ua-queue",
+        store={"path": tmp_path / "checks.sqlite3"},
+        opcua={"enabled": True, "endpoint": url, "resync_s": 60},
+    )
+
+    async def body(fake: FakePort) -> None:
+        async with Client(url) as c:
+            idx = await ns(c)
+            watch, _ = await subscribe(c, {
+                f"{aid}.{v}": node(c, idx, f"{aid}.ParameterSet.{v}")
+                for aid in ("q-1", "q-2", "q-3") for v in ("CheckState", "QueuePosition")
+            })  # fmt: skip
+            first = (await asyncio.to_thread(fake.start_check, "q-1", "self_check")).check_id
+            second = (await asyncio.to_thread(fake.start_check, "q-2", "self_check")).check_id
+            third = (await asyncio.to_thread(fake.start_check, "q-3", "self_check")).check_id
+            await watch.wait_for("q-1.CheckState", lambda ch: ch.value == "running", 5.0)
+            await watch.wait_for("q-3.QueuePosition", lambda ch: ch.value == 1, 5.0)
+            await watch.wait_for("q-2.QueuePosition", lambda ch: ch.value == 0, 5.0)
+            assert (await read(c, idx, "q-2.ParameterSet.CheckState")).Value.Value == "queued"
+            active = await read(c, idx, "q-3.ParameterSet.ActiveCheckId")
+            assert active.Value.Value == third
+            # the first ends: the second runs, the third moves up to place 0
+            await asyncio.to_thread(fake.finish, first, "ok")
+            await watch.wait_for("q-2.CheckState", lambda ch: ch.value == "running", 5.0)
+            await watch.wait_for("q-3.QueuePosition", lambda ch: ch.value == 0, 5.0)
+            await watch.wait_for("q-1.CheckState", lambda ch: ch.value == "idle", 5.0)
+            pos = await read(c, idx, "q-2.ParameterSet.QueuePosition")
+            assert pos.StatusCode.value == ua.StatusCodes.BadNoData  # running: no place
+            await asyncio.to_thread(fake.finish, second, "ok")
+            await watch.wait_for("q-3.CheckState", lambda ch: ch.value == "running", 5.0)
+            await asyncio.to_thread(fake.finish, third, "ok")
+
+    with FakePort(settings, max_running=1) as fake:
+        for aid in ("q-1", "q-2", "q-3"):
+            fake.add(aid, "absolute")
+        with OpcUaServer(settings, fake):
+            run(body(fake))
