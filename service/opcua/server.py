@@ -203,6 +203,8 @@ class OpcUaServer:
         server.iserver.verify_x509_token = verify_user_token
         if trust is not None:
             server.set_certificate_validator(security.validator(trust))
+        elif s.certificate is not None:
+            log.warning("OPC UA: no [opcua] trust: client application certificates go unchecked")
         idx = await server.register_namespace(s.namespace_uri)
         self._space = AddressSpace(server, idx, self._start_check)
         await self._space.build()
@@ -215,26 +217,29 @@ class OpcUaServer:
         self._queue = asyncio.Queue()
         server = await self._make_server()
         await server.start()
+        tasks: list[asyncio.Task[None]] = []
+        unsubscribe: Callable[[], None] | None = None
         try:
-            await self._resync()
-        except Exception:
-            log.exception("OPC UA: the first read of the actuators failed; retrying")
-        unsubscribe = self.port.subscribe_events(self._on_event)
-        log.info(
-            "OPC UA server on %s (%s; %s)", self.endpoint,
-            ", ".join(p.name for p in self.policies), self.application_uri,
-        )  # fmt: skip
-        self._ready.set()
-        tasks = [
-            asyncio.create_task(self._consume(), name="opcua-events"),
-            asyncio.create_task(self._resync_loop(), name="opcua-resync"),
-        ]
-        try:
+            try:
+                await self._resync()
+            except Exception as exc:
+                log.warning("OPC UA: the first read of the actuators failed (%s); retrying", exc)
+            unsubscribe = self.port.subscribe_events(self._on_event)
+            log.info(
+                "OPC UA server on %s (%s; %s)", self.endpoint,
+                ", ".join(p.name for p in self.policies), self.application_uri,
+            )  # fmt: skip
+            self._ready.set()
+            tasks = [
+                asyncio.create_task(self._consume(), name="opcua-events"),
+                asyncio.create_task(self._resync_loop(), name="opcua-resync"),
+            ]
             await self._stop.wait()
         finally:
-            unsubscribe()
-            for t in tasks:
-                t.cancel()
+            if unsubscribe is not None:
+                unsubscribe()
+            for task in tasks:
+                task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             await server.stop()
 
