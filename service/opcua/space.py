@@ -109,6 +109,7 @@ Values = dict[str, Any]
 
 # --------------------------------------------------------------- values
 def parse_time(iso: str | None) -> datetime | None:
+    """A result's UTC ISO 8601 time as an aware datetime (None if empty or not one)."""
     if not iso:
         return None
     try:
@@ -125,6 +126,7 @@ def _num(v: Any) -> float | None:
 
 
 def health_values(h: Health) -> Values:
+    """DeviceHealth (the DI value of the name; an unknown name counts as FAILURE) and why."""
     return {"DeviceHealth": DEVICE_HEALTH.get(h.status, DEVICE_HEALTH["FAILURE"]),
             "HealthReason": h.reason}  # fmt: skip
 
