@@ -15,6 +15,7 @@ import pty
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -298,8 +299,11 @@ def test_the_token_comes_from_a_file_or_the_environment(env: Env, tmp_path: Path
 
 def test_wait_timeout_exits_6_and_leaves_the_check(env: Env) -> None:
     n = len(env.fake.started)
+    t0 = time.monotonic()
     r = cli(env, "run", "abs-slow", "--kind", "self_check", "--wait", "--wait-timeout", "1.5")
+    took = time.monotonic() - t0
     assert r.returncode == EXIT["timeout"], r.stderr
+    assert took < 1.5 + 6.0, took  # the deadline holds between the stream's pings (15 s)
     assert "may still run" in r.stderr
     assert len(env.fake.started) == n + 1
     cid = env.fake.get_actuator("abs-slow").active_check_id

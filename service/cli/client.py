@@ -351,7 +351,9 @@ def _stream(
             "GET",
             url,
             headers={"Accept": "text/event-stream"},
-            timeout=httpx.Timeout(api.timeout_s, read=60.0),
+            # the server pings every 15 s: a silent minute is a dead stream; and a read
+            # never outlasts the deadline
+            timeout=httpx.Timeout(api.timeout_s, read=_read_timeout(deadline)),
         ) as r:
             if r.status_code >= 400:
                 r.read()
@@ -375,6 +377,12 @@ def _stream(
     except httpx.TransportError:
         return None  # the caller polls, then reconnects
     return None
+
+
+def _read_timeout(deadline: float | None) -> float:
+    if deadline is None:
+        return 60.0
+    return min(60.0, max(0.05, deadline - time.monotonic()))
 
 
 def _show_state(bar: Progress, task: Any, chk: Mapping[str, Any]) -> None:
