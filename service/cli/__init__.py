@@ -26,9 +26,14 @@ from pathlib import Path
 __all__ = ["main"]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from plant_adapter.cli import add_plant_parser
+def _plant(args: argparse.Namespace) -> int:
+    from plant_adapter.cli import main as plant_main
 
+    rc: int = plant_main(list(args.rest))
+    return rc
+
+
+def build_parser() -> argparse.ArgumentParser:
     from .characterise import add_characterise_parser
     from .client import add_client_parsers
     from .demo import add_demo_parser
@@ -41,7 +46,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_web_parser(sub)
     add_demo_parser(sub)
     add_sim_parsers(sub)
-    add_plant_parser(sub)
+    # the simulated plant's parser is its own (imported only when used: it is heavy)
+    pl = sub.add_parser(
+        "plant",
+        help="serve simulated actuators over Zenoh (the plant adapter; see plant --help)",
+        add_help=False,
+        prefix_chars="\0",
+    )
+    pl.add_argument("rest", nargs=argparse.REMAINDER)
+    pl.set_defaults(func=_plant)
     add_characterise_parser(sub)
     add_settings_parser(sub)
     add_client_parsers(sub)
