@@ -10,12 +10,17 @@ version, apply, revert) lives here too, so it works without HTTP.
 
 from __future__ import annotations
 
+import json
 import logging
+import math
+import os
 import queue
 import threading
+import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..core.calibration import (
@@ -27,7 +32,14 @@ from ..core.calibration import (
 from ..core.errors import CheckRefused, ParameterError, UnknownActuator, UnknownCheck
 from ..settings import Settings
 from .events import CheckFinished, CheckStarted
-from .store import CalibrationRecord, CheckStore, Retention
+from .store import (
+    CalibrationRecord,
+    CheckStore,
+    Retention,
+    StoreError,
+    downsample_trace,
+    trace_table,
+)
 
 if TYPE_CHECKING:
     from .service import StandstillService
@@ -61,8 +73,73 @@ def open_store(settings: Settings) -> CheckStore:
     )
 
 
+class Spool:
+    """Results the database could not take: append-only JSON lines beside it, fsynced.
+
+    Each :meth:`append` is on disk when it returns; :meth:`take` reads what is there
+    (a torn last line — a crash mid-write — is skipped) and :meth:`drop` removes the
+    first ``n`` records atomically (rewrite and rename).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._lock = threading.Lock()
+
+    def append(self, record: dict[str, Any]) -> None:
+        line = (json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n").encode()
+        with self._lock:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "ab") as f:
+                f.write(line)
+                f.flush()
+                os.fsync(f.fileno())
+
+    def take(self) -> list[dict[str, Any]]:
+        with self._lock:
+            if not self.path.exists():
+                return []
+            out = []
+            for raw in self.path.read_bytes().splitlines():
+                try:
+                    rec = json.loads(raw)
+                except ValueError:
+                    continue  # a torn line
+                if isinstance(rec, dict):
+                    out.append(rec)
+            return out
+
+    def drop(self, n: int) -> None:
+        with self._lock:
+            if not self.path.exists():
+                return
+            lines = self.path.read_bytes().splitlines(keepends=True)[n:]
+            if not lines:
+                self.path.unlink()
+                return
+            tmp = self.path.with_suffix(self.path.suffix + ".tmp")
+            with open(tmp, "wb") as f:
+                f.writelines(lines)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+
+    def __len__(self) -> int:
+        with self._lock:
+            if not self.path.exists():
+                return 0
+            return sum(1 for _ in self.path.read_bytes().splitlines())
+
+
 class History:
-    """Check history and calibrations of one instance (module docstring)."""
+    """Check history and calibrations of one instance (module docstring).
+
+    When the database cannot be written — at start-up or later — every start and
+    result goes to the :class:`Spool` beside it instead, readiness says so and the
+    ``unrecorded`` count shows it; a retry every ``retry_s`` replays the spool into
+    the database once it takes writes again. No result is ever dropped.
+    """
+
+    retry_s = 2.0
 
     def __init__(self, settings: Settings, store: CheckStore | None = None) -> None:
         self.settings = settings
@@ -77,6 +154,13 @@ class History:
         self.unrecorded = 0
         self.hooks: dict[str, list[Any]] = {"recorded": []}
         """``recorded``: called with each stored :class:`CheckFinished` (scheduler, tests)."""
+        path = Path(settings.store.path)
+        self.spool = Spool(path.with_name(path.name + ".spool"))
+        self.store_error: str | None = None
+        """Why the database cannot be written now (None: it can)."""
+        self.lost = 0
+        """Records neither the database nor the spool could take (the disk is gone)."""
+        self._next_retry = 0.0
         self._written = threading.Condition()
         self._recent: OrderedDict[str, None] = OrderedDict()
         self._waiters: dict[str, list[Callable[[], None]]] = {}
@@ -86,15 +170,9 @@ class History:
     def attach(self, svc: StandstillService) -> None:
         self._svc = svc
         if self.store is None:
-            self.store = open_store(self.settings)
-        store = self.store
-        if store.recovered:
-            log.warning(
-                "%d check(s) were running when the service stopped; marked aborted: %s",
-                len(store.recovered),
-                ", ".join(store.recovered),
-            )
-        store.prune()
+            self._try_open()
+        else:
+            self._opened(self.store)
         self._unsub += [
             svc.bus.subscribe("check_started", lambda ev: self._writes.put(("start", ev))),
             svc.bus.subscribe("check_finished", lambda ev: self._writes.put(("result", ev))),
@@ -102,9 +180,34 @@ class History:
         self._writer = threading.Thread(target=self._write_loop, name="history", daemon=True)
         self._writer.start()
 
+    def _try_open(self) -> bool:
+        try:
+            store = open_store(self.settings)
+        except Exception as exc:  # noqa: BLE001 - any failure: run on the spool
+            if self.store_error != str(exc):
+                log.error("the check history cannot be opened (%s); results go to %s", exc,
+                          self.spool.path)
+            self.store_error = str(exc)
+            return False
+        self.store = store
+        self._opened(store)
+        return True
+
+    def _opened(self, store: CheckStore) -> None:
+        self.store_error = None
+        if store.recovered:
+            log.warning(
+                "%d check(s) were running when the service stopped; marked aborted: %s",
+                len(store.recovered),
+                ", ".join(store.recovered),
+            )
+        store.prune()
+
     def start(self) -> None:
         """Re-apply the calibrations in force (the lifecycle exists now)."""
-        assert self._svc is not None and self.store is not None
+        assert self._svc is not None
+        if self.store is None:
+            return
         for aid, rec in self.store.latest_calibrations(CALIBRATION_KIND).items():
             cal = rec.data.get("calibration")
             try:
@@ -134,7 +237,7 @@ class History:
             self.store = None
 
     def flush(self, timeout_s: float = 10.0) -> bool:
-        """Wait until every queued write is done."""
+        """Wait until every queued write is done (and the spool replayed, if it can be)."""
         done = threading.Event()
         self._writes.put(("flush", done))
         return done.wait(timeout_s)
@@ -142,21 +245,87 @@ class History:
     # -------------------------------------------------------------- writes
     def _write_loop(self) -> None:
         while True:
-            item = self._writes.get()
+            try:
+                item = self._writes.get(timeout=self.retry_s)
+            except queue.Empty:
+                self._replay()
+                continue
             if item is None:
+                self._replay()
                 return
             what, ev = item
             if what == "flush":
+                self._replay(force=True)
                 ev.set()
                 continue
+            self._replay()
             try:
                 self._write(what, ev)
-            except Exception:
-                log.exception("history %s of %s not recorded", what, _check_id(ev))
-                with self._lock:
-                    self.unrecorded += 1
+            except Exception as exc:  # noqa: BLE001 - the spool takes it
+                log.error("history %s of %s not written to the database (%s): spooled",
+                          what, _check_id(ev), exc)
+                self.store_error = str(exc)
+                self._spool(what, ev)
             if what == "result":
                 self._done(_check_id(ev))
+
+    def _record(self, what: str, ev: Any) -> dict[str, Any]:
+        if what == "start":
+            return {"op": "start", "check_id": ev.check_id, "aid": ev.aid, "kind": ev.kind,
+                    "started_at": ev.started_at}
+        table = trace_table(ev.trace) if ev.trace else {}
+        if table and len(next(iter(table.values()))) > 0:
+            small = downsample_trace(table, self.settings.store.trace_max_points)
+            trace = {k: [x if math.isfinite(x) else None for x in map(float, v)]
+                     for k, v in small.items()}
+        else:
+            trace = {}
+        return {"op": "result", "result": ev.result.to_json(), "trace": trace}
+
+    def _spool(self, what: str, ev: Any) -> None:
+        try:
+            self.spool.append(self._record(what, ev))
+        except Exception:  # the disk itself is gone
+            log.exception("history %s of %s lost: neither the database nor the spool "
+                          "could take it", what, _check_id(ev))
+            with self._lock:
+                self.lost += 1
+
+    def _replay(self, force: bool = False) -> None:
+        """Write the spooled records to the database once it takes them (in order)."""
+        pending = len(self.spool)
+        if not pending:
+            return
+        now = time.monotonic()
+        if now < self._next_retry and not force:
+            return
+        self._next_retry = now + self.retry_s
+        if self.store is None and not self._try_open():
+            return
+        store = self.store
+        assert store is not None
+        done = 0
+        for rec in self.spool.take():
+            try:
+                if rec.get("op") == "start":
+                    try:
+                        store.record_start(rec["check_id"], rec["aid"], rec["kind"],
+                                           rec["started_at"])
+                    except StoreError:
+                        pass  # already there
+                else:
+                    trace = {k: [math.nan if x is None else float(x) for x in v]
+                             for k, v in (rec.get("trace") or {}).items()}
+                    store.record_result(rec["result"], trace or None)
+            except Exception as exc:  # noqa: BLE001 - still not writable: retry later
+                self.store_error = str(exc)
+                break
+            done += 1
+        if done:
+            self.spool.drop(done)
+            log.warning("replayed %d spooled history record(s) into the database", done)
+        if not len(self.spool):
+            self.store_error = None
 
     def _done(self, check_id: str) -> None:
         """The result of ``check_id`` is written (or could not be): wake who waits for it."""
@@ -196,19 +365,19 @@ class History:
 
     def _write(self, what: str, ev: Any) -> None:
         store = self.store
-        if store is None:
+        if what == "result":
+            r0 = ev.result
             with self._lock:
-                self.unrecorded += 1
+                self.finished[(r0.kind, r0.outcome.value)] += 1
+        if store is None or len(self.spool):
+            self._spool(what, ev)  # keep the order: behind what is spooled already
             return
         if what == "start":
             assert isinstance(ev, CheckStarted)
             store.record_start(ev.check_id, ev.aid, ev.kind, ev.started_at)
             return
         assert isinstance(ev, CheckFinished)
-        r = ev.result
-        with self._lock:
-            self.finished[(r.kind, r.outcome.value)] += 1
-        store.record_result(r.to_json(), ev.trace)
+        store.record_result(ev.result.to_json(), ev.trace)
         for hook in self.hooks["recorded"]:
             try:
                 hook(ev)
@@ -216,8 +385,22 @@ class History:
                 log.exception("recorded hook failed")
 
     def counts(self) -> tuple[dict[tuple[str, str], int], int]:
+        """(checks finished per (kind, outcome), records not in the database now)."""
         with self._lock:
-            return dict(self.finished), self.unrecorded
+            return dict(self.finished), self.unrecorded + self.lost + len(self.spool)
+
+    def problems(self) -> list[str]:
+        """Why the history is not whole now (for readiness)."""
+        out = []
+        n = len(self.spool)
+        if n:
+            out.append(f"{n} history record(s) wait in the spool {self.spool.path}: "
+                       f"the database cannot be written ({self.store_error})")
+        elif self.store is None:
+            out.append(f"the check history is not open ({self.store_error})")
+        if self.lost:
+            out.append(f"{self.lost} history record(s) were lost (no database, no spool)")
+        return out
 
     # -------------------------------------------------------- calibration
     def _require(self) -> tuple[StandstillService, CheckStore]:

@@ -169,13 +169,11 @@ class LocalPort:
         if self.svc.node is None:
             reasons.append("the service is not started")
         h = self._history()
-        if h is not None and h.store is None:
-            reasons.append("the check history is not open")
         details: dict[str, Any] = {"instance": self.instance}
         if h is not None:
+            reasons += h.problems()
             details["unrecorded"] = h.counts()[1]
-            if details["unrecorded"]:
-                reasons.append(f"{details['unrecorded']} results could not be recorded")
+            details["spool"] = str(h.spool.path)
         return Readiness(not reasons, reasons, details)
 
     def metrics(self) -> PortMetrics:

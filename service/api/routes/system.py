@@ -34,7 +34,7 @@ def readyz(ctx: CtxDep) -> JSONResponse:
     """Readiness: the service is connected and the history is open (503 otherwise)."""
     r = ctx.port.readiness()
     reasons = list(r.reasons)
-    if ctx.store is None and "the check history is not open" not in reasons:
+    if ctx.store is None and not any("history" in r for r in reasons):
         reasons.append("the check history is not open")
     body = ReadinessOut(ready=not reasons, reasons=reasons, details=dict(r.details))
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if body.ready else 503)
