@@ -126,14 +126,27 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
             page.click("#token-save")
             sync_api.expect(page.locator("#token-state")).to_have_text("token set")
             aborted: list[str] = []
+            # every state the page shows, as it shows it
+            page.evaluate(
+                """() => { window.__states = [];
+                  const el = document.querySelector('#check-state');
+                  new MutationObserver(() => window.__states.push(el.textContent.trim()))
+                    .observe(el, {childList: true, characterData: true, subtree: true}); }"""
+            )
             for _attempt in range(2):
+                page.evaluate("() => { window.__states = []; }")
                 home.click()
-                sync_api.expect(page.locator("#message")).to_contain_text("queued as")
+                message = page.locator("#message")
+                sync_api.expect(message).to_contain_text("queued as")
+                queued = message.inner_text().split("queued as")[1].strip()
+                # the page follows the new check (not the one before)
+                sync_api.expect(page.locator("#check-title")).to_contain_text(queued)
                 state = page.locator("#check-state")
-                sync_api.expect(state).to_have_text("running", timeout=10_000)
                 sync_api.expect(state).to_have_text("finished", timeout=45_000)
                 outcome = page.locator("#check-outcome").get_attribute("data-outcome")
                 if outcome != "aborted":
+                    # a check that ran showed it was running (an abort may be too quick)
+                    assert "running" in page.evaluate("() => window.__states")
                     break
                 # A real-time check may abort on a loaded host (window revoked, stale
                 # samples); that is the estimator's business, tested elsewhere. Once more.

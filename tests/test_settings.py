@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ from service.cli.serve import describe_settings, load_settings
 from service.core.presets import preset
 from service.engine.history import open_store
 from service.engine.service import zenoh_options
+from service.protocol.zenoh_config import build_config
 from service.settings import Settings, deep_merge, replace_nested
 
 SECTIONS = ("keys", "actuators", "check", "engine", "health", "http", "store", "schedule", "zenoh")
@@ -189,8 +191,13 @@ def test_zenoh_section_to_session_options() -> None:
     s = Settings(zenoh={"mode": "client", "connect": ["tcp/127.0.0.1:7447"]})
     o = zenoh_options(s)
     assert o.mode == "client" and list(o.connect or []) == ["tcp/127.0.0.1:7447"]
-    assert o.no_multicast_scouting and o.listen is None
-    assert not zenoh_options(Settings(zenoh={"multicast_scouting": True})).no_multicast_scouting
+    assert o.listen is None and o.config_file is None
+    # multicast scouting follows the setting explicitly, off unless asked for
+    assert o.multicast_scouting is False
+    assert zenoh_options(Settings(zenoh={"multicast_scouting": True})).multicast_scouting is True
+    conf = build_config(o)
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("mode")) == "client"
 
 
 def test_deep_merge_and_replace_nested_leave_their_arguments_alone() -> None:

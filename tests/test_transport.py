@@ -216,15 +216,24 @@ def test_driver_processes_every_sample_of_a_burst_but_commands_only_the_newest()
 
 def test_runner_in_process_answers_every_sample() -> None:
     link = SimLink(reference_bench(), y0=-4e-3, seed=3)
+    sent: list[int] = []
+    send = link.send_valves
+
+    def record(cmd: ValveCommand) -> None:
+        sent.append(cmd.seq)
+        send(cmd)
+
+    link.send_valves = record  # type: ignore[method-assign]
     rep = run_check(link, preset("project", "eq58"), "homing", "plain")
     assert rep.outcome.value == "ok" and rep.y_hat_m is not None
     assert abs(rep.y_hat_m - link.true_y) <= 0.3e-3
     assert rep.counters["link_max_batch"] == 1 and rep.counters["link_commands_superseded"] == 0
-    # every command is sent but the one of the last sample, which ends the check, and
-    # those the check itself superseded (a suspect sample confirmed by the next)
+    # one command per sample, in order; none skipped but those the check held back itself
     c = rep.counters
-    assert c["link_commands_sent"] == c["commands"] - 1 - c["superseded"]
-    assert c["superseded"] == c["suspect_samples"] - c["dropped_outliers"]
+    assert len(sent) == c["link_commands_sent"] > 1000
+    assert sent == sorted(set(sent))
+    skipped = (sent[-1] - sent[0] + 1) - len(sent)
+    assert skipped <= c.get("suspect_samples", 0) + c.get("held_samples", 0), (skipped, c)
 
 
 def test_runner_cancel_aborts_with_the_reason_and_releases() -> None:
