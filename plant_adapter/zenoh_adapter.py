@@ -87,6 +87,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _RING = 8192
+_VALVES_FIFO = 65536  # commands queued between two ticks, at most
 
 _MAX_REQUEST_BYTES = 4096
 _KEEP_CHECKS = 32
@@ -400,6 +401,7 @@ class PlantAdapter:
         n = len(self.served)
         self._quiet = np.full(n, -math.inf)  # SimActuator.quiet_until of each actuator
         self._due = np.zeros(n)  # SimActuator.next_due of each actuator
+        self._tp = np.zeros(n)  # SimActuator.next_pressure_t of each actuator
         self._by_aid = {s.aid: s for s in self.served}
         self._inbox: queue.SimpleQueue[tuple[float, _Served, Inbound]] = queue.SimpleQueue()
         self._queries: queue.Queue[tuple[_Served, str, zenoh.Query] | None] = queue.Queue()
@@ -409,6 +411,8 @@ class PlantAdapter:
         self.max_lag_s = 0.0
         self._query_thread: threading.Thread | None = None
         self._decls: list[Any] = []
+        self._valves_sub: Any = None
+        self._valves_on: Callable[[zenoh.Sample], tuple[float, _Served, Inbound] | None]
         self._open = False
         self.loop = LoopStats()
         self._ticks_us: list[float] = []
@@ -475,8 +479,15 @@ class PlantAdapter:
         served actuator: one callback thread each, rather than one per actuator and key
         (fifty actuators would otherwise make 150 threads contend for the GIL)."""
         pre, ses = self.keys.prefix, self.session
+        # Valve commands (one per actuator and sample) wait in a FIFO channel that the
+        # loop drains at each tick: no Python callback thread wakes and takes the GIL
+        # per command.
+        self._valves_sub = ses.declare_subscriber(
+            f"{pre}/*/valves", zenoh.handlers.FifoChannel(_VALVES_FIFO)
+        )
+        self._decls.append(self._valves_sub)
+        self._valves_on = self._callback("valves", decode_valves, "valves", queue_to=None)
         for suffix, decode, name in (
-            ("valves", decode_valves, "valves"),
             ("window/request", decode_window_request, "window_requests"),
             ("valves/release", decode_release, "releases"),
         ):
@@ -506,7 +517,7 @@ class PlantAdapter:
             self._query_thread.join(2.0)
             self._query_thread = None
         undeclare(*self._decls)
-        self._decls = []
+        self._decls, self._valves_sub = [], None
         for s in self.served:
             undeclare(*s.decls, *s.pubs.values())
             s.decls, s.pubs, s.put_pressure = [], {}, None
@@ -520,18 +531,25 @@ class PlantAdapter:
 
     # ----------------------------------------------------------- callbacks
     def _callback(
-        self, suffix: str, decode: Callable[[bytes], Inbound], name: str
-    ) -> Callable[[zenoh.Sample], None]:
+        self,
+        suffix: str,
+        decode: Callable[[bytes], Inbound],
+        name: str,
+        queue_to: queue.SimpleQueue[tuple[float, _Served, Inbound]] | None | bool = True,
+    ) -> Callable[[zenoh.Sample], tuple[float, _Served, Inbound] | None]:
+        """A sample handler: decode (count and drop what fails), then queue ``(arrival,
+        actuator, message)`` for the loop, or return it (``queue_to=None``)."""
         head = len(self.keys.prefix) + 1
         tail = len(suffix) + 1
         by_aid = self._by_aid
+        inbox = self._inbox if queue_to is True else None
 
-        def on_sample(sample: zenoh.Sample) -> None:
+        def on_sample(sample: zenoh.Sample) -> tuple[float, _Served, Inbound] | None:
             arrival = self.clock()
             key = str(sample.key_expr)
             s = by_aid.get(key[head:-tail])
             if s is None:
-                return  # another adapter's actuator
+                return None  # another adapter's actuator
             try:
                 raw = sample.payload.to_bytes()
                 if len(raw) > _MAX_REQUEST_BYTES:
@@ -539,12 +557,16 @@ class PlantAdapter:
                 msg = decode(raw)
             except SampleError as exc:
                 s.drops.drop(key, str(exc))
-                return
+                return None
             except Exception as exc:  # noqa: BLE001 - a callback must never raise
                 s.drops.drop(key, f"undecodable: {type(exc).__name__}: {exc}")
-                return
-            s.received[name] += 1  # one callback thread per key writes each counter
-            self._inbox.put((arrival, s, msg))
+                return None
+            s.received[name] += 1  # one thread per key writes each counter
+            item = (arrival, s, msg)
+            if inbox is not None:
+                inbox.put(item)
+                return None
+            return item
 
         return on_sample
 
@@ -635,17 +657,27 @@ class PlantAdapter:
     # ----------------------------------------------------------------- loop
     def _drain(self) -> None:
         epoch = self._epoch
-        while True:
-            try:
-                arrival, s, msg = self._inbox.get_nowait()
-            except queue.Empty:
-                return
-            # Plant time of arrival: the wall clock mapped through the newest sample's
-            # publication. On schedule this is ``arrival - epoch``; while the loop is
-            # behind it is earlier (the simulated world has not got further than its
-            # newest sample), so the loop's own lag is not charged to the service.
-            at = min(arrival - epoch, s.last_t + (arrival - s.last_wall))
-            with self._lock:
+        inbox = self._inbox
+        items: list[tuple[float, _Served, Inbound]] = []
+        sub = self._valves_sub
+        if sub is not None:
+            on = self._valves_on
+            while (smp := sub.try_recv()) is not None:
+                it = on(smp)
+                if it is not None:
+                    items.append(it)
+        while not inbox.empty():
+            items.append(inbox.get_nowait())
+        if not items:
+            return
+        with self._lock:
+            for arrival, s, msg in items:
+                # Plant time of arrival: the wall clock mapped through the newest sample's
+                # publication. On schedule this is ``arrival - epoch``; while the loop is
+                # behind it is earlier (the simulated world has not got further than its
+                # newest sample), so the loop's own lag is not charged to the service.
+                at = min(arrival - epoch, s.last_t + (arrival - s.last_wall))
+                core = s.core
                 if isinstance(msg, ValveCommand):
                     st = s.current
                     if st is not None:
@@ -655,16 +687,22 @@ class PlantAdapter:
                             st.latencies.append(arrival - s.pub_wall[i])
                         if at > msg.t + msg.valid_for_s:
                             st.missed += 1
-                    s.core.submit(msg, at)
+                    core.submit(msg, at)
+                    j = s.index  # a pending command ends the quiet at its arrival
+                    if self._quiet[j] > at:
+                        self._quiet[j] = at
+                    continue
                 elif isinstance(msg, WindowRequest):
                     s.current = s.stats_for(msg.check_id)
-                    s.core.request_window(msg.check_id, msg.duration_s, at=at)
+                    core.request_window(msg.check_id, msg.duration_s, at=at)
                 else:
                     if s.current is None or s.current.check_id != msg.check_id:
                         s.received["unmatched"] += 1
-                    s.core.release(msg.reason or "released by the service", at=at)
-                self._quiet[s.index] = s.core.quiet_until()
-                self._due[s.index] = s.core.next_due()
+                    core.release(msg.reason or "released by the service", at=at)
+                j = s.index
+                self._quiet[j] = core.quiet_until()
+                self._due[j] = core.next_due()
+                self._tp[j] = core._t_next_pressure
 
     def _publish(self, s: _Served, ev: Event) -> None:
         if isinstance(ev, PressureSample):
@@ -697,7 +735,7 @@ class PlantAdapter:
         """
         eps = 1e-12
         due = self._due <= t_next + eps
-        fast = due & (self._quiet > t_next + eps)
+        fast = due & (self._quiet > t_next + eps) & (self._tp <= t_next + eps)
         slow = np.flatnonzero(due & ~fast).tolist()
         served = self.served
         fleet = self.fleet
@@ -714,7 +752,8 @@ class PlantAdapter:
                 core.advance_to(t_next)
                 q = core.quiet_until()
                 quiet[i] = q
-                (joined if q > t_next + eps else emit).append(i)
+                quiet_now = q > t_next + eps and core.next_pressure_t <= t_next + eps
+                (joined if quiet_now else emit).append(i)
             fast_idx = np.flatnonzero(fast)
             if joined:
                 fast_idx = np.concatenate((fast_idx, np.array(joined, dtype=np.int64)))
@@ -732,6 +771,7 @@ class PlantAdapter:
                 slow_events.append((served[i], events))
                 quiet[i] = core.quiet_until()
                 self._due[i] = core.next_due()
+                self._tp[i] = core.next_pressure_t
         if fast_idx.size:
             head = f'{{"t":{t_next!r},"seq":'
             nxt = []
@@ -740,13 +780,15 @@ class PlantAdapter:
             for i, p_p, p_n in zip(fast_idx.tolist(), p_ps, p_ns, strict=True):
                 s = served[i]
                 core = s.core
-                seq, t_p = core.pressure_tick(t_next, p_p, p_n)
+                seq, t_s, t_p = core.pressure_tick(p_p, p_n)
                 nxt.append(t_p)
-                put(s, head, t_next, seq, p_p, p_n)
+                h = head if t_s == t_next else f'{{"t":{t_s!r},"seq":'  # same tick, rounded
+                put(s, h, t_s, seq, p_p, p_n)
                 y = core.position_tick(t_next)
                 if y is not None:
                     s.pubs["position"].put(f'{{"t":{t_rep}{s.position_head}{y!r}}}')
             # a quiet actuator's next event: its next sample, or what ends its quiet
+            self._tp[fast_idx] = nxt
             self._due[fast_idx] = np.minimum(nxt, self._quiet[fast_idx])
         for s, events in slow_events:
             for ev in events:
@@ -801,6 +843,7 @@ class PlantAdapter:
         for s in self.served:
             self._quiet[s.index] = s.core.quiet_until()
             self._due[s.index] = s.core.next_due()
+            self._tp[s.index] = s.core.next_pressure_t
         t_sim0 = float(self._due.min())
         self._epoch = clock() - t_sim0
         win_wall, win_sim, busy = clock(), t_sim0, 0.0

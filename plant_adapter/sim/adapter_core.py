@@ -305,6 +305,7 @@ class SimActuator:
             "n": (float(vn["u_min_v"]), float(vn["u_max_v"]), float(vn["u_neutral_v"])),
         }
         self._neutral = (self._limits["p"][2], self._limits["n"][2])
+        self._lim6 = (*self._limits["p"], *self._limits["n"])
         self.controller = PlantController(
             config,
             y0 + st.controller_position_error_m,
@@ -442,9 +443,11 @@ class SimActuator:
         arrival_t : float
             Plant time of arrival (clamped to now if in the past).
         """
-        self._pending.append((max(arrival_t, self.t), cmd))
-        if len(self._pending) > 1:
-            self._pending.sort(key=lambda x: x[0])
+        at = max(arrival_t, self.plant.t)
+        pending = self._pending
+        pending.append((at, cmd))
+        if len(pending) > 1 and pending[-2][0] > at:
+            pending.sort(key=lambda x: x[0])
 
     def release(self, reason: str, at: float | None = None) -> None:
         """A release reaching the adapter at plant time ``at`` (immediately if None).
@@ -500,67 +503,70 @@ class SimActuator:
 
     def advance_to(self, t_end: float) -> None:
         """Integrate the plant to ``t_end``, switching commands and releases at their times."""
+        plant = self.plant
+        pending = self._pending
         while True:
-            t = self.t
+            t = plant.t
             if t >= t_end - 1e-12:
                 return
             nxt = t_end
-            if self._pending and self._pending[0][0] < nxt:
-                nxt = max(self._pending[0][0], t)
-            if self._cmd is not None and self._controlled:
-                deadline = self._cmd.t + self._cmd.valid_for_s
+            if pending and pending[0][0] < nxt:
+                nxt = max(pending[0][0], t)
+            cmd = self._cmd
+            if cmd is not None and self._controlled:
+                deadline = cmd.t + cmd.valid_for_s
                 if t < deadline < nxt:
                     nxt = deadline
             if nxt > t:
-                self.plant.advance(nxt - t)
-            while self._pending and self._pending[0][0] <= self.t + 1e-12:
-                _, item = self._pending.pop(0)
+                plant.advance(nxt - t)
+                t = plant.t
+            while pending and pending[0][0] <= t + 1e-12:
+                _, item = pending.pop(0)
                 if isinstance(item, _Release):
                     self.release(item.reason)
                 else:
-                    self._apply(item)
-            if self._cmd is not None and self._controlled:
-                if self.t >= self._cmd.t + self._cmd.valid_for_s - 1e-12:
+                    self._apply(item, t)
+            cmd = self._cmd
+            if cmd is not None and self._controlled:
+                if t >= cmd.t + cmd.valid_for_s - 1e-12:
                     # Closed centre now; the hold loop takes over at the next sample.
-                    self.plant.set_valves(*self._neutral)
+                    plant.set_valves(*self._neutral)
                     self.counters["expired"] += 1
                     self.counters["holds"] += 1
                     self.controller.hold(*self._p_meas)
                     self._cmd = None
             if (self._controlled or self.granted) and (
-                self.t - self._last_cmd_t > self.settings.release_silence_s
+                t - self._last_cmd_t > self.settings.release_silence_s
             ):
                 self._release_local("no command for 0.5 s")
 
-    def _apply(self, cmd: ValveCommand) -> None:
+    def _apply(self, cmd: ValveCommand, t: float) -> None:
         if not self.granted:
             self.counters["ignored_not_granted"] += 1
             return
-        if self.t > cmd.t + cmd.valid_for_s + 1e-12:
+        if t > cmd.t + cmd.valid_for_s + 1e-12:
             self.counters["late"] += 1
             return
-        vals = []
+        lo_p, hi_p, mid_p, lo_n, hi_n, mid_n = self._lim6
+        u_p, u_n = cmd.u_p, cmd.u_n
         clamped = False
-        for u, key in ((cmd.u_p, "p"), (cmd.u_n, "n")):
-            lo, hi, mid = self._limits[key]
-            if not math.isfinite(u):
-                u, clamped = mid, True
-            elif u < lo or u > hi:
-                u, clamped = min(max(u, lo), hi), True
-            vals.append(u)
+        if not lo_p <= u_p <= hi_p:  # out of range or NaN
+            u_p, clamped = (mid_p if not math.isfinite(u_p) else min(max(u_p, lo_p), hi_p)), True
+        if not lo_n <= u_n <= hi_n:
+            u_n, clamped = (mid_n if not math.isfinite(u_n) else min(max(u_n, lo_n), hi_n)), True
         if clamped:
             self.counters["clamped"] += 1
         self.counters["commands"] += 1
         if not self._controlled:
             self._controlled = True
             if self.account is not None and self.account.first_command_t is None:
-                self.account.first_command_t = self.t
+                self.account.first_command_t = t
         if self.controller.mode is not Mode.SERVICE:
             self.controller.service()
             self._use_substep(True)
         self._cmd = cmd
-        self._last_cmd_t = self.t
-        self.plant.set_valves(vals[0], vals[1])
+        self._last_cmd_t = t
+        self.plant.set_valves(u_p, u_n)
 
     def _release_local(self, reason: str) -> None:
         """The plant's controller takes the valves back: closed centre at once, then the
@@ -606,17 +612,23 @@ class SimActuator:
             if self._cmd is None:
                 acc.late_ticks += 1
 
-    def pressure_tick(self, t: float, p_p: float, p_n: float) -> tuple[int, float]:
-        """A quiet sample (:meth:`quiet_until`) whose readings the owner measured:
-        ``(seq, plant time of the next pressure sample)``."""
+    @property
+    def next_pressure_t(self) -> float:
+        """Scheduled plant time of the next pressure sample (its ``t``)."""
+        return self._t_next_pressure
+
+    def pressure_tick(self, p_p: float, p_n: float) -> tuple[int, float, float]:
+        """A quiet sample (:meth:`quiet_until`), due now, whose readings the owner measured:
+        ``(seq, t of this sample, t of the next)``."""
         seq = self._seq
         self._seq = seq + 1
-        self._t_next_pressure += self._dt
+        t = self._t_next_pressure
+        self._t_next_pressure = t + self._dt
         self._p_meas = (p_p, p_n)
         acc = self.account
         if acc is not None and acc.first_command_t is not None:
             acc.ticks += 1  # quiet: an unexpired command drives the valves
-        return seq, self._t_next_pressure
+        return seq, t, t + self._dt
 
     def position_tick(self, t: float) -> float | None:
         """At a quiet tick: the position reading if a position sample is due at ``t``."""
@@ -643,7 +655,8 @@ class SimActuator:
             out.extend(self.outbox)
             self.outbox.clear()
         if t >= self._t_next_pressure - 1e-12:
-            self._t_next_pressure += self._dt
+            t_s = self._t_next_pressure  # the sample's scheduled time: t to rounding
+            self._t_next_pressure = t_s + self._dt
             seq = self._seq
             self._seq += 1
             ctl = self.controller
@@ -653,11 +666,11 @@ class SimActuator:
             if not lost or ctl.mode in (Mode.HOLD, Mode.HANDBACK):
                 pp, pn = self.plant.measure_pressures()
                 p_p, p_n = float(pp[0]), float(pn[0])
-                self._sampled(t, p_p, p_n)
+                self._sampled(t_s, p_p, p_n)
                 if not lost:
-                    out.append(PressureSample(t=t, seq=seq, p_p=p_p, p_n=p_n))
+                    out.append(PressureSample(t=t_s, seq=seq, p_p=p_p, p_n=p_n))
                 if ctl.mode is not Mode.SERVICE:
-                    self._control(t, p_p, p_n)
+                    self._control(t_s, p_p, p_n)
         if t >= self._t_next_position - 1e-12:
             self._t_next_position += 1.0 / self.settings.position_rate_hz
             kind = self.config.sensors.position_kind

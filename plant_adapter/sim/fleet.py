@@ -361,6 +361,35 @@ def _measure(
         out[k, 1] = lo + np.round((raw_n - lo) / lsb) * lsb
 
 
+_WARM = False
+
+
+def _warm_up() -> None:
+    """Compile (or load from Numba's cache) every kernel now, with the argument types of
+    the real calls, so that no first call stalls a real-time loop later."""
+    global _WARM
+    if _WARM:
+        return
+    _WARM = True
+    from .config import reference_bench
+
+    k = _Consts.from_config(reference_bench())
+    prm = _params_row(reference_bench(), k)[None, :].copy()
+    st = np.zeros((1, _NS))
+    st[0, [_MP, _MN]] = 2e-4
+    st[0, [_PP, _PN]] = 1e5
+    st[0, _STUCK] = 1.0
+    zc = np.full((1, _NZ), -1.0)
+    seg = np.zeros((1, 2, 5))
+    seg_n = np.zeros(1, dtype=np.int64)
+    idx = np.zeros(1, dtype=np.int64)
+    inp = np.zeros((1, 3))
+    _schedule_to(np.zeros(1), 1e-3, idx, inp, np.full(1, 1e-4), seg_n, seg, 1e-12)
+    _run_segments(prm, st, zc, seg_n, seg)
+    _measure(st, np.ones((1, 6)), np.zeros((1, 2 * _BLOCK)), np.zeros(1, dtype=np.int64), idx,
+             np.empty((1, 2)))  # fmt: skip
+
+
 def _params_row(cfg: PlantConfig, k: _Consts) -> FloatArray:
     """The parameter row of one actuator, from the scalar plant's own constants ``k``."""
     row = np.empty(_NP)
@@ -485,6 +514,7 @@ class PlantFleet:
                 for c in self.configs
             ]
         )
+        self._lim_t = [tuple(r) for r in self._lim.tolist()]
         self._u = np.empty((n, 2))
         self._u[:, 0] = self._lim[:, 2] if u_p0 is None else self._vec(u_p0, "u_p0")
         self._u[:, 1] = self._lim[:, 5] if u_n0 is None else self._vec(u_n0, "u_n0")
@@ -550,6 +580,7 @@ class PlantFleet:
         )
         self._noise = np.empty((n, 2 * _BLOCK))
         self._noise_i = np.full(n, 2 * _BLOCK, dtype=np.int64)
+        _warm_up()
 
     # ------------------------------------------------------------------ helpers
     def _vec(self, value: ArrayLike, name: str) -> FloatArray:
@@ -565,7 +596,7 @@ class PlantFleet:
     def _clamp_one(self, i: int, u_p: float, u_n: float) -> tuple[float, float]:
         if not (math.isfinite(u_p) and math.isfinite(u_n)):
             raise ValueError("u_p and u_n must be finite")
-        lo_p, hi_p, _, lo_n, hi_n, _ = self._lim[i].tolist()
+        lo_p, hi_p, _, lo_n, hi_n, _ = self._lim_t[i]
         cp = min(max(u_p, lo_p), hi_p)
         cn = min(max(u_n, lo_n), hi_n)
         if cp != u_p or cn != u_n:
@@ -576,10 +607,12 @@ class PlantFleet:
     def set_valves_one(self, i: int, u_p: float, u_n: float) -> None:
         """Command actuator ``i``'s valves (V), clamped and counted, held until changed."""
         cp, cn = self._clamp_one(i, float(u_p), float(u_n))
-        self._u[i, 0], self._u[i, 1] = cp, cn
+        u, inp = self._u, self._inp
+        u[i, 0] = cp
+        u[i, 1] = cn
         vp, vn = self._vm[i]
-        self._inp[i, 0] = vp.command_to_spool_scalar(cp)
-        self._inp[i, 1] = vn.command_to_spool_scalar(cn)
+        inp[i, 0] = vp.command_to_spool_scalar(cp)
+        inp[i, 1] = vn.command_to_spool_scalar(cn)
 
     def set_valves(self, u_p: ArrayLike, u_n: ArrayLike) -> None:
         """Command every actuator's valves (arrays of shape (N,) or scalars)."""
@@ -614,10 +647,12 @@ class PlantFleet:
         if k == self._nseg:
             self.flush()
             k = 0
-        row = self._seg[i, k]
-        row[0] = dt
-        row[1:4] = self._inp[i]
-        row[4] = self._hmax[i]
+        seg, inp = self._seg, self._inp
+        seg[i, k, 0] = dt
+        seg[i, k, 1] = inp[i, 0]
+        seg[i, k, 2] = inp[i, 1]
+        seg[i, k, 3] = inp[i, 2]
+        seg[i, k, 4] = self._hmax[i]
         self._seg_n[i] = k + 1
         self._t[i] += dt
         self._pending = True
@@ -840,6 +875,9 @@ class FleetSlot:
 
     def set_valves(self, u_p: ArrayLike, u_n: ArrayLike) -> None:
         """Command both valves (V), held until the next call."""
+        if type(u_p) is float and type(u_n) is float:
+            self.fleet.set_valves_one(self.i, u_p, u_n)
+            return
         self.fleet.set_valves_one(
             self.i, float(np.asarray(u_p).reshape(-1)[0]), float(np.asarray(u_n).reshape(-1)[0])
         )
