@@ -16,17 +16,21 @@ Real time is judged by the plant clock, never by arrival alone:
   only the newest command is sent (the older ones would reach the valves after
   their successor); the check is told, so its estimator integrates the flows
   the valves really kept (:meth:`~service.core.check.StandstillCheck.command_superseded`);
-* a stall is ridden through while the last command sent is still within its
-  deadline (``t + valid_for_s``). Once the deadline has passed — in plant time
-  between two commands, or against the plant clock for the command about to
-  go — the adapter has put the valves at neutral, so the flows the estimator
-  assumed were not delivered: the check aborts for **overload** (with the
-  controlled restore) and is never reported ok.
+* a stall is ridden through by the plant clock and the command deadlines: over
+  the samples after the last sent command's deadline (``t + valid_for_s``) the
+  adapter held the chambers (PROTOCOL.md: closed centre, they hold their mass),
+  so the check integrates zero flow there whatever it computes; a command that
+  would reach the plant after its own deadline is not sent (the hold goes on);
+* the check aborts for **overload** (with the controlled restore, never ok)
+  when the holds no longer look like stalls: one longer than ``max_hold_s``, or
+  more than ``max_held_fraction`` of the recent samples held — the loop cannot
+  keep real time.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -68,6 +72,12 @@ class CheckJob:
 class DriverSettings:
     live_rate_hz: float = 50.0
     """``diag/<aid>/live`` rate per check (PROTOCOL.md: at most 50 Hz)."""
+    max_hold_s: float = 0.2
+    """Abort (overload) when the valves have held this long without a live command."""
+    max_held_fraction: float = 0.25
+    """Abort (overload) when more than this fraction of the last ``held_window`` samples
+    fell in holds."""
+    held_window: int = 1000
 
 
 @dataclass(frozen=True)
@@ -153,7 +163,10 @@ class CheckDriver:
         self.aid = job.aid
         self._emit = emit
         self._on_step = on_step
-        st = settings or DriverSettings()
+        st = self._settings = settings or DriverSettings()
+        self._held_ring: deque[bool] = deque()
+        self._held_n = 0
+        self._held_window = st.held_window
         self.check = StandstillCheck(job.params, job.config, job.check_id, job.kind)
         self.period = job.params.sample_period_s
         self.state = _REQUESTED
@@ -184,6 +197,7 @@ class CheckDriver:
             "lateness_max_us": 0,
             "own_lag_max_us": 0,
             "overload_aborts": 0,
+            "commands_too_late": 0,
         }
         self.lateness: list[float] = []
         """Lateness of every processed pressure sample (s); the loop drains it."""
@@ -287,12 +301,17 @@ class CheckDriver:
             c["max_batch"] = nb
         lateness = self.lateness
         on_step = self._on_step
+        last_sent = self._last_sent
+        expiry = last_sent.t + last_sent.valid_for_s if last_sent is not None else math.inf
+        cmd_held = False
+        held_ring = self._held_ring
         for s in batch:
             if side:
                 self._feed_side(side, s.t)
             if self.state != _RUNNING:
                 continue  # before the grant the check takes only position samples
-            new = check.on_pressure(s)
+            held = s.t >= expiry
+            new = check.on_pressure(s, held=held)
             if check.last_t == s.t:
                 # accepted (a sample the check drops — replayed, out of order, malformed —
                 # says nothing about the plant's clock)
@@ -305,15 +324,22 @@ class CheckDriver:
                     self._late_max = late
                 if s.t > self._last_t:
                     self._last_t = s.t
+                held_ring.append(held)
+                if held:
+                    self._held_n += 1
+                if len(held_ring) > self._held_window and held_ring.popleft():
+                    self._held_n -= 1
                 if new is not None:
                     cmd_late = late
             if new is not None:
-                if cmd is not None:
+                if cmd is not None and not cmd_held:
                     c["commands_superseded"] += 1
                     check.command_superseded(cmd)
-                cmd = new
+                cmd, cmd_held = new, held
             if on_step is not None:
                 on_step(check)
+        if self.state == _RUNNING and not check.finished:
+            self._watch_holds(expiry)
         if side:
             self._feed_side(side, math.inf)
         if cmd is not None and not check.finished:
@@ -326,38 +352,46 @@ class CheckDriver:
         return nb
 
     def _send(self, cmd: ValveCommand, late: float) -> None:
-        """Send ``cmd`` unless the valves can no longer have done what the estimator assumed.
+        """Send ``cmd`` unless it would reach the plant after its own deadline.
 
-        Judged in plant time first: if the plant sampled ``cmd``'s sample after the
-        previous command's deadline, the adapter held the valves at neutral in between.
-        Then against the plant clock as the best transport delay lets us know it: a
-        command whose sample is ``late`` by about its whole deadline reaches a plant whose
-        clock runs with the wall after that deadline. Either way the flows the estimator
-        integrated were not delivered: abort (with the controlled restore)."""
-        prev = self._last_sent
-        if prev is not None and cmd.t > prev.t + prev.valid_for_s:
+        Judged against the plant clock as the best transport delay lets us know it: a
+        command whose sample is ``late`` by about its whole deadline reaches a plant
+        whose clock runs with the wall after that deadline; the adapter would drop it.
+        It is not sent, and the hold goes on (the next samples are integrated as held)."""
+        if late > cmd.valid_for_s - self.period:
+            self.counters["commands_too_late"] += 1
+            return
+        self.link.send_valves(cmd)
+        self._last_sent = cmd
+        self.counters["commands_sent"] += 1
+        if not self._drove:
+            self._drove = True
+            self._emit(SlotDrove(self.check_id, self.aid))
+
+    def _watch_holds(self, expiry: float) -> None:
+        """Abort for overload when the holds are no stalls any more (module docstring)."""
+        st = self._settings
+        why = None
+        hold = self._last_t - expiry if self._last_t > expiry else 0.0
+        if hold > st.max_hold_s:
             why = (
-                f"the valves were at neutral for {(cmd.t - prev.t - prev.valid_for_s) * 1e3:.0f}"
-                f" ms: no command reached them within its {prev.valid_for_s * 1e3:.0f} ms "
-                "deadline"
+                f"the valves held the chambers for {hold * 1e3:.0f} ms without a live command "
+                f"(limit {st.max_hold_s * 1e3:.0f} ms)"
             )
-        elif late > cmd.valid_for_s - self.period:
+        elif (
+            len(self._held_ring) >= self._held_window
+            and self._held_n > st.max_held_fraction * self._held_window
+        ):
             why = (
-                f"the sample answered was {late * 1e3:.0f} ms late against the plant clock: its "
-                f"command would miss its {cmd.valid_for_s * 1e3:.0f} ms deadline"
+                f"{self._held_n} of the last {self._held_window} samples fell in holds "
+                f"(limit {st.max_held_fraction:.0%})"
             )
-        else:
-            self.link.send_valves(cmd)
-            self._last_sent = cmd
-            self.counters["commands_sent"] += 1
-            if not self._drove:
-                self._drove = True
-                self._emit(SlotDrove(self.check_id, self.aid))
+        if why is None:
             return
         self.counters["overload_aborts"] += 1
         self.check.abort(
-            f"overload: {why} (the loop's own longest wait {self._own_lag * 1e3:.0f} ms); "
-            "the estimate cannot be trusted",
+            f"overload: {why}; the loop cannot keep real time (its own longest wait "
+            f"{self._own_lag * 1e3:.0f} ms)",
             restore=True,
         )
 

@@ -131,6 +131,7 @@ class StandstillCheck:
             "limited_samples": 0,
             "superseded": 0,
             "suspect_samples": 0,
+            "held_samples": 0,
             "dropped_outliers": 0,
             "dropped_position_out_of_order": 0,
             "dropped_position_ahead": 0,
@@ -184,7 +185,7 @@ class StandstillCheck:
         self._p_t = 0.0
         self._slope_f = 0.0
         self._slope_pt = 0.0
-        self._pending: PressureSample | None = None
+        self._pending: tuple[PressureSample, bool] | None = None
         self._pos_suspect: float | None = None
         self._pos_ahead = 0
 
@@ -332,8 +333,12 @@ class StandstillCheck:
             return False
         return True
 
-    def on_pressure(self, s: PressureSample) -> ValveCommand | None:
+    def on_pressure(self, s: PressureSample, held: bool = False) -> ValveCommand | None:
         """Process one pressure sample; return the valve command answering it (or None).
+
+        ``held``: the valves were holding the chambers over this sample (no unexpired
+        command reached them: the runner fell behind, PROTOCOL.md's deadline), so the
+        estimator integrates zero flow for it whatever command is computed.
 
         No single sample decides anything: one that jumps away from the trend (a gap in
         the plant clock, or a force or mean pressure off its one-step prediction by more
@@ -350,22 +355,22 @@ class StandstillCheck:
             return None
         self._bad_run = 0
         if self._last_t is None or not self.config.guards.enforce:
-            return self._step(s)
+            return self._step(s, held)
         pend = self._pending
         if not self._suspect(s):
             if pend is not None:
                 self._pending = None
                 self.counters["dropped_outliers"] += 1
-            return self._step(s)
+            return self._step(s, held)
         if pend is None:
-            self._pending = s
+            self._pending = (s, held)
             self.counters["suspect_samples"] += 1
             return None
         self._pending = None  # two in a row: the change is real
-        first = self._step(pend)
+        first = self._step(*pend)
         if self.finished:
             return None
-        second = self._step(s)
+        second = self._step(s, held)
         if first is not None and second is not None:
             self.command_superseded(first)  # only the newer command goes out
         return second
@@ -384,7 +389,9 @@ class StandstillCheck:
         pt_pred = self._p_t + self._slope_pt * dt
         return abs(force - f_pred) > g.outlier_force_n or abs(p_t - pt_pred) > g.outlier_pressure_pa
 
-    def _step(self, s: PressureSample) -> ValveCommand | None:
+    def _step(self, s: PressureSample, held: bool = False) -> ValveCommand | None:
+        if held:
+            self.counters["held_samples"] += 1
         g = self.config.guards
         dt = 0.0
         if self._last_t is not None:
@@ -426,7 +433,7 @@ class StandstillCheck:
             dpt = self.diff_pt.update(p_t, s.t)
 
         if self.phase is _BASELINE:
-            return self._baseline(s, force, p_t, dforce, dpt)
+            return self._baseline(s, force, p_t, dforce, dpt, held)
 
         z1 = force - self.f0
         az1 = abs(z1)
@@ -480,10 +487,15 @@ class StandstillCheck:
             q_t, limited = limit_pressurisation(q_t, z1, margin, g, self.model.b2)
             if limited:
                 self.counters["limited_samples"] += 1
-        if self.observer is not None:
-            self.observer.push_flows(q_a, q_t)
-        self._q_prev = (q_a, q_t)
-        cmd = self._command(s, q_a, q_t)
+        if held:  # the chambers held their mass over this sample: no flow
+            if self.observer is not None:
+                self.observer.push_flows(0.0, 0.0)
+            self._q_prev = (0.0, 0.0)
+        else:
+            if self.observer is not None:
+                self.observer.push_flows(q_a, q_t)
+            self._q_prev = (q_a, q_t)
+        cmd = self._command(s, q_a, q_t, held=held)
         self._record(s, force, p_t, p_d, y_hat, crit_n, dforce, dpt, cmd)
         self._advance_phase(s.t, y_hat, p_t, z1)
         if self.finished:
@@ -507,13 +519,19 @@ class StandstillCheck:
 
     # ----------------------------------------------------------------- phases
     def _baseline(
-        self, s: PressureSample, force: float, p_t: float, dforce: float, dpt: float
+        self,
+        s: PressureSample,
+        force: float,
+        p_t: float,
+        dforce: float,
+        dpt: float,
+        held: bool = False,
     ) -> ValveCommand | None:
         self._base_f.append(force)
         self._base_pt.append(p_t)
         if self.position is not None:
             self._base_pos.append(self.position)
-        cmd = self._command(s, 0.0, 0.0, hold=True)
+        cmd = self._command(s, 0.0, 0.0, hold=True, held=held)
         self._record(s, force, p_t, p_t, self.y_hat, 0.0, dforce, dpt, cmd)
         if self.elapsed_s >= self.config.baseline_s:
             if not self._base_pos:
@@ -698,7 +716,7 @@ class StandstillCheck:
 
     # ---------------------------------------------------------------- outputs
     def _command(
-        self, s: PressureSample, q_a: float, q_t: float, hold: bool = False
+        self, s: PressureSample, q_a: float, q_t: float, hold: bool = False, held: bool = False
     ) -> ValveCommand:
         if hold:
             q_p = q_n = 0.0
@@ -711,8 +729,10 @@ class StandstillCheck:
         u_n = self.valve_n.command(q_n, s.p_n)
         est = self.estimator
         if est is not None:
-            # the flows the table says these (possibly saturated) commands give
-            est.push_flows(self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n))
+            if held:
+                est.push_flows(0.0, 0.0)
+            else:  # the flows the table says these (possibly saturated) commands give
+                est.push_flows(self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n))
         self.counters["commands"] += 1
         self._cmd_seqs.append(s.seq)
         return ValveCommand(t=s.t, seq=s.seq, u_p=u_p, u_n=u_n, valid_for_s=self._valid_for)
