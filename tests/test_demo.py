@@ -36,11 +36,11 @@ def test_demo_runs_every_check_with_the_right_outcome(tmp_path: Path) -> None:
         )
     }
     assert set(rows) == {"cyl-home", "cyl-healthy", "cyl-drifted", "cyl-busy"}, out
-    assert rows["cyl-home"].group(3) == "ok"
+    assert rows["cyl-home"].group(3) == "ok", out
     offset_mm = float(rows["cyl-home"].group(5))
     assert abs(offset_mm - 8.42) <= 0.3  # the plant's true encoder offset
-    assert rows["cyl-healthy"].group(3) == "ok"
-    assert rows["cyl-drifted"].group(3) == "fault"
+    assert rows["cyl-healthy"].group(3) == "ok", out
+    assert rows["cyl-drifted"].group(3) == "fault", out
     assert abs(float(rows["cyl-drifted"].group(5)) - 1.5) <= 0.3
     assert rows["cyl-busy"].group(3) == "aborted" and "window not granted" in out
     assert (tmp_path / "standstill.sqlite3").exists()
