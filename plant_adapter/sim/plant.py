@@ -656,11 +656,23 @@ def real_time_factor(config: PlantConfig | None = None, n: int = 1, seconds: flo
 def _main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m plant_adapter.sim.plant",
-        description="Measure the simulated plant's real-time factor.",
+        description="Measure the simulated plant's real-time factor: n runs of this module "
+        "in-process, or with --fleet the plant adapter serving N actuators over Zenoh "
+        "(plant_adapter.fleet_bench).",
     )
     ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per run")
     ap.add_argument("--n", type=int, nargs="*", default=[1, 1000], help="numbers of runs")
+    ap.add_argument(
+        "--fleet", type=int, nargs="+", metavar="N", help="fleet sizes for the adapter bench"
+    )
+    ap.add_argument("--load", action="store_true", help="with --fleet: a CPU burner on top")
+    ap.add_argument("--idle", action="store_true", help="with --fleet: no checks")
     args: Any = ap.parse_args(argv)
+    if args.fleet:
+        from plant_adapter.fleet_bench import main as fleet_main
+
+        extra = (["--load"] if args.load else []) + (["--idle"] if args.idle else [])
+        return fleet_main(["--n", *map(str, args.fleet), "--seconds", "10", *extra])
     cfg = reference_bench()
     for n in args.n:
         rtf = real_time_factor(cfg, n=n, seconds=args.seconds)
