@@ -47,7 +47,7 @@ def test_plant_file_loads_resting_states_and_old_adapters() -> None:
 
 def test_adapter_stats_after_a_commanded_window() -> None:
     specs = (
-        ActuatorSpec(aid="a", y0_m=0.01, seed=1),
+        ActuatorSpec(aid="a", y0_m=0.0, seed=1),  # equal chambers: equal commands, no force
         ActuatorSpec(aid="w", y0_m=-0.01, seed=2, load_n=-400.0, idle_mode="hold"),
     )
     settings = AdapterSettings(actuators=specs, report_interval_s=0.5)
@@ -107,5 +107,5 @@ def test_adapter_stats_after_a_commanded_window() -> None:
     lp = st["loop"]
     assert lp["actuators"] == 2 and lp["ticks"] > 0 and lp["tick_us"]["median"] > 0.0
     assert st["real_time_factor"] is not None and 0.2 < st["real_time_factor"] < 1.2
-    assert st["true_y_m"] == 0.01 and st["mode"] in ("handback", "vent")
+    assert st["true_y_m"] == 0.0 and st["mode"] in ("handback", "vent")
     assert win["load_n"] == -400.0  # the weighted actuator declares its load
