@@ -76,7 +76,7 @@ def test_adapter_stats_after_a_commanded_window() -> None:
                     du = 0.2 * math.sin(2 * math.pi * 3 * t)
                     ses.put(
                         "plant/a/valves",
-                        json.dumps({"t": t, "seq": seq, "u_p": 4.9 + du, "u_n": 4.9 - du,
+                        json.dumps({"t": t, "seq": seq, "u_p": 4.9 + du, "u_n": 4.9 + du,
                                     "valid_for_s": 0.02}),
                     )  # fmt: skip
                     sent += 1
