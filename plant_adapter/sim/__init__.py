@@ -4,6 +4,10 @@
 * :mod:`.valve` — ISO 6358 edges, servovalve and spool model;
 * :mod:`.plant` — :class:`SimulatedPlant`, n vectorised runs with mass and energy
   conservation, wall heat exchange, Tustin friction with stiction, sensors;
+* :mod:`.fleet` — :class:`PlantFleet`, the same physics for many actuators with
+  their own parameters, compiled (Numba), bit for bit the scalar plant's;
+* :mod:`.controller` — the plant's own controller: rest, hold, safe hand-back;
+* :mod:`.adapter_core` — :class:`SimActuator`, PROTOCOL.md's adapter semantics;
 * :mod:`.characterise` — the valve flow bench and the PROTOCOL.md description.
 
 The plant's physics is independent of the service's observer model.
