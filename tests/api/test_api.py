@@ -22,7 +22,7 @@ from service.engine.store import STOPPED_REASON, CheckStore
 from service.port import PortMetrics, ServicePort
 from service.settings import Settings
 
-from .fake_service import FakePort, make_trace
+from ..support.fake_service import FakePort, make_trace
 
 WRITE = "w-token-0123456789"
 READ = "r-token-0123456789"

@@ -16,7 +16,7 @@ from service.core.calibration import ratio_of
 from service.core.params import actuator_from_description
 from service.engine.store import CheckStore
 
-from .fake_service import FakePort
+from ..support.fake_service import FakePort
 from .test_api import AUTH, assert_error, settings
 
 R_TRUE = 0.05  # injected valve ratio error

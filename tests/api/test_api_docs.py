@@ -17,7 +17,7 @@ from service.api import create_app
 from service.api.app import DOCS_CSP
 from service.settings import Settings
 
-from .fake_service import FakePort
+from ..support.fake_service import FakePort
 
 
 @pytest.fixture

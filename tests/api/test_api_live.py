@@ -27,7 +27,7 @@ from service.engine.service import StandstillService, build_service
 from service.port import ServicePort
 from service.settings import Settings
 
-from .zenoh_util import free_port, peer_config, plant_process, stop_process
+from ..support.zenoh_util import free_port, peer_config, plant_process, stop_process
 
 pytestmark = pytest.mark.zenoh
 

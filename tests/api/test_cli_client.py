@@ -27,8 +27,8 @@ from service.api.server import HttpServer
 from service.cli import client as cli_module
 from service.settings import Settings
 
-from .fake_service import FakePort
-from .zenoh_util import ROOT, free_port
+from ..support.fake_service import FakePort
+from ..support.zenoh_util import ROOT, free_port
 
 TOKEN = "cli-write-token-0123"
 READ = "cli-read-token-0123"

@@ -41,8 +41,8 @@ from service.engine.local_port import LocalPort  # noqa: E402
 from service.engine.service import build_service  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
-from .fake_service import FakePort  # noqa: E402
-from .zenoh_util import free_port, peer_config, plant_process  # noqa: E402
+from ..support.fake_service import FakePort  # noqa: E402
+from ..support.zenoh_util import free_port, peer_config, plant_process  # noqa: E402
 
 pytestmark = pytest.mark.zenoh
 

@@ -36,9 +36,9 @@ from service.opcua.security import endpoint_is_loopback, security_policies
 from service.opcua.space import DEVICE_HEALTH, PARAMETERS, leak_values
 from service.settings import Settings
 
-from .fake_service import FakePort
-from .opcua_util import node, ns, read, start_check, subscribe
-from .zenoh_util import free_port
+from ..support.fake_service import FakePort
+from ..support.opcua_util import node, ns, read, start_check, subscribe
+from ..support.zenoh_util import free_port
 
 USER, PASSWORD = "operator", "op-secret-0123"
 AIDS = {

@@ -32,8 +32,8 @@ from service.opcua.space import DEVICE_HEALTH
 from service.protocol.zenoh_config import ZenohOptions, build_config
 from service.settings import Settings
 
-from .opcua_util import node, ns, read, start_check, subscribe
-from .zenoh_util import Collector, endpoint, free_port, peer_config, plant_process
+from ..support.opcua_util import node, ns, read, start_check, subscribe
+from ..support.zenoh_util import Collector, endpoint, free_port, peer_config, plant_process
 
 pytestmark = pytest.mark.zenoh
 

@@ -27,9 +27,9 @@ from asyncua.ua.uaerrors import BadUserAccessDenied, UaStatusCodeError
 from service.opcua import OpcUaServer
 from service.settings import Settings
 
-from .fake_service import FakePort
-from .opcua_util import ns, read, start_check
-from .zenoh_util import ROOT, free_port
+from ..support.fake_service import FakePort
+from ..support.opcua_util import ns, read, start_check
+from ..support.zenoh_util import ROOT, free_port
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
 

@@ -26,7 +26,7 @@ from service.core.drive_offset import (
 from service.core.results import CheckResult
 from service.settings import Settings
 
-from .fake_service import FakePort
+from ..support.fake_service import FakePort
 
 RNG = np.random.default_rng(20261215)
 RESOLUTIONS = (2.5e-7, 1e-6, 5e-6, 1e-5)

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-CORE = Path(__file__).resolve().parents[1] / "service" / "core"
+CORE = Path(__file__).resolve().parents[2] / "service" / "core"
 FORBIDDEN = {
     "zenoh",
     "fastapi",
@@ -50,7 +50,7 @@ def test_importing_core_loads_no_io_module() -> None:
 
 
 # --------------------------------------------------------------- the rooms
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _imports(path: Path) -> list[str]:

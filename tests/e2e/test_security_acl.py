@@ -40,7 +40,7 @@ import zenoh
 from service.protocol.zenoh_config import ZenohOptions, build_config
 from service.router import Router
 
-from .security_util import (
+from ..support.security_util import (
     Events,
     Pki,
     client_config,
@@ -50,7 +50,7 @@ from .security_util import (
     router_options,
     router_table,
 )
-from .zenoh_util import free_port
+from ..support.zenoh_util import free_port
 
 pytestmark = pytest.mark.zenoh
 

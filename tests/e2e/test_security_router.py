@@ -26,8 +26,8 @@ import zenoh
 from service.protocol.zenoh_config import ZenohOptions, build_config
 from service.router import Router
 
-from .security_util import Events, client_config, issue_test_pki, payload, router_options
-from .zenoh_util import ROOT, free_port
+from ..support.security_util import Events, client_config, issue_test_pki, payload, router_options
+from ..support.zenoh_util import ROOT, free_port
 
 pytestmark = pytest.mark.zenoh
 

@@ -31,7 +31,7 @@ from service.core.types import Outcome
 from service.engine.service import StandstillService
 from service.settings import Settings
 
-from .zenoh_util import (
+from ..support.zenoh_util import (
     Collector,
     Latest,
     Queued,

@@ -21,8 +21,8 @@ from service.protocol.zenoh_config import (
     options_from_args,
 )
 
-from .security_util import TEMPLATES, Events
-from .zenoh_util import free_port
+from ..support.security_util import TEMPLATES, Events
+from ..support.zenoh_util import free_port
 
 ZENOH_DEFAULT_LISTEN = json.loads(zenoh.Config().get_json("listen/endpoints"))
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from .security_util import MAKE_CERTS, make_certs
+from ..support.security_util import MAKE_CERTS, make_certs
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
 

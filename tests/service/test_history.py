@@ -16,7 +16,7 @@ from service.engine.events import CheckFinished, CheckStarted, EventBus
 from service.engine.history import History
 from service.settings import Settings
 
-from .fake_service import make_trace
+from ..support.fake_service import make_trace
 
 
 class _Svc:

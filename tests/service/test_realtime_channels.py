@@ -34,7 +34,7 @@ from service.engine.events import CheckFinished
 from service.engine.service import StandstillService
 from service.settings import Settings
 
-from .zenoh_util import Collector, free_port, peer_config
+from ..support.zenoh_util import Collector, free_port, peer_config
 
 pytestmark = pytest.mark.zenoh
 

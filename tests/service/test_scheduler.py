@@ -27,7 +27,7 @@ from service.engine.scheduler import (
 )
 from service.settings import Settings
 
-from .fake_service import FakePort
+from ..support.fake_service import FakePort
 
 H = 3600.0
 

@@ -20,7 +20,7 @@ import zenoh
 
 from service.protocol.zenoh_config import ZenohOptions, build_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MAKE_CERTS = ROOT / "deploy" / "pki" / "make-certs.sh"
 TEMPLATES = ROOT / "deploy" / "zenoh"
 

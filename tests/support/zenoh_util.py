@@ -19,7 +19,7 @@ import zenoh
 
 from service.protocol.zenoh_config import ZenohOptions, build_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def free_port() -> int:

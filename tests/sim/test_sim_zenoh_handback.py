@@ -21,7 +21,15 @@ from typing import Any
 import pytest
 import zenoh
 
-from .zenoh_util import ROOT, Collector, endpoint, free_port, get_json, peer_config, plant_process
+from ..support.zenoh_util import (
+    ROOT,
+    Collector,
+    endpoint,
+    free_port,
+    get_json,
+    peer_config,
+    plant_process,
+)
 
 pytestmark = pytest.mark.zenoh
 

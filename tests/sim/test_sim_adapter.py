@@ -15,7 +15,7 @@ import zenoh
 from plant_adapter.cli import settings_from_toml
 from plant_adapter.zenoh_adapter import ActuatorSpec, AdapterSettings, PlantAdapter
 
-from .zenoh_util import peer_config
+from ..support.zenoh_util import peer_config
 
 
 def test_plant_file_loads_resting_states_and_old_adapters() -> None:

@@ -1,0 +1,1 @@
+"""Helpers the tests share: loopback Zenoh peers and processes, fakes, certificates."""
