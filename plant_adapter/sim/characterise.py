@@ -24,7 +24,7 @@ import numpy as np
 
 from ._ops import VECTOR, FloatArray
 from .config import PlantConfig, ValveConfig
-from .valve import ValveModel, spool_transition
+from .valve import ValvePhysics, spool_transition
 
 __all__ = [
     "default_u_grid",
@@ -120,7 +120,7 @@ def characterise_valve(
             raise ValueError(f"{name} must be strictly increasing with at least 2 points")
     if np.any(p <= 0):
         raise ValueError("p_grid must hold absolute pressures > 0")
-    model = ValveModel.from_config(valve_config)
+    model = ValvePhysics.from_config(valve_config)
     f11, f12, f21, f22, g1, g2 = spool_transition(
         valve_config.spool_frequency_hz, valve_config.spool_damping, dt_s
     )

@@ -46,7 +46,7 @@ from enum import Enum
 
 from ._ops import SCALAR
 from .config import PlantConfig
-from .valve import ValveModel, edge_flow_into
+from .valve import ValvePhysics, edge_flow_into
 
 __all__ = ["Mode", "ControllerSettings", "PlantController", "spool_for_flow", "rest_pressures"]
 
@@ -120,7 +120,7 @@ def rest_pressures(config: PlantConfig, force_n: float, mean_pa: float) -> tuple
 
 
 def spool_for_flow(
-    vm: ValveModel,
+    vm: ValvePhysics,
     q_kg_s: float,
     p_pa: float,
     supply_pa: float,
@@ -215,8 +215,8 @@ class PlantController:
         kq = 1.0 / (gas.gamma * gas.r * gas.supply_temperature_k)
         self._kq = (vp * kq, vn * kq)  # V̂/(γ r T_s), kg/Pa
         self._vm = (
-            ValveModel.from_config(config.valve_p.nominal()),
-            ValveModel.from_config(config.valve_n.nominal()),
+            ValvePhysics.from_config(config.valve_p.nominal()),
+            ValvePhysics.from_config(config.valve_n.nominal()),
         )
         self._res = (
             config.supply_pressure_pa,

@@ -55,7 +55,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._ops import SCALAR, VECTOR, Cond, FloatArray, Ops, X
 from .config import PlantConfig, reference_bench
-from .valve import ValveModel, spool_transition
+from .valve import ValvePhysics, spool_transition
 
 __all__ = ["SimulatedPlant", "real_time_factor", "thermal_time_constant_s"]
 
@@ -112,8 +112,8 @@ class _Consts:
     wall_t: float
     ha0: float
     ha1: float
-    valve_p: ValveModel
-    valve_n: ValveModel
+    valve_p: ValvePhysics
+    valve_n: ValvePhysics
 
     @classmethod
     def from_config(cls, cfg: PlantConfig) -> _Consts:
@@ -140,15 +140,15 @@ class _Consts:
             wall_t=gas.wall_temperature_k,
             ha0=gas.heat_transfer_w_m2k * a0,
             ha1=gas.heat_transfer_w_m2k * a1,
-            valve_p=ValveModel.from_config(cfg.valve_p),
-            valve_n=ValveModel.from_config(cfg.valve_n),
+            valve_p=ValvePhysics.from_config(cfg.valve_p),
+            valve_n=ValvePhysics.from_config(cfg.valve_n),
         )
 
 
 def _chamber_step(
     xp: Ops[X],
     k: _Consts,
-    vm: ValveModel,
+    vm: ValvePhysics,
     s: X,
     m: X,
     p: X,

@@ -39,7 +39,7 @@ __all__ = [
     "edge_flow_into",
     "spool_transition",
     "blocked_port_leakage",
-    "ValveModel",
+    "ValvePhysics",
 ]
 
 RHO0_ANR = 1.185
@@ -294,8 +294,11 @@ def blocked_port_leakage(
 
 
 @dataclass(frozen=True)
-class ValveModel:
-    """Run-time constants of one valve, derived from a :class:`ValveConfig`.
+class ValvePhysics:
+    """Run-time constants of one simulated valve's physics, derived from a :class:`ValveConfig`.
+
+    The plant's forward model (edges, underlap, spool); not the service's inverse
+    map from its measured table (:class:`service.core.valve_model.ValveModel`).
 
     Attributes
     ----------
@@ -323,7 +326,7 @@ class ValveModel:
     rho0_sqrt_t0: float = RHO0_ANR * math.sqrt(T0_ANR)
 
     @classmethod
-    def from_config(cls, config: ValveConfig) -> ValveModel:
+    def from_config(cls, config: ValveConfig) -> ValvePhysics:
         """Build the model; δ solves the blocked-port leakage of the nominal valve.
 
         With both edges at conductance ``c_l = C·δ/(1+δ)`` the blocked-port

@@ -20,7 +20,7 @@ from plant_adapter.sim.plant import SimulatedPlant
 from plant_adapter.sim.valve import (
     RHO0_ANR,
     T0_ANR,
-    ValveModel,
+    ValvePhysics,
     bidirectional_mass_flow,
     blocked_port_leakage,
     edge_flow_into,
@@ -112,7 +112,7 @@ def test_anr_conversion() -> None:
 
 # -------------------------------------------------------------- valve, leakage
 def test_nominal_flow_is_about_700_l_min_anr() -> None:
-    model = ValveModel.from_config(ValveConfig())
+    model = ValvePhysics.from_config(ValveConfig())
     q = float(model.steady_flow_into(10.0, 6e5, PS, PE, TS))
     assert kg_s_to_l_min_anr(q) == pytest.approx(700.0, rel=0.15)
     assert kg_s_to_l_min_anr(q) == pytest.approx(686.5, abs=1.0)
@@ -123,7 +123,7 @@ def test_nominal_flow_is_about_700_l_min_anr() -> None:
 
 def test_centre_leakage_is_10_l_min_anr() -> None:
     cfg = ValveConfig()
-    model = ValveModel.from_config(cfg)
+    model = ValvePhysics.from_config(cfg)
     # blocked port: the chamber pressure where the net flow at neutral vanishes
     lo, hi = PE, PS
     for _ in range(100):
@@ -139,7 +139,7 @@ def test_centre_leakage_is_10_l_min_anr() -> None:
     assert kg_s_to_l_min_anr(q_leak) == pytest.approx(10.0, rel=1e-6)
     assert 0.005 < model.underlap < 0.02  # ~0.06 V of underlap
     # the centre is closed without leakage
-    closed = ValveModel.from_config(ValveConfig(centre_leakage_l_min_anr=0.0))
+    closed = ValvePhysics.from_config(ValveConfig(centre_leakage_l_min_anr=0.0))
     assert float(closed.steady_flow_into(5.0, 3e5, PS, PE, TS)) == 0.0
 
 
@@ -147,7 +147,7 @@ def test_leakage_fills_a_vented_chamber_at_the_expected_rate() -> None:
     cfg = reference_bench()
     plant = SimulatedPlant(cfg, y0=0.0)  # vented, valves at neutral
     plant.advance(1e-3)
-    model = ValveModel.from_config(cfg.valve_p)
+    model = ValvePhysics.from_config(cfg.valve_p)
     q_in = float(model.steady_flow_into(5.0, PE, PS, PE, TS))
     rate = cfg.gas.gamma * cfg.gas.r * TS * q_in / cfg.cylinder.v_p0
     assert (plant.p_p[0] - PE) / 1e-3 == pytest.approx(rate, rel=0.02)
@@ -155,10 +155,10 @@ def test_leakage_fills_a_vented_chamber_at_the_expected_rate() -> None:
 
 
 def test_gain_errors_scale_the_edge_flow_by_the_stated_factor() -> None:
-    nominal = ValveModel.from_config(ValveConfig())
+    nominal = ValvePhysics.from_config(ValveConfig())
 
     def q(v: ValveConfig, u: float, p: float) -> float:
-        return float(ValveModel.from_config(v).steady_flow_into(u, p, PS, PE, TS))
+        return float(ValvePhysics.from_config(v).steady_flow_into(u, p, PS, PE, TS))
 
     q_sup = float(nominal.steady_flow_into(10.0, 4e5, PS, PE, TS))
     q_exh = float(nominal.steady_flow_into(0.0, 4e5, PS, PE, TS))
@@ -235,7 +235,7 @@ def test_table_is_monotone_signed_and_matches_the_steady_flow() -> None:
     assert np.all(q[u > 5.1] >= 0) and np.all(q[u < 4.9] <= 0)
     # at p_e nothing leaves, at p_s nothing enters
     assert np.all(q[:, 0] >= 0) and np.all(q[:, -1] <= 0)
-    model = ValveModel.from_config(ValveConfig())
+    model = ValvePhysics.from_config(ValveConfig())
     steady = model.steady_flow_into(u[:, None], p[None, :], PS, PE, TS)
     np.testing.assert_allclose(q, steady, rtol=1e-9, atol=1e-12)
 
