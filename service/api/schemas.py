@@ -138,6 +138,12 @@ class ActuatorOut(BaseModel):
     health: HealthOut
     sensor_kind: str | None = None
     active_check_id: str | None = None
+    active_check_state: Literal["queued", "running"] | None = Field(
+        default=None, description="The active check waits for room in the engine, or runs."
+    )
+    queue_position: int | None = Field(
+        default=None, description="While queued: place in the admission queue (0 is next)."
+    )
     last_result: ResultOut | None = None
     links: dict[str, str] = Field(default_factory=dict)
 

@@ -139,7 +139,16 @@ def actuator_out(ctx: AppContext, aid: str, st: ActuatorView | None) -> Actuator
     else:
         health = HealthOut.of("FAILURE", "adapter not present (known from the history only)")
     base = f"{API_PREFIX}/actuators/{aid}"
+    active = (
+        ctx.port.get_check(st.active_check_id)
+        if st is not None and st.active_check_id is not None
+        else None
+    )
     return ActuatorOut(
+        active_check_state=(
+            active.state if active is not None and active.state != "finished" else None
+        ),
+        queue_position=active.position if active is not None else None,
         aid=aid,
         present=st.present if st is not None else False,
         health=health,

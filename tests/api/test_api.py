@@ -274,7 +274,13 @@ def test_checks_wait_in_the_queue_with_their_position(tmp_path: Path) -> None:
         )
         chk = c.get(f"/api/v1/checks/{second}").json()
         assert chk["state"] == "queued" and chk["position"] == 0 and chk["result"] is None
-        assert c.get("/api/v1/actuators/a-2").json()["active_check_id"] == second
+        a2 = c.get("/api/v1/actuators/a-2").json()
+        assert a2["active_check_id"] == second
+        assert a2["active_check_state"] == "queued" and a2["queue_position"] == 0
+        a3 = c.get("/api/v1/actuators/a-3").json()
+        assert a3["active_check_state"] == "queued" and a3["queue_position"] == 1
+        a1 = c.get("/api/v1/actuators/a-1").json()
+        assert a1["active_check_state"] == "running" and a1["queue_position"] is None
         assert "standstill_queued_checks 2" in c.get("/metrics").text
         fake.finish(first)  # room: the first in the queue runs, the other moves up
         assert c.get(f"/api/v1/checks/{second}").json()["state"] == "running"

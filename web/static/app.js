@@ -155,6 +155,11 @@
         }));
       }
       if (busy) {
+        if (a.active_check_state === "queued") {
+          actions.append(el("span", { className: "tag queued",
+            text: `queued #${(a.queue_position ?? 0) + 1}`,
+            title: "waiting for room in the real-time engine; it starts as soon as there is" }));
+        }
         actions.append(el("button", { type: "button", text: "Watch",
           "data-action": "watch", "data-check": a.active_check_id }));
       }
