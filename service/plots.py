@@ -1,19 +1,21 @@
-"""PNG plots of a check: estimate, pressures, force, observability criterion."""
+"""PNG plots of a check: estimate, pressures, force, observability criterion.
+
+Drawn with matplotlib's object-oriented API (a :class:`~matplotlib.figure.Figure` of its
+own on an Agg canvas, no pyplot and so no global figure state): threads may render at once.
+"""
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .core.check import CheckReport
 
-from .core.check import CheckReport  # noqa: E402
-
-__all__ = ["plot_check"]
+__all__ = ["plot_check", "render_check_png"]
 
 
 def plot_check(
@@ -22,10 +24,23 @@ def plot_check(
     truth: Sequence[float] | None = None,
     title: str | None = None,
 ) -> Path:
-    """Four stacked panels sharing the time axis; returns ``path``."""
+    """Four stacked panels sharing the time axis, written to ``path``; returns ``path``."""
+    png = render_check_png(report, truth, title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(png)
+    return path
+
+
+def render_check_png(
+    report: CheckReport,
+    truth: Sequence[float] | None = None,
+    title: str | None = None,
+) -> bytes:
+    """The PNG bytes of :func:`plot_check`'s figure (thread-safe: no pyplot state)."""
     tr = report.trace
     t = np.asarray(tr["t"]) - (tr["t"][0] if tr["t"] else 0.0)
-    fig, ax = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    fig = Figure(figsize=(9, 10))
+    ax = fig.subplots(4, 1, sharex=True)
     ax[0].plot(t, np.asarray(tr["y_hat"]) * 1e3, label="ŷ (estimate)")
     if truth is not None and len(truth) == len(t):
         ax[0].plot(t, np.asarray(truth) * 1e3, "k--", lw=1, label="y (plant truth)")
@@ -49,7 +64,6 @@ def plot_check(
     outcome = report.outcome.value
     ax[0].set_title(title or f"check {report.check_id} ({report.kind}): {outcome} {report.reason}")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    return buf.getvalue()

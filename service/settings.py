@@ -30,7 +30,8 @@ keyword arguments > environment > file > defaults.
 
     [http]
     port = 8080
-    token_file = "/etc/standstill/tokens"
+    token_file = "/etc/standstill/tokens"   # mode 0600 (or 0640 with the service's group)
+    anonymous_read = false            # true: reads without a token (a kiosk dashboard)
 
     [store]
     path = "/var/lib/standstill/standstill.sqlite3"
@@ -321,7 +322,18 @@ class HttpSettings(_Section):
         description="File of tokens, one a line; `read:` before a token makes it read-only; "
         "`#` starts a comment. Re-read when it changes.",
     )
-    read_auth: bool = Field(default=False, description="Require a token for reads too.")
+    anonymous_read: bool = Field(
+        default=False,
+        description="Let anyone read without a token (a kiosk dashboard); off: every read "
+        "needs a read or write token. `/healthz`, `/readyz`, the dashboard's page and the "
+        "API docs are always open; starting or changing anything always needs a write token.",
+    )
+    max_body_bytes: int = Field(
+        default=65536,
+        ge=1024,
+        le=16 * 1024 * 1024,
+        description="Largest request body accepted; a larger one is refused with 413.",
+    )
     sse_batch_hz: float = Field(
         default=20.0, gt=0, le=50, description="Live stream: batches per second to a browser."
     )

@@ -2,7 +2,9 @@
 
 Tokens come from the settings (``tokens`` may read and write, ``read_tokens``
 read only) and from a token file, re-read whenever its modification time or
-size changes, so tokens can be rotated without a restart. Comparison uses
+size changes, so tokens can be rotated without a restart. A token file that other
+users may read (or its group write) is logged as a warning each time it is read. No
+token is ever logged: messages name the file, never its contents. Comparison uses
 :func:`hmac.compare_digest` against every configured token, so neither the
 match nor its position leaks through timing.
 
@@ -11,7 +13,9 @@ Refusals (all with the API's error body):
 * 401 ``auth_required`` — no ``Authorization: Bearer`` header;
 * 401 ``invalid_token`` — a token that is not configured;
 * 403 ``insufficient_scope`` — a read-only token on a mutating call;
-* 403 ``writes_disabled`` — a mutating call while no write token is configured.
+* 403 ``writes_disabled`` — a mutating call while no write token is configured;
+* 403 ``reads_disabled`` — a read while no token at all is configured (and reads are not
+  anonymous).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from __future__ import annotations
 import hmac
 import logging
 import os
+import stat
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +32,7 @@ from typing import Literal
 
 from .errors import ApiError
 
-__all__ = ["Scope", "TokenRegistry", "parse_token_file"]
+__all__ = ["Scope", "TokenRegistry", "exposed_mode", "parse_token_file"]
 
 Scope = Literal["read", "write"]
 log = logging.getLogger(__name__)
@@ -55,6 +60,17 @@ def parse_token_file(text: str) -> tuple[list[str], list[str]]:
             if tok:
                 write.append(tok)
     return write, read
+
+
+def exposed_mode(mode: int) -> str:
+    """How a token file's mode exposes it ("" if it does not): to other users, or to
+    writers in its group (who could add a token of their own)."""
+    what = []
+    if mode & (stat.S_IROTH | stat.S_IWOTH):
+        what.append("readable or writable by other users")
+    if mode & stat.S_IWGRP:
+        what.append("writable by its group")
+    return " and ".join(what)
 
 
 @dataclass(frozen=True)
@@ -99,6 +115,15 @@ class TokenRegistry:
         with self._lock:
             if sig == self._file_sig:
                 return
+            loose = exposed_mode(st.st_mode)
+            if loose:
+                log.warning(
+                    "token file %s is %s (mode %04o): chmod 600 it, or 640 with the "
+                    "service's group",
+                    self._file,
+                    loose,
+                    stat.S_IMODE(st.st_mode),
+                )
             try:
                 write, read = parse_token_file(self._file.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError) as exc:
@@ -115,6 +140,12 @@ class TokenRegistry:
         with self._lock:
             f = self._from_file
         return _Tokens(self._static.write + f.write, self._static.read + f.read)
+
+    @property
+    def any_configured(self) -> bool:
+        """Is any token (read or write) configured?"""
+        t = self._current()
+        return bool(t.write or t.read)
 
     @property
     def writes_enabled(self) -> bool:
@@ -140,6 +171,13 @@ class TokenRegistry:
     def authorise(self, authorization: str | None, need: Scope) -> Scope:
         """Check an ``Authorization`` header for the scope ``need``; raise ApiError if not."""
         tokens = self._current()
+        if need == "read" and not tokens.write and not tokens.read:
+            raise ApiError(
+                403,
+                "reads_disabled",
+                "no API token is configured, so nothing can be read over HTTP; set "
+                "STANDSTILL_HTTP__TOKENS or a token file, or allow anonymous reads",
+            )
         if need == "write" and not tokens.write:
             raise ApiError(
                 403,

@@ -2,15 +2,18 @@
 
 Handlers cover the API's own :class:`ApiError`, the service's refusals
 (:mod:`service.core.errors`, mapped by type to a status and the API's code), request validation
-(422 ``validation_error`` with pydantic's error list as details), Starlette's
-HTTP errors (404 ``not_found`` for unknown routes, 405 ``method_not_allowed``)
-and anything unexpected (500 ``internal_error``, logged, no traceback sent).
+(422 ``validation_error`` with pydantic's error list as details, each echoed value
+clipped to :data:`MAX_ECHO` characters and at most :data:`MAX_ERRORS` errors), and
+Starlette's HTTP errors (404 ``not_found`` for unknown routes, 405
+``method_not_allowed``). Anything unexpected is the guard's (:mod:`service.api.guard`):
+500 ``internal_error`` with an error id, logged once, no traceback sent.
 """
 
 from __future__ import annotations
 
-import logging
-from collections.abc import Mapping
+import json
+import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -38,10 +41,10 @@ __all__ = [
     "REFUSAL_STATUS",
     "refusal_status",
     "error_responses",
+    "echo",
+    "validation_details",
     "install_error_handlers",
 ]
-
-log = logging.getLogger(__name__)
 
 REFUSAL_STATUS: dict[type[StandstillError], tuple[int, str | None]] = {
     UnknownActuator: (404, "actuator_not_found"),
@@ -64,6 +67,7 @@ def refusal_status(exc: StandstillError) -> tuple[int, str]:
     return (422 if isinstance(exc, CheckRefused) else 500), (
         own if isinstance(own, str) else "internal_error"
     )
+
 
 _HTTP_CODES = {
     400: "bad_request",
@@ -144,8 +148,81 @@ def _body(code: str, message: str, details: Any = None) -> dict[str, Any]:
     return {"error": {"code": code, "message": message, "details": jsonable_encoder(details)}}
 
 
+MAX_ERRORS = 20
+"""Validation errors listed in a 422; the count of the others follows them."""
+MAX_ECHO = 200
+"""Characters of a request's value a 422 may echo (``input``, each ``loc`` item, ``msg``)."""
+
+
+def _clip_text(text: str, limit: int = MAX_ECHO) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
+def _plain(value: Any, depth: int = 0) -> Any:
+    """``value`` as plain JSON: NaN and infinities by name, bytes and others as text."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(value)
+    if depth > 20:
+        return "…"
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v, depth + 1) for k, v in value.items()}
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return [_plain(v, depth + 1) for v in value]
+    if isinstance(value, (bytes, bytearray)):
+        return repr(bytes(value[: MAX_ECHO + 1]))
+    return str(value)
+
+
+def echo(value: Any, limit: int = MAX_ECHO) -> Any:
+    """What a 422 may say of a request's value: itself if short, else a clipped text."""
+    clean = _plain(value)
+    try:
+        text = json.dumps(clean, allow_nan=False)
+    except ValueError:  # e.g. an integer past Python's digit limit
+        return "…"
+    if len(text) <= limit:
+        return clean
+    return _clip_text(text, limit)
+
+
+def validation_details(errors: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Pydantic's errors as a 422's details: short, bounded, always valid JSON."""
+    out: list[dict[str, Any]] = []
+    for e in errors[:MAX_ERRORS]:
+        msg = str(e.get("msg", ""))
+        ctx = e.get("ctx")
+        if e.get("type") == "json_invalid" and isinstance(ctx, Mapping) and ctx.get("error"):
+            msg = f"{msg}: {ctx['error']}"
+        item: dict[str, Any] = {
+            "loc": [
+                x if isinstance(x, int) and not isinstance(x, bool) else _clip_text(str(x), 64)
+                for x in e.get("loc", ())
+            ][:10],
+            "msg": _clip_text(msg),
+            "type": str(e.get("type", "")),
+        }
+        if "input" in e:
+            item["input"] = echo(e["input"])
+        out.append(item)
+    if len(errors) > MAX_ERRORS:
+        out.append(
+            {
+                "loc": [],
+                "msg": f"{len(errors) - MAX_ERRORS} more errors not listed",
+                "type": "too_many_errors",
+            }
+        )
+    return out
+
+
 def install_error_handlers(app: FastAPI) -> None:
-    """Register the handlers that give every error the same body."""
+    """Register the handlers that give every error the same body.
+
+    Anything no handler takes is the last resort of :class:`~service.api.guard.HttpGuard`
+    (500 ``internal_error`` with an error id, logged once).
+    """
 
     async def api_error(_: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, ApiError)
@@ -153,9 +230,11 @@ def install_error_handlers(app: FastAPI) -> None:
             _body(exc.code, exc.message, exc.details), exc.status, headers=exc.headers
         )
 
-    async def refusal(_: Request, exc: Exception) -> JSONResponse:
+    async def refusal(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StandstillError)
         status, code = refusal_status(exc)
+        if status >= 500 and status != 503:
+            raise exc  # not a refusal the API knows: the guard's 500, with an error id
         headers = {"Retry-After": "10"} if status == 503 else None
         details = getattr(exc, "details", None) or None
         message = getattr(exc, "message", str(exc))
@@ -163,11 +242,8 @@ def install_error_handlers(app: FastAPI) -> None:
 
     async def validation_error(_: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)
-        errors = [
-            {k: v for k, v in e.items() if k in ("loc", "msg", "type", "input")}
-            for e in exc.errors()
-        ]
-        return JSONResponse(_body("validation_error", "the request is not valid", errors), 422)
+        details = validation_details(exc.errors())
+        return JSONResponse(_body("validation_error", "the request is not valid", details), 422)
 
     async def http_error(_: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StarletteHTTPException)
@@ -177,12 +253,7 @@ def install_error_handlers(app: FastAPI) -> None:
             message = "no such resource"
         return JSONResponse(_body(code, message), exc.status_code, headers=dict(exc.headers or {}))
 
-    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse(_body("internal_error", f"internal error: {type(exc).__name__}"), 500)
-
     app.add_exception_handler(ApiError, api_error)
     app.add_exception_handler(StandstillError, refusal)
     app.add_exception_handler(RequestValidationError, validation_error)
     app.add_exception_handler(StarletteHTTPException, http_error)
-    app.add_exception_handler(Exception, unexpected)

@@ -24,7 +24,7 @@ from collections.abc import Iterable, Mapping
 
 from ..port import PortMetrics
 
-__all__ = ["CONTENT_TYPE", "HttpCounter", "render_metrics"]
+__all__ = ["CONTENT_TYPE", "METHODS", "STATUSES", "HttpCounter", "render_metrics"]
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
@@ -62,18 +62,35 @@ class _Writer:
         return "\n".join(self.lines) + "\n"
 
 
+METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+"""Methods counted under their own name; any other is ``other``."""
+STATUSES = frozenset(
+    {200, 201, 202, 204, 304, 400, 401, 403, 404, 405, 406, 409, 413, 415, 422, 429, 500, 503}
+)
+"""Statuses counted under their own code; any other under its class (``5xx``)."""
+
+
 class HttpCounter:
-    """Thread-safe count of HTTP requests by (method, route template, status)."""
+    """Thread-safe count of HTTP requests by (method, route template, status).
+
+    Every label has a fixed set of values: a method outside :data:`METHODS` is
+    ``other``, a status outside :data:`STATUSES` its class, and the route is a template
+    of the app's own (or ``unmatched``), so no request can add a series of its own.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._counts: Counter[tuple[str, str, str]] = Counter()
 
     def add(self, method: str, route: str, status: int) -> None:
+        """Count one request; ``route`` must be a template (or ``unmatched``)."""
+        m = method if method in METHODS else "other"
+        s = str(status) if status in STATUSES else f"{status // 100}xx"
         with self._lock:
-            self._counts[(method, route, str(status))] += 1
+            self._counts[(m, route, s)] += 1
 
     def items(self) -> list[tuple[tuple[str, str, str], int]]:
+        """((method, route, status), count), sorted."""
         with self._lock:
             return sorted(self._counts.items())
 

@@ -292,9 +292,7 @@ class OffsetOut(BaseModel):
         "reports the absolute position in counts. Homing later, at encoder count n: "
         "n + offset_counts. See docs/integration.md.",
     )
-    uncertainty_counts: float | None = Field(
-        default=None, description="uncertainty_m in counts."
-    )
+    uncertainty_counts: float | None = Field(default=None, description="uncertainty_m in counts.")
     sensor_counts: int | None = Field(
         default=None, description="The encoder's count during the check (sensor_value_m / r)."
     )

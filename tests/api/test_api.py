@@ -27,6 +27,7 @@ from ..support.fake_service import FakePort, make_trace
 WRITE = "w-token-0123456789"
 READ = "r-token-0123456789"
 AUTH = {"Authorization": f"Bearer {WRITE}"}
+READER = {"Authorization": f"Bearer {READ}"}
 
 
 def settings(tmp_path: Path, **sections: Any) -> Settings:
@@ -54,8 +55,16 @@ def fake(tmp_path: Path) -> Iterator[FakePort]:
 
 @pytest.fixture
 def client(fake: FakePort) -> Iterator[TestClient]:
+    """A client that reads with the read token (reads need one by default)."""
     app = create_app(fake.settings, fake)
-    with TestClient(app) as c:
+    with TestClient(app, headers=READER) as c:
+        yield c
+
+
+@pytest.fixture
+def bare(fake: FakePort) -> Iterator[TestClient]:
+    """A client that sends no token unless a request names one."""
+    with TestClient(create_app(fake.settings, fake)) as c:
         yield c
 
 
@@ -247,7 +256,7 @@ def test_start_check_202_location_and_state(client: TestClient, fake: FakePort) 
 
 def test_checks_wait_in_the_queue_with_their_position(tmp_path: Path) -> None:
     s = settings(tmp_path, engine={"max_queued": 2})
-    with FakePort(s, max_running=1) as fake, TestClient(create_app(s, fake)) as c:
+    with FakePort(s, max_running=1) as fake, TestClient(create_app(s, fake), headers=READER) as c:
         fake.add("a-1", "incremental")
         fake.add("a-2", "absolute")
         fake.add("a-3", "incremental")
@@ -318,7 +327,8 @@ def test_start_check_refusals(client: TestClient, fake: FakePort) -> None:
     assert fake.started == []
 
 
-def test_auth_refusals(client: TestClient, fake: FakePort) -> None:
+def test_auth_refusals(bare: TestClient, fake: FakePort) -> None:
+    client = bare
     url = "/api/v1/actuators/press-7/checks"
     body = {"kind": "homing"}
     r = client.post(url, json=body)
@@ -333,17 +343,59 @@ def test_auth_refusals(client: TestClient, fake: FakePort) -> None:
     r = client.post(url, json=body, headers={"Authorization": "Bearer wrong"})
     assert_error(r, 401, "invalid_token")
     assert 'error="invalid_token"' in r.headers["www-authenticate"]
-    err = assert_error(
-        client.post(url, json=body, headers={"Authorization": f"Bearer {READ}"}),
-        403,
-        "insufficient_scope",
-    )
+    err = assert_error(client.post(url, json=body, headers=READER), 403, "insufficient_scope")
     assert err["details"] == {"required_scope": "write", "token_scope": "read"}
     # Auth is checked before the body: no token and a bad body is still a 401.
     assert_error(client.post(url, json={"kind": "x"}), 401, "auth_required")
     assert fake.started == []
-    # Reads are open by default.
-    assert client.get("/api/v1/actuators").status_code == 200
+
+
+READS = (
+    "/api/v1/actuators",
+    "/api/v1/actuators/press-7",
+    "/api/v1/actuators/press-7/health",
+    "/api/v1/actuators/press-7/checks",
+    "/api/v1/actuators/press-7/offset",
+    "/api/v1/actuators/press-7/result/latest",
+    "/api/v1/actuators/press-7/calibrations",
+    "/api/v1/checks",
+    "/api/v1/checks/abc",
+    "/api/v1/checks/abc/trace",
+    "/api/v1/checks/abc/trace.csv",
+    "/api/v1/checks/abc/report.png",
+    "/api/v1/checks/abc/live",
+    "/api/v1/schedule",
+    "/metrics",
+)
+"""Every read of the API (ids that may not exist: the token is checked first)."""
+
+
+def test_reads_need_a_token_by_default(bare: TestClient) -> None:
+    for path in READS:
+        r = bare.get(path)
+        assert_error(r, 401, "auth_required")
+        assert r.headers["www-authenticate"].startswith("Bearer"), path
+        assert_error(bare.get(path, headers={"Authorization": "Bearer nope"}), 401, "invalid_token")
+        for token in (READER, AUTH):
+            assert bare.get(path, headers=token).status_code in (200, 404), path
+    # the probes, the page, its files and the docs stay open
+    for path in ("/healthz", "/readyz", "/", "/static/app.js", "/openapi.json", "/docs"):
+        assert bare.get(path).status_code == 200, path
+
+
+def test_anonymous_read(tmp_path: Path, fake: FakePort) -> None:
+    app = create_app(settings(tmp_path, http={"anonymous_read": True}), fake)
+    with TestClient(app) as c:
+        for path in READS:
+            assert c.get(path).status_code in (200, 404), path
+        assert c.get("/api/v1/actuators").json()["count"] == 3
+        # writes still need a write token
+        url = "/api/v1/actuators/press-7/checks"
+        assert_error(c.post(url, json={"kind": "homing"}), 401, "auth_required")
+        assert_error(
+            c.post(url, json={"kind": "homing"}, headers=READER), 403, "insufficient_scope"
+        )
+        assert fake.started == []
 
 
 def test_writes_disabled_without_tokens(tmp_path: Path, fake: FakePort) -> None:
@@ -351,20 +403,6 @@ def test_writes_disabled_without_tokens(tmp_path: Path, fake: FakePort) -> None:
     with TestClient(app) as c:
         r = c.post("/api/v1/actuators/press-7/checks", json={"kind": "homing"}, headers=AUTH)
         assert_error(r, 403, "writes_disabled")
-
-
-def test_read_auth(tmp_path: Path, fake: FakePort) -> None:
-    app = create_app(settings(tmp_path, http={"read_auth": True}), fake)
-    with TestClient(app) as c:
-        for path in ("/api/v1/actuators", "/api/v1/checks", "/api/v1/schedule", "/metrics"):
-            assert_error(c.get(path), 401, "auth_required")
-            assert_error(
-                c.get(path, headers={"Authorization": "Bearer nope"}), 401, "invalid_token"
-            )
-            assert c.get(path, headers={"Authorization": f"Bearer {READ}"}).status_code == 200
-            assert c.get(path, headers=AUTH).status_code == 200
-        assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
-        assert c.get("/").status_code == 200  # the page itself asks for the token
 
 
 def test_token_file_and_rotation(tmp_path: Path, fake: FakePort) -> None:
@@ -611,12 +649,12 @@ def test_persistence_across_a_restart(tmp_path: Path) -> None:
     s = settings(tmp_path)
     f1 = FakePort(s)
     f1.add("press-7")
-    with TestClient(create_app(s, f1)) as c:
+    with TestClient(create_app(s, f1), headers=READER) as c:
         done = start(c)
         f1.finish(done)
         left = start(c)  # the service dies with this one running
     f1.close()  # the history closed cleanly, but the running check never finished: a crash
-    with FakePort(s) as f2, TestClient(create_app(s, f2)) as c:
+    with FakePort(s) as f2, TestClient(create_app(s, f2), headers=READER) as c:
         # a new process: the service has not seen press-7 yet
         chk = c.get(f"/api/v1/checks/{left}").json()
         assert chk["state"] == "finished" and chk["outcome"] == "aborted"
@@ -643,7 +681,7 @@ def test_persistence_across_a_restart(tmp_path: Path) -> None:
 def test_injected_store_is_left_open(tmp_path: Path) -> None:
     store = CheckStore(tmp_path / "x.sqlite3")
     s = settings(tmp_path)
-    with FakePort(s, store=store) as fake, TestClient(create_app(s, fake)) as c:
+    with FakePort(s, store=store) as fake, TestClient(create_app(s, fake), headers=READER) as c:
         fake.add("press-7")
         fake.finish(start(c))
     assert store.history().total == 1  # still open after the service closed its history
@@ -719,7 +757,7 @@ def test_schedule_endpoint_and_loop(tmp_path: Path) -> None:
             "tick_s": 0.02,
         },
     )
-    with FakePort(s) as fake, TestClient(create_app(s, fake)) as c:
+    with FakePort(s) as fake, TestClient(create_app(s, fake), headers=READER) as c:
         populate(fake)
         # the service's schedule driver starts what is due; the API only shows the plan
         assert fake.wait_started(1, 10.0)
@@ -740,14 +778,20 @@ def test_schedule_endpoint_and_loop(tmp_path: Path) -> None:
         (p,) = c.get("/api/v1/schedule").json()["items"]
         assert p["in_flight"] is False and p["at"] is None and p["attempt"] == 0
         assert fake.started == [("press-7", "homing")]  # once per appearance
-    with FakePort(settings(tmp_path)) as plain, TestClient(create_app(plain.settings, plain)) as c:
+    with (
+        FakePort(settings(tmp_path)) as plain,
+        TestClient(create_app(plain.settings, plain), headers=READER) as c,
+    ):
         assert plain.schedule_plan() is None
         assert c.get("/api/v1/schedule").json() == {"items": []}
 
 
 def test_history_needs_the_open_store(tmp_path: Path) -> None:
     s = settings(tmp_path)
-    with FakePort(s, with_history=False) as fake, TestClient(create_app(s, fake)) as c:
+    with (
+        FakePort(s, with_history=False) as fake,
+        TestClient(create_app(s, fake), headers=READER) as c,
+    ):
         populate(fake)
         assert_error(c.get("/api/v1/checks"), 503, "store_unavailable")
         assert_error(c.get("/api/v1/actuators/press-7/checks"), 503, "store_unavailable")

@@ -81,7 +81,10 @@ def _service(tmp_path: Path, params: Any, **sections: Any) -> FakePort:
 
 def test_fit_list_revert_and_persist(setup: Any) -> None:
     tmp_path, params, ids = setup
-    with _service(tmp_path, params) as fake, TestClient(create_app(fake.settings, fake)) as c:
+    with (
+        _service(tmp_path, params) as fake,
+        TestClient(create_app(fake.settings, fake), headers=AUTH) as c,
+    ):
         assert c.get("/api/v1/actuators/press-7/calibrations").json()["items"] == []
         r = c.post("/api/v1/actuators/press-7/calibrations", json={"check_ids": ids}, headers=AUTH)
         assert r.status_code == 201, r.text
@@ -111,10 +114,15 @@ def test_fit_list_revert_and_persist(setup: Any) -> None:
 
 def test_refusals(setup: Any) -> None:
     tmp_path, params, ids = setup
-    with _service(tmp_path, params) as fake, TestClient(create_app(fake.settings, fake)) as c:
+    with (
+        _service(tmp_path, params) as fake,
+        TestClient(create_app(fake.settings, fake), headers=AUTH) as c,
+    ):
         fake.add("press-8", "incremental")  # present, but not described yet
         url = "/api/v1/actuators/press-7/calibrations"
-        assert_error(c.post(url, json={"check_ids": ids}), 401, "auth_required")
+        bare = TestClient(c.app)  # no token
+        assert_error(bare.post(url, json={"check_ids": ids}), 401, "auth_required")
+        assert_error(bare.get(url), 401, "auth_required")
         assert_error(c.post(url, json={"check_ids": []}, headers=AUTH), 422, "validation_error")
         assert_error(c.post(url, json={"check_ids": ["nope"]}, headers=AUTH), 404, "unknown_check")
         err = assert_error(
@@ -134,7 +142,7 @@ def test_refusals(setup: Any) -> None:
     # points too close together are refused as ill-conditioned
     close = _store_checks(tmp_path / "close.sqlite3", params, [0.001, 0.0015], aid="press-7")
     with _service(tmp_path, params, store={"path": tmp_path / "close.sqlite3"}) as fake, \
-            TestClient(create_app(fake.settings, fake)) as c:  # fmt: skip
+            TestClient(create_app(fake.settings, fake), headers=AUTH) as c:  # fmt: skip
         r = c.post("/api/v1/actuators/press-7/calibrations", json={"check_ids": close},
                    headers=AUTH)  # fmt: skip
         assert_error(r, 422, "calibration_refused")
@@ -153,7 +161,10 @@ def test_refused_checks_are_not_fitted(tmp_path: Path, params: Any) -> None:
                              "sensor_value_m": 0.0, "calibration_version": 1,
                              "started_at": "2026-12-12T12:00:00Z",
                              "ended_at": "2026-12-12T12:00:01Z"})  # fmt: skip
-    with _service(tmp_path, params) as fake, TestClient(create_app(fake.settings, fake)) as c:
+    with (
+        _service(tmp_path, params) as fake,
+        TestClient(create_app(fake.settings, fake), headers=AUTH) as c,
+    ):
         url = "/api/v1/actuators/press-7/calibrations"
         assert_error(c.post(url, json={"check_ids": [*ids, "abrt"]}, headers=AUTH),
                      422, "check_not_usable")  # fmt: skip
@@ -164,7 +175,10 @@ def test_refused_checks_are_not_fitted(tmp_path: Path, params: Any) -> None:
 
 def test_not_described_actuator_is_503(setup: Any) -> None:
     tmp_path, params, ids = setup
-    with _service(tmp_path, params) as fake, TestClient(create_app(fake.settings, fake)) as c:
+    with (
+        _service(tmp_path, params) as fake,
+        TestClient(create_app(fake.settings, fake), headers=AUTH) as c,
+    ):
         del fake.params["press-7"]
         r = c.post("/api/v1/actuators/press-7/calibrations", json={"check_ids": ids[:2]},
                    headers=AUTH)  # fmt: skip
@@ -173,7 +187,10 @@ def test_not_described_actuator_is_503(setup: Any) -> None:
 
 def test_absolute_reference(setup: Any) -> None:
     tmp_path, params, ids = setup
-    with _service(tmp_path, params) as fake, TestClient(create_app(fake.settings, fake)) as c:
+    with (
+        _service(tmp_path, params) as fake,
+        TestClient(create_app(fake.settings, fake), headers=AUTH) as c,
+    ):
         body = {"check_ids": ids[1:2], "reference_m": -0.004}
         r = c.post("/api/v1/actuators/press-7/calibrations", json=body, headers=AUTH)
         assert r.status_code == 201, r.text

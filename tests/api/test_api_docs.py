@@ -6,6 +6,8 @@ check what the pages name and how they are served, without a browser.
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,8 +33,21 @@ def client(tmp_path: Path) -> Iterator[TestClient]:
 def test_docs_pages_name_only_this_app(client: TestClient, path: str) -> None:
     r = client.get(path)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
-    assert r.headers["content-security-policy"] == DOCS_CSP
-    assert "default-src 'self'" in DOCS_CSP and "img-src 'self' data:" in DOCS_CSP
+    csp = r.headers["content-security-policy"]
+    directives = dict(d.strip().split(" ", 1) for d in csp.split(";"))
+    assert directives["default-src"] == "'self'" and directives["img-src"] == "'self' data:"
+    assert directives["frame-ancestors"] == "'none'" and directives["object-src"] == "'none'"
+    # the page's inline scripts run by their hashes, and nothing else inline does
+    inline = re.findall(r"<script>(.*?)</script>", r.text, flags=re.S)
+    hashes = {
+        "'sha256-" + base64.b64encode(hashlib.sha256(code.encode()).digest()).decode() + "'"
+        for code in inline
+    }
+    assert set(directives["script-src"].split()) == {"'self'"} | hashes
+    assert "unsafe" not in directives["script-src"]
+    assert csp == DOCS_CSP.format(scripts="".join(" " + h for h in sorted(hashes)))
+    assert r.headers["x-frame-options"] == "DENY"
+    assert r.headers["x-content-type-options"] == "nosniff"
     urls = re.findall(r"""(?:src|href|url)\s*[=:]\s*['"]([^'"]+)['"]""", r.text)
     assert urls, r.text
     for url in urls:

@@ -93,7 +93,7 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     with (
         build_service(settings, peer_config(listen=[sp])) as svc,
         plant_process(PLANT, tmp, "plant", listen=[], connect=[sp]) as proc,
-        TestClient(create_app(settings, LocalPort(svc))) as client,
+        TestClient(create_app(settings, LocalPort(svc)), headers=AUTH) as client,
     ):
         for aid in ("home-1", "abs-ok", "abs-bias"):
             assert svc.wait_actuator(aid, 60.0), f"{aid} not discovered ({proc.poll()=})"
@@ -238,7 +238,10 @@ def test_refusals_from_the_real_service(env: Env) -> None:
     assert r.status_code == 422 and r.json()["error"]["code"] == "wrong_sensor"
     r = c.post("/api/v1/actuators/nobody/checks", json={"kind": "homing"}, headers=AUTH)
     assert r.status_code == 404 and r.json()["error"]["code"] == "actuator_not_found"
-    r = c.post("/api/v1/actuators/abs-ok/checks", json={"kind": "self_check"})
+    bare = TestClient(c.app)  # no token
+    r = bare.post("/api/v1/actuators/abs-ok/checks", json={"kind": "self_check"})
+    assert r.status_code == 401 and r.json()["error"]["code"] == "auth_required"
+    r = bare.get("/api/v1/actuators/abs-ok")
     assert r.status_code == 401 and r.json()["error"]["code"] == "auth_required"
 
 

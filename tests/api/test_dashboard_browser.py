@@ -3,10 +3,13 @@
 The page is served by uvicorn on a loopback port in front of the service's in-process
 port (:class:`~service.engine.local_port.LocalPort`); the service
 (:func:`~service.engine.service.build_service`, with its history) runs in this process
-over Zenoh, the plant adapter in a subprocess. The test refuses a
-check without a token, enters the token, starts a homing from the actuator
-table, watches it live and checks the result the page shows, its redrawn plots
-and its row in the history. Needs Debian's Chromium (/usr/bin/chromium) and the
+over Zenoh, the plant adapter in a subprocess. Reads need a token, so the page
+first asks for one; with a read token it shows the actuators but a check is
+refused; with the write token it starts a homing from the actuator table,
+watches it live and checks the result the page shows, its redrawn plots and its
+row in the history. The page runs under its Content-Security-Policy: any
+violation (an inline style or script) fails the test, and no token may appear
+in a URL the page asks for. Needs Debian's Chromium (/usr/bin/chromium) and the
 ``playwright`` package (its driver only; no browser download).
 
 The API docs (``/docs``, ``/redoc``) are rendered with the network off: every request
@@ -48,6 +51,7 @@ pytestmark = pytest.mark.zenoh
 
 OFFSET = float(np.random.default_rng(20261214).uniform(-8e-3, 8e-3))
 TOKEN = "browser-test-token"
+READ_TOKEN = "browser-read-token"
 CHROMIUM_ARGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -81,7 +85,7 @@ def base_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         instance="browser",
         check={"window_timeout_s": 1.5},
         store={"path": tmp / "checks.sqlite3"},
-        http={"tokens": [TOKEN], "port": 0},
+        http={"tokens": [TOKEN], "read_tokens": [READ_TOKEN], "port": 0},
     )
     with (
         build_service(settings, peer_config(listen=[sp])) as svc,
@@ -106,21 +110,37 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
                 "console",
                 lambda msg: (
                     problems.append(f"console {msg.type}: {msg.text}")
-                    if msg.type == "error" and "401" not in msg.text
+                    if msg.type == "error" and not _refusal_logged(msg.text)
                     else None
                 ),
             )
+            urls: list[str] = []
+            page.on("request", lambda req: urls.append(req.url))
             page.goto(base_url + "/")
+            csp = page.evaluate(
+                "async () => (await fetch('/')).headers.get('content-security-policy')"
+            )
+            assert "script-src 'self';" in csp and "style-src 'self';" in csp, csp
+
+            # Reads need a token: the page asks for one and says why; the probe is open.
+            sync_api.expect(page.locator("#message")).to_contain_text("auth_required")
+            sync_api.expect(page.locator("#token-state")).to_have_text("token needed to read")
+            sync_api.expect(page.locator("#ready")).to_have_text("ready")
             home = page.locator('tr[data-aid="home-ui"] button[data-action="homing"]')
+            assert home.count() == 0
+
+            # A read token shows the actuators; a check is refused, and the page says why.
+            page.fill("#token", READ_TOKEN)
+            page.click("#token-save")
             sync_api.expect(home).to_be_enabled(timeout=15_000)
             badge = page.locator('tr[data-aid="home-ui"] .badge')
             sync_api.expect(badge).to_have_attribute("data-health", "NORMAL")
+            # the badge's colour is set through the CSSOM (the CSP blocks style attributes)
+            colour = badge.evaluate("b => getComputedStyle(b).backgroundColor")
+            assert colour == "rgb(26, 150, 65)", colour
             assert page.locator('tr[data-aid="abs-ui"] button[data-action="homing"]').count() == 0
-            sync_api.expect(page.locator("#ready")).to_have_text("ready")
-
-            # Without a token the service refuses, and the page says why.
             home.click()
-            sync_api.expect(page.locator("#message")).to_contain_text("auth_required")
+            sync_api.expect(page.locator("#message")).to_contain_text("insufficient_scope")
 
             page.fill("#token", TOKEN)
             page.click("#token-save")
@@ -177,6 +197,17 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
         finally:
             browser.close()
     assert problems == []
+    assert urls and not [u for u in urls if TOKEN in u or READ_TOKEN in u]
+
+
+_REDOC_LOGO = "https://cdn.redoc.ly/redoc/logo-mini.svg"
+"""ReDoc's bundle links its maker's logo from a CDN: the CSP blocks it (the page hides it)."""
+
+
+def _refusal_logged(text: str) -> bool:
+    """Chromium's own line for a response the test provokes (401 without a token, 403 with
+    the read token); anything else on the console is a problem."""
+    return "Failed to load resource" in text and ("401" in text or "403" in text)
 
 
 @pytest.fixture(scope="module")
@@ -222,6 +253,14 @@ def test_api_docs_render_with_the_network_off(
             context.route("**/*", gate)
             page = context.new_page()
             page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.on(
+                "console",
+                lambda msg: (
+                    problems.append(f"console: {msg.text}")
+                    if "Content Security Policy" in msg.text and _REDOC_LOGO not in msg.text
+                    else None
+                ),
+            )
             page.goto(docs_url + path)
             title = page.locator(rendered).first
             sync_api.expect(title).to_contain_text("standstill", timeout=20_000)

@@ -201,7 +201,8 @@ def fake(tmp_path: Path) -> Iterator[FakePort]:
 
 
 def test_the_rest_offset_resource_gives_the_counts(fake: FakePort) -> None:
-    with TestClient(create_app(fake.settings, fake)) as c:
+    reader = {"Authorization": "Bearer t0123456789"}  # reads need a token
+    with TestClient(create_app(fake.settings, fake), headers=reader) as c:
         cid = fake.start_check("press-7", "homing").check_id
         fake.finish(cid, "ok", resolution_m=1e-6, offset_counts=7370, home_offset_counts=-9930)
         off = c.get("/api/v1/actuators/press-7/offset").json()

@@ -1,10 +1,13 @@
 /* standstill dashboard: plain JavaScript, no build step, no network but this service.
  *
- * Reads /api/v1 (with the token from sessionStorage when one is set), starts
- * checks (POST needs the token), follows a running check over the
- * text/event-stream at /api/v1/checks/{id}/live (read with fetch, so the
- * Authorization header goes along), and redraws a finished check's plots from
- * its stored trace. Plots: uPlot (vendored, MIT).
+ * Reads /api/v1 with the token the operator enters in the header's form (a read
+ * token to look, a write token to start checks; none where the service allows
+ * anonymous reads). The token is kept in sessionStorage: for this tab only, sent
+ * in the Authorization header and never in a URL. Starts checks, follows a running
+ * check over the text/event-stream at /api/v1/checks/{id}/live (read with fetch,
+ * so the header goes along), and redraws a finished check's plots from its stored
+ * trace. Styles are set through the CSSOM only (the page's CSP allows no inline
+ * style or script). Plots: uPlot (vendored, MIT).
  */
 "use strict";
 (() => {
@@ -22,6 +25,7 @@
     offset: 0,
     total: 0,
     aids: [],
+    auth: "",           // "" | "needed" | "refused": what the last read said of the token
   };
 
   // ------------------------------------------------------------------ http
@@ -55,8 +59,37 @@
   async function api(path, opts) {
     const o = opts || {};
     const resp = await fetch(path, Object.assign({}, o, { headers: headers(o.headers) }));
-    if (!resp.ok) throw await failure(resp);
+    if (!resp.ok) {
+      const e = await failure(resp);
+      if (!o.method || o.method === "GET") readRefused(e);
+      throw e;
+    }
+    if (!o.method || o.method === "GET") readAllowed();
     return resp.json();
+  }
+
+  // A read refused for want of a (valid) token: ask for one, once, and say why.
+  function readRefused(e) {
+    const refused = e.status === 401 || (e.status === 403 && e.code === "reads_disabled");
+    if (!refused) return;
+    const was = state.auth;
+    state.auth = token() ? "refused" : "needed";
+    showTokenState();
+    if (was !== state.auth) {
+      say(e.code === "reads_disabled"
+        ? "reads_disabled: " + e.message
+        : (state.auth === "needed"
+          ? "auth_required: this service needs an API token to read — enter it above."
+          : e.code + ": the token was not accepted — enter a valid one above."), "error");
+      $("#token").focus();
+    }
+  }
+
+  function readAllowed() {
+    if (!state.auth) return;
+    state.auth = "";
+    showTokenState();
+    $("#message").hidden = true;
   }
 
   // --------------------------------------------------------------- display
@@ -78,7 +111,7 @@
     const node = document.createElement(tag);
     for (const [k, v] of Object.entries(attrs || {})) {
       if (k === "text") node.textContent = v;
-      else if (k === "style") node.setAttribute("style", v);
+      else if (k === "style") Object.assign(node.style, v);  // CSSOM: allowed by the CSP
       else if (k.startsWith("data-")) node.setAttribute(k, v);
       else node[k] = v;
     }
@@ -111,7 +144,7 @@
     const dark = n.letter === "S" || n.letter === "C";
     return el("span", {
       className: "badge",
-      style: `background:${n.colour};color:${dark ? "#222" : "#fff"}`,
+      style: { background: n.colour, color: dark ? "#222" : "#fff" },
       title: health.reason || n.label,
       text: `${n.letter} · ${n.label}`,
       "data-health": health.status,
@@ -128,7 +161,7 @@
     try {
       body = await api(API + "/actuators");
     } catch (e) {
-      sayError(e);
+      if (!state.auth) sayError(e);
       return;
     }
     const tbody = $("#actuators tbody");
@@ -461,7 +494,7 @@
     try {
       page = await api(`${API}/checks?${q}`);
     } catch (e) {
-      sayError(e);
+      if (!state.auth) sayError(e);
       return;
     }
     state.total = page.total;
@@ -513,7 +546,10 @@
 
   // ----------------------------------------------------------------- wiring
   function showTokenState() {
-    $("#token-state").textContent = token() ? "token set" : "no token";
+    const form = $("#token-form");
+    form.classList.toggle("needs-token", !!state.auth);
+    $("#token-state").textContent = state.auth === "needed" ? "token needed to read"
+      : state.auth === "refused" ? "token refused" : (token() ? "token set" : "no token");
   }
 
   document.addEventListener("click", (ev) => {
@@ -540,14 +576,17 @@
     const v = $("#token").value.trim();
     if (v) sessionStorage.setItem(TOKEN_KEY, v);
     $("#token").value = "";
+    state.auth = "";
     showTokenState();
     say(v ? "Token saved for this tab." : "No token entered.");
     refresh();
   });
   $("#token-clear").addEventListener("click", () => {
     sessionStorage.removeItem(TOKEN_KEY);
+    state.auth = "";
     showTokenState();
     say("Token forgotten.");
+    refresh();
   });
   $("#history-filters").addEventListener("change", () => { state.offset = 0; loadHistory(); });
   $("#page-prev").addEventListener("click", () => {

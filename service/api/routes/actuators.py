@@ -21,16 +21,33 @@ from ..schemas import (
     ResultOut,
     StartCheckIn,
 )
+from ..strict import StrictJsonRoute
 from ..views import (
+    API_PREFIX,
     actuator_out,
     check_from_record,
     check_links,
     known_actuator,
 )
 
-__all__ = ["router", "AidPath", "history_page", "offset_counts"]
+__all__ = [
+    "router",
+    "AidPath",
+    "KindQuery",
+    "LimitQuery",
+    "OffsetQuery",
+    "OutcomeQuery",
+    "TimeQuery",
+    "history_page",
+    "offset_counts",
+]
 
-router = APIRouter(prefix="/actuators", tags=["actuators"], dependencies=[ReadAccess])
+router = APIRouter(
+    route_class=StrictJsonRoute,
+    prefix=f"{API_PREFIX}/actuators",
+    tags=["actuators"],
+    dependencies=[ReadAccess],
+)
 
 AidPath = Annotated[
     str,
@@ -47,9 +64,35 @@ OutcomeQuery = Annotated[
     Literal["ok", "fault", "aborted", "running"] | None,
     Query(description="Only checks with this outcome (`running`: not ended)."),
 ]
-TimeQuery = Annotated[datetime | None, Query(description="UTC ISO 8601 bound on the start time.")]
+TimeQuery = Annotated[
+    datetime | None,
+    Query(description="ISO 8601 bound on the start time (UTC if no offset), years 1970–9999."),
+]
 LimitQuery = Annotated[int, Query(ge=1, le=500, description="Page size.")]
-OffsetQuery = Annotated[int, Query(ge=0, description="Rows to skip.")]
+MAX_OFFSET = 1_000_000_000
+OffsetQuery = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="Rows to skip.")]
+
+
+def _unix(name: str, value: datetime | None) -> float | None:
+    """``value`` in Unix seconds (naive is UTC); 422 outside 1970–9999 or unrepresentable."""
+    if value is None:
+        return None
+    try:
+        t = parse_iso(value.isoformat())
+    except (ValueError, OverflowError, OSError):
+        t = -1.0
+    if not 0.0 <= t < _YEAR_10000:
+        raise ApiError(
+            422,
+            "validation_error",
+            f"'{name}' must be between 1970 and 9999 (UTC)",
+            [{"loc": ["query", name], "msg": "out of range", "type": "value_error"}],
+        )
+    return t
+
+
+_YEAR_10000 = 253402300800.0
+"""Unix seconds of 10000-01-01T00:00:00Z."""
 
 
 def history_page(
@@ -63,8 +106,8 @@ def history_page(
     offset: int,
 ) -> CheckPageOut:
     """A page of the history (shared with ``GET /checks``)."""
-    s = parse_iso(since.isoformat()) if since is not None else None
-    u = parse_iso(until.isoformat()) if until is not None else None
+    s = _unix("since", since)
+    u = _unix("until", until)
     if s is not None and u is not None and u <= s:
         raise ApiError(
             422,

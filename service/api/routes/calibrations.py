@@ -17,27 +17,37 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Response
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from ...core.errors import CheckRefused, UnknownCheck
 from ...engine.store import CalibrationRecord
 from ..deps import CtxDep, ReadAccess, WriteAccess
 from ..errors import ApiError, error_responses
+from ..strict import StrictJsonRoute
+from ..views import API_PREFIX
 from .actuators import AidPath
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/actuators", tags=["calibrations"], dependencies=[ReadAccess])
+router = APIRouter(
+    route_class=StrictJsonRoute,
+    prefix=f"{API_PREFIX}/actuators",
+    tags=["calibrations"],
+    dependencies=[ReadAccess],
+)
 
 _NOT_FITTED = {"calibration_refused", "check_not_usable", "check_calibrated"}
 """Refusals of a fit (:class:`service.engine.history.CalibrationRefused`): 422."""
 
 
+CheckId = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+
+
 class CalibrationIn(BaseModel):
     """Which stored checks to fit, and how."""
 
-    model_config = ConfigDict(extra="forbid")
-    check_ids: list[str] = Field(
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    check_ids: list[CheckId] = Field(
         min_length=1,
         max_length=50,
         description="Successful uncalibrated checks of this actuator: two or more at "
@@ -86,6 +96,7 @@ def _out(rec: CalibrationRecord, active: bool) -> CalibrationOut:
 @router.get(
     "/{aid}/calibrations",
     response_model=CalibrationList,
+    responses=error_responses(401, 404, 503),
     summary="Every calibration version of an actuator, newest (in force) first",
 )
 def list_calibrations(ctx: CtxDep, aid: AidPath) -> CalibrationList:
@@ -145,7 +156,7 @@ def fit_calibration(
     response_model=CalibrationOut,
     status_code=201,
     dependencies=[WriteAccess],
-    responses=error_responses(401, 403, 404),
+    responses=error_responses(401, 403, 404, 503),
     summary="Put the version before the current one back in force (as a new version)",
 )
 def revert_calibration(ctx: CtxDep, aid: AidPath) -> CalibrationOut:

@@ -7,16 +7,13 @@ import csv
 import io
 import json
 import math
-import tempfile
-import threading
 from collections import deque
 from collections.abc import AsyncIterator, Mapping, Sequence
-from datetime import datetime
-from pathlib import Path as FsPath
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response, StreamingResponse
+from starlette.concurrency import run_in_threadpool
 
 from ...core.check import CheckReport
 from ...core.errors import UnknownCheck
@@ -27,18 +24,30 @@ from ...port import LiveSample
 from ..deps import AppContext, CtxDep, ReadAccess
 from ..errors import ApiError, error_responses
 from ..schemas import CheckOut, CheckPageOut, TraceOut
-from ..views import find_check, json_trace, ordered_fields
-from .actuators import history_page
+from ..strict import StrictJsonRoute
+from ..views import API_PREFIX, find_check, json_trace, ordered_fields
+from .actuators import (
+    KindQuery,
+    LimitQuery,
+    OffsetQuery,
+    OutcomeQuery,
+    TimeQuery,
+    history_page,
+)
 
 __all__ = ["router", "report_from", "trace_csv"]
 
-router = APIRouter(prefix="/checks", tags=["checks"], dependencies=[ReadAccess])
+router = APIRouter(
+    route_class=StrictJsonRoute,
+    prefix=f"{API_PREFIX}/checks",
+    tags=["checks"],
+    dependencies=[ReadAccess],
+)
 
 CheckIdPath = Annotated[
     str,
     Path(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="Check id.", examples=["3f9c0a1b2d4e"]),
 ]
-_PLOT_LOCK = threading.Lock()  # pyplot keeps global state
 _SSE_PING_S = 15.0
 
 
@@ -104,13 +113,15 @@ def report_from(result: Mapping[str, Any], trace: Mapping[str, Sequence[float]])
 )
 def list_checks(
     ctx: CtxDep,
-    aid: Annotated[str | None, Query(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = None,
-    kind: Annotated[Literal["homing", "self_check"] | None, Query()] = None,
-    outcome: Annotated[Literal["ok", "fault", "aborted", "running"] | None, Query()] = None,
-    since: Annotated[datetime | None, Query(description="UTC ISO 8601.")] = None,
-    until: Annotated[datetime | None, Query(description="UTC ISO 8601.")] = None,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    aid: Annotated[
+        str | None, Query(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="Only this actuator.")
+    ] = None,
+    kind: KindQuery = None,
+    outcome: OutcomeQuery = None,
+    since: TimeQuery = None,
+    until: TimeQuery = None,
+    limit: LimitQuery = 50,
+    offset: OffsetQuery = 0,
 ) -> CheckPageOut:
     """Checks of every actuator (or one), newest first, filtered and paginated."""
     return history_page(ctx, aid, kind, outcome, since, until, limit, offset)
@@ -193,13 +204,30 @@ def get_trace_csv(ctx: CtxDep, check_id: CheckIdPath) -> Response:
             "content": {"image/png": {}},
             "description": "Estimate, pressures, force, observability criterion against time.",
         },
-        **error_responses(401, 404, 409),
+        **error_responses(401, 404, 409, 503),
     },
 )
-def get_report_png(ctx: CtxDep, check_id: CheckIdPath) -> Response:
+async def get_report_png(ctx: CtxDep, check_id: CheckIdPath) -> Response:
     """The check's plots as a PNG (only once it has finished)."""
-    from ...plots import plot_check
+    png = ctx.reports.cached(check_id)
+    if png is None:
+        report = await run_in_threadpool(_finished_report, ctx, check_id)
+        png = await ctx.reports.png(check_id, lambda: _render(report))
+    return Response(
+        png,
+        media_type="image/png",
+        headers={"Content-Disposition": f'inline; filename="check-{check_id}.png"'},
+    )
 
+
+def _render(report: CheckReport) -> bytes:
+    from ...plots import render_check_png  # matplotlib: imported on the first report
+
+    return render_check_png(report)
+
+
+def _finished_report(ctx: AppContext, check_id: str) -> CheckReport:
+    """The report of a finished check, to plot; 404 if unknown, 409 if not finished."""
     chk = find_check(ctx, check_id)
     if chk.state != "finished" or chk.result is None:
         raise ApiError(
@@ -209,15 +237,7 @@ def get_report_png(ctx: CtxDep, check_id: CheckIdPath) -> Response:
             {"check_id": check_id, "state": chk.state},
         )
     trace, _ = _trace_of(ctx, check_id)
-    report = report_from(chk.result.model_dump(), trace)
-    with _PLOT_LOCK, tempfile.TemporaryDirectory() as tmp:
-        path = plot_check(report, FsPath(tmp) / "report.png")
-        png = path.read_bytes()
-    return Response(
-        png,
-        media_type="image/png",
-        headers={"Content-Disposition": f'inline; filename="check-{check_id}.png"'},
-    )
+    return report_from(chk.result.model_dump(), trace)
 
 
 def _sse(event: str, data: Any) -> bytes:

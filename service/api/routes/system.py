@@ -10,12 +10,19 @@ from ..deps import CtxDep, ReadAccess
 from ..errors import error_responses
 from ..metrics import CONTENT_TYPE, render_metrics
 from ..schemas import LivenessOut, PlannedCheckOut, ReadinessOut, ScheduleOut
+from ..strict import StrictJsonRoute
+from ..views import API_PREFIX
 
 __all__ = ["probes", "metrics_router", "schedule_router"]
 
-probes = APIRouter(tags=["system"])
-metrics_router = APIRouter(tags=["system"], dependencies=[ReadAccess])
-schedule_router = APIRouter(prefix="/schedule", tags=["schedule"], dependencies=[ReadAccess])
+probes = APIRouter(route_class=StrictJsonRoute, tags=["system"])
+metrics_router = APIRouter(route_class=StrictJsonRoute, tags=["system"], dependencies=[ReadAccess])
+schedule_router = APIRouter(
+    route_class=StrictJsonRoute,
+    prefix=f"{API_PREFIX}/schedule",
+    tags=["schedule"],
+    dependencies=[ReadAccess],
+)
 
 
 @probes.get("/healthz", response_model=LivenessOut, operation_id="system-liveness")
