@@ -13,6 +13,7 @@ actuator, or ``--count N`` copies with seeded random positions and offsets).
     active_integration_dt_s = 2e-4   # ... from a window request to the end of the hand-back
     declare_load = true              # window messages carry load_n (false: an old adapter)
     report_interval_s = 10.0         # real-time log line and real_time_factor window
+    measure_latency = false          # time each valve command at its arrival (stats latency)
 
     [defaults]                       # applied to every [[actuator]]
     window_policy = "always"         # always | never | busy
@@ -129,6 +130,7 @@ def settings_from_toml(doc: Mapping[str, Any]) -> AdapterSettings:
         "active_integration_dt_s",
         "declare_load",
         "report_interval_s",
+        "measure_latency",
         "defaults",
         "actuator",
     }
@@ -137,6 +139,9 @@ def settings_from_toml(doc: Mapping[str, Any]) -> AdapterSettings:
         raise ValueError(f"unknown plant setting(s) {', '.join(sorted(extra))}")
     defaults = doc.get("defaults", {})
     acts = doc.get("actuator", [])
+    measure = doc.get("measure_latency", False)
+    if not isinstance(measure, bool):
+        raise ValueError("measure_latency must be true or false")
     if not isinstance(defaults, Mapping) or not isinstance(acts, list):
         raise ValueError("[defaults] must be a table and [[actuator]] an array of tables")
     link = LinkSettings(
@@ -152,6 +157,7 @@ def settings_from_toml(doc: Mapping[str, Any]) -> AdapterSettings:
         link=link,
         max_lag_s=float(doc.get("max_lag_s", 0.5)),
         report_interval_s=float(doc.get("report_interval_s", 10.0)),
+        measure_latency=measure,
     )
 
 
@@ -196,7 +202,8 @@ def settings_from_args(args: argparse.Namespace) -> AdapterSettings:
     return AdapterSettings(
         actuators=tuple(specs),
         prefix=args.prefix,
-        report_interval_s=args.report_interval_s,
+        report_interval_s=10.0 if args.report_interval_s is None else args.report_interval_s,
+        measure_latency=args.measure_latency,
     )
 
 
@@ -261,8 +268,16 @@ def add_plant_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--report-interval-s",
         type=float,
-        default=10.0,
-        help="seconds between the real-time log lines",
+        default=None,
+        help="seconds between the real-time log lines and real_time_factor windows (default: "
+        "the plant file's, else 10)",
+    )
+    p.add_argument(
+        "--measure-latency",
+        action="store_true",
+        help="time each valve command at its arrival, in a callback beside the FIFO channel "
+        "(stats: latency; latency_drain is when the loop takes it); costs a GIL hand-over "
+        "per command",
     )
     p.add_argument(
         "--switch-interval-s",
@@ -293,6 +308,12 @@ def cmd_plant(args: argparse.Namespace) -> int:
         if args.plant:
             with open(args.plant, "rb") as f:
                 settings = settings_from_toml(tomllib.load(f))
+            over: dict[str, Any] = {}  # flags given with a plant file win over it
+            if args.measure_latency:
+                over["measure_latency"] = True
+            if args.report_interval_s is not None:
+                over["report_interval_s"] = args.report_interval_s
+            settings = dataclasses.replace(settings, **over)
         else:
             settings = settings_from_args(args)
         conf = build_config(options_from_args(args))

@@ -44,6 +44,7 @@ The others go through :meth:`SimActuator.advance_to` and
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import queue
@@ -51,7 +52,8 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from json.scanner import make_scanner
+from typing import Any, Literal, cast
 
 import numpy as np
 import zenoh
@@ -75,6 +77,8 @@ from .sim.adapter_core import Event, LinkSettings, SimActuator, WindowPolicy, in
 from .sim.characterise import describe
 from .sim.config import PlantConfig, SensorConfig, reference_bench
 from .sim.fleet import PlantFleet
+from .sim.fleet_commands import apply_commands, compiled_valves
+from .sim.fleet_commands import warm_up as _warm_up_commands
 
 __all__ = [
     "ActuatorSpec",
@@ -82,6 +86,7 @@ __all__ = [
     "PlantAdapter",
     "LoopStats",
     "describe_cached",
+    "parse_valves",
 ]
 
 log = logging.getLogger(__name__)
@@ -91,6 +96,59 @@ _VALVES_FIFO = 65536  # commands queued between two ticks, at most
 
 _MAX_REQUEST_BYTES = 4096
 _KEEP_CHECKS = 32
+_EPS = 1e-12  # plant-time tolerance of the adapter core's comparisons
+
+# json.loads' own (C) scanner, without its wrapper (typeshed types the context too narrowly)
+_SCAN = make_scanner(cast(Any, json.JSONDecoder()))
+
+Valves = tuple[float, int, float, float, float]
+"""A valve command as ``(t, seq, u_p, u_n, valid_for_s)``."""
+_Command = tuple[float, float, float, float, Valves]  # (arrival, deadline, u_p, u_n, command)
+
+
+def parse_valves(raw: bytes) -> Valves | None:
+    """The valve command ``raw`` in its usual form, or None.
+
+    The fast path of :func:`~service.protocol.decode_valves`: one call of the json
+    module's scanner, then type and range checks, and no object built. It accepts
+    a subset of what ``decode_valves`` accepts, with the same values: a JSON
+    object without surrounding white space whose ``t``, ``u_p``, ``u_n`` and
+    ``valid_for_s`` are JSON floats and whose ``seq`` is a JSON integer, all within
+    PROTOCOL.md's ranges (``tests/sim/test_sim_adapter.py``). Anything else gives
+    None, and ``decode_valves`` then decides (and says why it drops).
+
+    Parameters
+    ----------
+    raw : bytes
+        The payload.
+
+    Returns
+    -------
+    tuple or None
+        ``(t, seq, u_p, u_n, valid_for_s)``.
+    """
+    try:
+        text = raw.decode()
+        o, end = _SCAN(text, 0)
+    except Exception:  # noqa: BLE001 - decode_valves says why
+        return None
+    if end != len(text) or type(o) is not dict:
+        return None
+    t, seq, u_p, u_n, vf = (o.get(k) for k in ("t", "seq", "u_p", "u_n", "valid_for_s"))
+    if (
+        type(t) is float
+        and 0.0 <= t < math.inf  # also refuses NaN
+        and type(seq) is int
+        and seq >= 0
+        and type(u_p) is float
+        and -1e3 <= u_p <= 1e3
+        and type(u_n) is float
+        and -1e3 <= u_n <= 1e3
+        and type(vf) is float
+        and 0.0 <= vf <= 10.0
+    ):
+        return t, seq, u_p, u_n, vf
+    return None
 
 
 @dataclass(frozen=True)
@@ -209,6 +267,13 @@ class AdapterSettings:
     report_interval_s : float, s
         Wall time between two real-time log lines (and the window of
         ``real_time_factor``).
+    measure_latency : bool
+        Time each valve command at its arrival, in a callback subscriber beside the
+        FIFO channel that carries the commands to the loop: the ``latency`` of
+        ``stats`` (publication of a pressure sample → arrival of its command), as a
+        bare Zenoh ping-pong times it. Off, only the time at which the loop takes the
+        command (``latency_drain``, up to a tick later) is measured; on, every
+        command also wakes a Zenoh thread that takes the GIL.
     """
 
     actuators: tuple[ActuatorSpec, ...]
@@ -220,6 +285,7 @@ class AdapterSettings:
     )
     max_lag_s: float = 0.5
     report_interval_s: float = 10.0
+    measure_latency: bool = False
 
     def __post_init__(self) -> None:
         PlantKeys(self.prefix)
@@ -258,7 +324,8 @@ def describe_cached(config: PlantConfig) -> dict[str, Any]:
 @dataclass
 class _CheckStats:
     check_id: str
-    latencies: list[float] = field(default_factory=list)
+    latencies: list[float] = field(default_factory=list)  # at arrival (measure_latency)
+    drain_latencies: list[float] = field(default_factory=list)  # when the loop took it
     missed: int = 0
     received: int = 0
 
@@ -279,7 +346,9 @@ class _Served:
         self.pub_wall = [0.0] * _RING
         self.checks: dict[str, _CheckStats] = {}
         self.current: _CheckStats | None = None
-        self.received = {"valves": 0, "window_requests": 0, "releases": 0, "unmatched": 0}
+        self.received = {"valves": 0, "window_requests": 0, "releases": 0, "unmatched": 0,
+                         "second_source": 0}
+        self.cmd_seq = -1  # newest seq commanded (the double-drive detector in _drain)
         self.last_t = -math.inf  # plant time and wall time of the newest published sample
         self.last_wall = -math.inf
         self.decls: list[Any] = []
@@ -320,6 +389,8 @@ class LoopStats:
     real_time_factor : float or None
         Simulated seconds per wall second over the last report window (1.0 when the
         loop keeps up; less when it lags or rebases).
+    real_time_factor_min : float or None
+        The smallest ``real_time_factor`` of any report window so far.
     busy_fraction : float or None
         Share of the wall time the loop spent working (not waiting) in that window.
     capacity : float or None
@@ -330,6 +401,7 @@ class LoopStats:
     """
 
     real_time_factor: float | None = None
+    real_time_factor_min: float | None = None
     busy_fraction: float | None = None
     capacity: float | None = None
     tick_us: dict[str, float | None] = field(default_factory=dict)
@@ -340,7 +412,11 @@ class LoopStats:
         return dataclasses.asdict(self)
 
 
-Inbound = ValveCommand | WindowRequest | Release
+Inbound = WindowRequest | Release
+
+
+def _first(x: tuple[float, ...]) -> float:
+    return x[0]
 
 
 def _summary(lat: Sequence[float]) -> dict[str, float | int | None]:
@@ -398,12 +474,14 @@ class PlantAdapter:
         )
         for x in self.served:
             x.attach(self.fleet)
+        self._compiled = compiled_valves(self.fleet).tolist()  # may take the compiled path
+        _warm_up_commands()
         n = len(self.served)
         self._quiet = np.full(n, -math.inf)  # SimActuator.quiet_until of each actuator
         self._due = np.zeros(n)  # SimActuator.next_due of each actuator
         self._tp = np.zeros(n)  # SimActuator.next_pressure_t of each actuator
         self._by_aid = {s.aid: s for s in self.served}
-        self._inbox: queue.SimpleQueue[tuple[float, _Served, Inbound]] = queue.SimpleQueue()
+        self._inbox: queue.SimpleQueue[tuple[_Served, Inbound]] = queue.SimpleQueue()
         self._queries: queue.Queue[tuple[_Served, str, zenoh.Query] | None] = queue.Queue()
         self._lock = threading.Lock()
         self._epoch = 0.0
@@ -412,7 +490,10 @@ class PlantAdapter:
         self._query_thread: threading.Thread | None = None
         self._decls: list[Any] = []
         self._valves_sub: Any = None
-        self._valves_on: Callable[[zenoh.Sample], tuple[float, _Served, Inbound] | None]
+        self._valves_key = (len(self.keys.prefix) + 1, -len("/valves"))  # aid = key[a:b]
+        # this tick's commands of each actuator: (plant time of arrival, deadline, u_p, u_n,
+        # the command)
+        self._commands: dict[int, list[_Command]] = {}
         self._open = False
         self.loop = LoopStats()
         self._ticks_us: list[float] = []
@@ -486,7 +567,8 @@ class PlantAdapter:
             f"{pre}/*/valves", zenoh.handlers.FifoChannel(_VALVES_FIFO)
         )
         self._decls.append(self._valves_sub)
-        self._valves_on = self._callback("valves", decode_valves, "valves", queue_to=None)
+        if self.settings.measure_latency:
+            self._decls.append(ses.declare_subscriber(f"{pre}/*/valves", self._on_arrival()))
         for suffix, decode, name in (
             ("window/request", decode_window_request, "window_requests"),
             ("valves/release", decode_release, "releases"),
@@ -531,25 +613,20 @@ class PlantAdapter:
 
     # ----------------------------------------------------------- callbacks
     def _callback(
-        self,
-        suffix: str,
-        decode: Callable[[bytes], Inbound],
-        name: str,
-        queue_to: queue.SimpleQueue[tuple[float, _Served, Inbound]] | None | bool = True,
-    ) -> Callable[[zenoh.Sample], tuple[float, _Served, Inbound] | None]:
-        """A sample handler: decode (count and drop what fails), then queue ``(arrival,
-        actuator, message)`` for the loop, or return it (``queue_to=None``)."""
+        self, suffix: str, decode: Callable[[bytes], Inbound], name: str
+    ) -> Callable[[zenoh.Sample], None]:
+        """A sample handler: decode (count and drop what fails), then queue ``(actuator,
+        message)`` for the loop."""
         head = len(self.keys.prefix) + 1
         tail = len(suffix) + 1
         by_aid = self._by_aid
-        inbox = self._inbox if queue_to is True else None
+        inbox = self._inbox
 
-        def on_sample(sample: zenoh.Sample) -> tuple[float, _Served, Inbound] | None:
-            arrival = self.clock()
+        def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             s = by_aid.get(key[head:-tail])
             if s is None:
-                return None  # another adapter's actuator
+                return  # another adapter's actuator
             try:
                 raw = sample.payload.to_bytes()
                 if len(raw) > _MAX_REQUEST_BYTES:
@@ -557,16 +634,39 @@ class PlantAdapter:
                 msg = decode(raw)
             except SampleError as exc:
                 s.drops.drop(key, str(exc))
-                return None
+                return
             except Exception as exc:  # noqa: BLE001 - a callback must never raise
                 s.drops.drop(key, f"undecodable: {type(exc).__name__}: {exc}")
-                return None
+                return
             s.received[name] += 1  # one thread per key writes each counter
-            item = (arrival, s, msg)
-            if inbox is not None:
-                inbox.put(item)
-                return None
-            return item
+            inbox.put((s, msg))
+
+        return on_sample
+
+    def _on_arrival(self) -> Callable[[zenoh.Sample], None]:
+        """The ``measure_latency`` handler: the time from the publication of a pressure
+        sample to the arrival of its command, taken first thing in Zenoh's callback.
+        It only times (the FIFO channel carries the command; the loop decodes, counts
+        and applies it); a payload that does not parse is not timed."""
+        a, b = self._valves_key
+        by_aid = self._by_aid
+        clock = self.clock
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            arrival = clock()
+            try:
+                s = by_aid.get(str(sample.key_expr)[a:b])
+                st = None if s is None else s.current
+                if s is None or st is None:
+                    return
+                raw = sample.payload.to_bytes()
+                v = parse_valves(raw)
+                seq = v[1] if v is not None else decode_valves(raw).seq
+                i = seq % _RING
+                if s.pub_seq[i] == seq:  # written before the sample was put
+                    st.latencies.append(arrival - s.pub_wall[i])
+            except Exception:  # noqa: BLE001, S110 - a callback must never raise; not timed
+                pass
 
         return on_sample
 
@@ -612,12 +712,15 @@ class PlantAdapter:
             ``counters`` (the adapter core's), ``received``, ``dropped``,
             ``overruns``, ``max_lag_s``, ``real_time_factor`` and ``loop``
             (:class:`LoopStats`), the simulator's ``true_y_m`` and ``true_force_n``
-            (test hooks), ``mode`` (what drives the valves), and per recent check
-            ``checks[check_id]``: ``commands_received``, ``missed_deadlines``,
-            ``late_ticks`` and ``ticks`` (pressure samples from the first command
-            to the release without / with an unexpired command), the force at
-            the grant, the hand-back's true excursions, and the latency summary
-            (publication of the pressure sample → arrival of its command, s).
+            (test hooks), ``mode`` (what drives the valves), ``measure_latency``, and
+            per recent check ``checks[check_id]``: ``commands_received``,
+            ``missed_deadlines``, ``late_ticks`` and ``ticks`` (pressure samples from
+            the first command to the release without / with an unexpired command),
+            the force at the grant, the hand-back's true excursions, and two latency
+            summaries from the publication of a pressure sample: ``latency`` to the
+            arrival of its command (with ``measure_latency``; else ``n`` is 0) and
+            ``latency_drain`` to the moment the loop took it (up to a tick later).
+            ``raw`` adds ``latencies_s`` and ``drain_latencies_s``.
         """
         s = self._by_aid[aid]
         with self._lock:
@@ -630,8 +733,16 @@ class PlantAdapter:
                     "missed_deadlines": st.missed,
                     "late_ticks": acc.late_ticks if acc is not None else 0,
                     "latency": _summary(st.latencies),
+                    "latency_drain": _summary(st.drain_latencies),
                     **({"account": acc.summary()} if acc is not None else {}),
-                    **({"latencies_s": list(st.latencies)} if raw else {}),
+                    **(
+                        {
+                            "latencies_s": list(st.latencies),
+                            "drain_latencies_s": list(st.drain_latencies),
+                        }
+                        if raw
+                        else {}
+                    ),
                 }
             return {
                 "aid": aid,
@@ -643,6 +754,7 @@ class PlantAdapter:
                 "max_lag_s": self.max_lag_s,
                 "real_time_factor": self.loop.real_time_factor,
                 "loop": {**self.loop.as_dict(), "actuators": len(self.served)},
+                "measure_latency": self.settings.measure_latency,
                 "granted": core.granted,
                 "mode": core.mode.value,
                 "true_y_m": core.true_y,
@@ -656,43 +768,80 @@ class PlantAdapter:
 
     # ----------------------------------------------------------------- loop
     def _drain(self) -> None:
+        """Take what arrived since the last tick.
+
+        Valve commands come from the FIFO channel, decoded strictly
+        (:func:`parse_valves`, else :func:`~service.protocol.decode_valves`; what
+        fails is dropped and counted, never applied) and wait in ``_commands`` for
+        :meth:`step`. Window requests and releases go to their cores at once, after
+        the commands of the same actuator. Everything is stamped when the loop takes
+        it (plant time of arrival: see below).
+        """
         epoch = self._epoch
+        clock = self.clock
         inbox = self._inbox
-        items: list[tuple[float, _Served, Inbound]] = []
+        cmds: list[tuple[float, _Served, Valves]] = []
         sub = self._valves_sub
         if sub is not None:
-            on = self._valves_on
+            a, b = self._valves_key
+            by_aid = self._by_aid
             while (smp := sub.try_recv()) is not None:
-                it = on(smp)
-                if it is not None:
-                    items.append(it)
+                arrival = clock()
+                key = str(smp.key_expr)
+                s = by_aid.get(key[a:b])
+                if s is None:
+                    continue  # another adapter's actuator
+                raw = smp.payload.to_bytes()
+                v = parse_valves(raw) if len(raw) <= _MAX_REQUEST_BYTES else None
+                if v is None and (v := self._decode_valves(s, key, raw)) is None:
+                    continue
+                cmds.append((arrival, s, v))
+        others: list[tuple[_Served, Inbound]] = []
         while not inbox.empty():
-            items.append(inbox.get_nowait())
-        if not items:
+            others.append(inbox.get_nowait())
+        if not cmds and not others:
             return
+        commands = self._commands
         with self._lock:
-            for arrival, s, msg in items:
+            touched = {s.index for s, _ in others}
+            for arrival, s, v in cmds:
+                t, seq, u_p, u_n, vf = v
+                s.received["valves"] += 1
+                # One publisher's commands arrive in seq order (one reliable stream); a
+                # command that answers no newer sample than the last is a second driver's.
+                if seq <= s.cmd_seq:
+                    s.received["second_source"] += 1
+                else:
+                    s.cmd_seq = seq
                 # Plant time of arrival: the wall clock mapped through the newest sample's
                 # publication. On schedule this is ``arrival - epoch``; while the loop is
                 # behind it is earlier (the simulated world has not got further than its
                 # newest sample), so the loop's own lag is not charged to the service.
                 at = min(arrival - epoch, s.last_t + (arrival - s.last_wall))
+                dl = t + vf
+                st = s.current
+                if st is not None:
+                    st.received += 1
+                    i = seq % _RING
+                    if s.pub_seq[i] == seq:
+                        st.drain_latencies.append(arrival - s.pub_wall[i])
+                    if at > dl:
+                        st.missed += 1
+                j = s.index
+                item = (at, dl, u_p, u_n, v)
+                if j in touched:
+                    self._submit(j, item)
+                elif (lst := commands.get(j)) is None:
+                    commands[j] = [item]
+                else:
+                    lst.append(item)
+            # Stamped when the loop takes them, as the commands drained before them: a
+            # release never overtakes the commands sent before it.
+            now = clock()
+            for s, msg in others:
+                at = min(now - epoch, s.last_t + (now - s.last_wall))
                 core = s.core
-                if isinstance(msg, ValveCommand):
-                    st = s.current
-                    if st is not None:
-                        st.received += 1
-                        i = msg.seq % _RING
-                        if s.pub_seq[i] == msg.seq:
-                            st.latencies.append(arrival - s.pub_wall[i])
-                        if at > msg.t + msg.valid_for_s:
-                            st.missed += 1
-                    core.submit(msg, at)
-                    j = s.index  # a pending command ends the quiet at its arrival
-                    if self._quiet[j] > at:
-                        self._quiet[j] = at
-                    continue
-                elif isinstance(msg, WindowRequest):
+                if isinstance(msg, WindowRequest):
                     s.current = s.stats_for(msg.check_id)
                     core.request_window(msg.check_id, msg.duration_s, at=at)
                 else:
@@ -702,7 +851,29 @@ class PlantAdapter:
                 j = s.index
                 self._quiet[j] = core.quiet_until()
                 self._due[j] = core.next_due()
-                self._tp[j] = core._t_next_pressure
+                self._tp[j] = core.next_pressure_t
+
+    def _decode_valves(self, s: _Served, key: str, raw: bytes) -> Valves | None:
+        """:func:`~service.protocol.decode_valves` of a payload :func:`parse_valves`
+        did not take; what fails is counted and dropped (None)."""
+        try:
+            if len(raw) > _MAX_REQUEST_BYTES:
+                raise SampleError(f"payload of {len(raw)} bytes is too large")
+            c = decode_valves(raw)
+        except SampleError as exc:
+            s.drops.drop(key, str(exc))
+            return None
+        except Exception as exc:  # noqa: BLE001 - never let a payload stop the loop
+            s.drops.drop(key, f"undecodable: {type(exc).__name__}: {exc}")
+            return None
+        return c.t, c.seq, c.u_p, c.u_n, c.valid_for_s
+
+    def _submit(self, j: int, item: _Command) -> None:
+        """A command through actuator ``j``'s core (:meth:`SimActuator.submit`)."""
+        at = item[0]
+        self.served[j].core.submit(ValveCommand(*item[4]), at)
+        if self._quiet[j] > at:  # a pending command ends the quiet at its arrival
+            self._quiet[j] = at
 
     def _publish(self, s: _Served, ev: Event) -> None:
         if isinstance(ev, PressureSample):
@@ -726,22 +897,82 @@ class PlantAdapter:
             # encode_pressure's JSON, written directly (repr of a finite float is JSON)
             put(f'{head}{seq},"p_p":{p_p!r},"p_n":{p_n!r}}}')
 
+    def _apply_commands(self, t_next: float) -> None:
+        """This tick's valve commands (:meth:`_drain`): in one compiled call
+        (:meth:`PlantFleet.apply_commands`) for the actuators due now whose only events
+        before ``t_next`` are commands (:meth:`SimActuator.command_horizon`), which
+        then join the bulk path; through their cores for the others."""
+        commands = self._commands
+        served = self.served
+        plant_t = self.fleet._t
+        tp = self._tp
+        bulk = self._compiled
+        act: list[int] = []
+        start = [0]
+        rows: list[tuple[float, ...]] = []
+        cmds: list[tuple[float, float, float, float]] = []
+        for j, items in commands.items():
+            core = served[j].core
+            h = core.command_horizon()
+            d = core.deadline
+            if h > t_next + _EPS and tp[j] <= t_next + _EPS and d is not None and bulk[j]:
+                t_j = float(plant_t[j])
+                # SimActuator.submit: arrival clamped to the plant's time, then by arrival
+                for at, dl, u_p, u_n, _ in items:
+                    cmds.append((t_j if t_j > at else at, dl, u_p, u_n))
+                if len(items) > 1:
+                    cmds[start[-1] :] = sorted(cmds[start[-1] :], key=_first)
+                act.append(j)
+                start.append(len(cmds))
+                rows.append((h, d, *core.limits))
+            else:
+                for item in items:
+                    self._submit(j, item)
+        if act:
+            c = np.array(cmds)
+            r = np.array(rows)
+            out = apply_commands(
+                self.fleet,
+                t_next,
+                np.array(act, dtype=np.int64),
+                np.array(start, dtype=np.int64),
+                r[:, 0].copy(),
+                r[:, 1].copy(),
+                np.ascontiguousarray(r[:, 2:]),
+                c[:, 0].copy(),
+                c[:, 1].copy(),
+                np.ascontiguousarray(c[:, 2:]),
+            ).tolist()
+            quiet = self._quiet
+            for j, (done, applied, clamped, late, dl, last_t) in zip(act, out, strict=True):
+                if done:
+                    quiet[j] = served[j].core.commit_commands(
+                        int(applied), int(clamped), int(late), dl, last_t
+                    )
+                else:  # a deadline falls due, or a command arrives after the tick
+                    for item in commands[j]:
+                        self._submit(j, item)
+        commands.clear()
+
     def step(self, t_next: float) -> None:
         """Serve every actuator due at plant time ``t_next`` (one tick of :meth:`run`).
 
         Quiet actuators (:meth:`SimActuator.quiet_until` beyond ``t_next``) whose only
-        event is their pressure sample are integrated in bulk and sampled by the
-        fleet's vectorised sensor model; the others go through the adapter core.
+        event is their pressure sample, once this tick's commands are applied
+        (:meth:`_apply_commands`), are integrated in bulk and sampled by the fleet's
+        vectorised sensor model; the others go through the adapter core.
         """
-        eps = 1e-12
-        due = self._due <= t_next + eps
-        fast = due & (self._quiet > t_next + eps) & (self._tp <= t_next + eps)
-        slow = np.flatnonzero(due & ~fast).tolist()
+        eps = _EPS
         served = self.served
         fleet = self.fleet
         quiet = self._quiet
         slow_events = []
         with self._lock:
+            if self._commands:
+                self._apply_commands(t_next)
+            due = self._due <= t_next + eps
+            fast = due & (quiet > t_next + eps) & (self._tp <= t_next + eps)
+            slow = np.flatnonzero(due & ~fast).tolist()
             # Actuators with events: integrate up to the tick through the core (commands
             # switch at their arrival); those left with nothing but their pressure
             # sample join the bulk path.
@@ -798,6 +1029,9 @@ class PlantAdapter:
         lp = self.loop
         lp.window_s = wall_s
         lp.real_time_factor = sim_s / wall_s if wall_s > 0 else None
+        if lp.real_time_factor is not None:
+            lo = lp.real_time_factor_min
+            lp.real_time_factor_min = min(lp.real_time_factor, lo if lo is not None else math.inf)
         lp.busy_fraction = busy_s / wall_s if wall_s > 0 else None
         lp.capacity = sim_s / busy_s if busy_s > 0 else None
         ticks = np.asarray(self._ticks_us)

@@ -327,7 +327,7 @@ class SimActuator:
         self._requested_s = math.inf
         self.check_id: str | None = None
         self._controlled = False
-        self._cmd: ValveCommand | None = None
+        self._deadline: float | None = None  # t + valid_for_s of the command in force
         self._pending: list[tuple[float, ValveCommand | _Release]] = []
         self._last_cmd_t = -math.inf
         self._p_meas = (float(np.asarray(rest_p[0])), float(np.asarray(rest_p[1])))
@@ -497,9 +497,75 @@ class SimActuator:
             t = min(t, self._pending[0][0])
         if self._controlled or self.granted:
             t = min(t, self._grant_until, self._last_cmd_t + self.settings.release_silence_s)
-            if self._cmd is not None:
-                t = min(t, self._cmd.t + self._cmd.valid_for_s)
+            if self._deadline is not None:
+                t = min(t, self._deadline)
         return t
+
+    def command_horizon(self) -> float:
+        """Plant time before which this actuator's only events are valve commands and
+        integration, or −inf if a command must go through :meth:`submit`.
+
+        While the service drives the valves (a command in force, nothing pending, no
+        local loop) a real-time owner may apply a tick's commands in bulk
+        (:meth:`~plant_adapter.sim.fleet.PlantFleet.apply_commands`, which is
+        :meth:`advance_to` for that case) up to a tick that ends before this horizon
+        and the command deadlines, then book them with :meth:`commit_commands`. The
+        silence rule is taken from the last command before the tick (conservative).
+        """
+        if (
+            self._deadline is None
+            or self._pending
+            or not self._controlled
+            or self.controller.mode is not Mode.SERVICE
+            or self._grant_at is not None
+            or self.settings.lost_sample_fraction
+        ):
+            return -math.inf
+        return min(
+            self._t_next_window,
+            self._grant_until,
+            self._last_cmd_t + self.settings.release_silence_s,
+        )
+
+    @property
+    def deadline(self) -> float | None:
+        """Plant time at which the command in force expires (None: no command in force)."""
+        return self._deadline
+
+    @property
+    def limits(self) -> tuple[float, float, float, float, float, float]:
+        """``(u_min, u_max, u_neutral)`` of the P valve then the N valve, V (the description's)."""
+        return self._lim6
+
+    def commit_commands(
+        self, applied: int, clamped: int, late: int, deadline: float, last_t: float
+    ) -> float:
+        """Book commands applied in bulk (:meth:`command_horizon`); returns :meth:`quiet_until`.
+
+        Parameters
+        ----------
+        applied, clamped, late : int
+            Commands applied, of which clamped; commands that arrived after their deadline.
+        deadline : float, s
+            Deadline of the command in force now.
+        last_t : float, s
+            Plant time at which the last of them was applied (ignored if none was).
+        """
+        c = self.counters
+        if applied:
+            c["commands"] += applied
+            self._deadline = deadline
+            self._last_cmd_t = last_t
+            if clamped:
+                c["clamped"] += clamped
+        if late:
+            c["late"] += late
+        return min(
+            self._t_next_window,
+            self._grant_until,
+            self._last_cmd_t + self.settings.release_silence_s,
+            self._deadline if self._deadline is not None else math.inf,
+        )
 
     def advance_to(self, t_end: float) -> None:
         """Integrate the plant to ``t_end``, switching commands and releases at their times."""
@@ -512,9 +578,8 @@ class SimActuator:
             nxt = t_end
             if pending and pending[0][0] < nxt:
                 nxt = max(pending[0][0], t)
-            cmd = self._cmd
-            if cmd is not None and self._controlled:
-                deadline = cmd.t + cmd.valid_for_s
+            deadline = self._deadline
+            if deadline is not None and self._controlled:
                 if t < deadline < nxt:
                     nxt = deadline
             if nxt > t:
@@ -526,15 +591,15 @@ class SimActuator:
                     self.release(item.reason)
                 else:
                     self._apply(item, t)
-            cmd = self._cmd
-            if cmd is not None and self._controlled:
-                if t >= cmd.t + cmd.valid_for_s - 1e-12:
+            deadline = self._deadline
+            if deadline is not None and self._controlled:
+                if t >= deadline - 1e-12:
                     # Closed centre now; the hold loop takes over at the next sample.
                     plant.set_valves(*self._neutral)
                     self.counters["expired"] += 1
                     self.counters["holds"] += 1
                     self.controller.hold(*self._p_meas)
-                    self._cmd = None
+                    self._deadline = None
             if (self._controlled or self.granted) and (
                 t - self._last_cmd_t > self.settings.release_silence_s
             ):
@@ -564,7 +629,7 @@ class SimActuator:
         if self.controller.mode is not Mode.SERVICE:
             self.controller.service()
             self._use_substep(True)
-        self._cmd = cmd
+        self._deadline = cmd.t + cmd.valid_for_s
         self._last_cmd_t = t
         self.plant.set_valves(u_p, u_n)
 
@@ -572,7 +637,7 @@ class SimActuator:
         """The plant's controller takes the valves back: closed centre at once, then the
         hand-back loops from the next sample on; the window ends."""
         self._controlled = False
-        self._cmd = None
+        self._deadline = None
         self._pending.clear()
         self.granted = False
         self._grant_until = math.inf
@@ -609,7 +674,7 @@ class SimActuator:
         acc = self.account
         if acc is not None and acc.first_command_t is not None:
             acc.ticks += 1
-            if self._cmd is None:
+            if self._deadline is None:
                 acc.late_ticks += 1
 
     @property

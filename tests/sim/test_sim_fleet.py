@@ -12,6 +12,7 @@ from plant_adapter.sim import fleet as fleet_mod
 from plant_adapter.sim.adapter_core import LinkSettings, SimActuator, initial_state
 from plant_adapter.sim.config import PlantConfig, reference_bench
 from plant_adapter.sim.fleet import PlantFleet
+from plant_adapter.sim.fleet_commands import apply_commands, compiled_valves
 from plant_adapter.sim.plant import SimulatedPlant
 from service.core.types import PressureSample, ValveCommand
 
@@ -162,3 +163,120 @@ def test_adapter_core_on_a_fleet_slot_emits_what_it_does_on_a_scalar_plant() -> 
         assert core.counters["holds"] == 2 and core.released_reasons == ["no command for 0.5 s"]
     acc = on_slot.accounts["c"]
     assert acc.late_ticks > 0 and acc.ticks > acc.late_ticks
+
+
+def _bulk_tick(
+    cores: list[SimActuator],
+    fleet: PlantFleet,
+    t_end: float,
+    inbox: list[list[tuple[float, ValveCommand]]],
+) -> tuple[int, int]:
+    """One adapter tick through the compiled command path where it applies, the core's
+    elsewhere (as PlantAdapter._apply_commands does): (bulk, through the core)."""
+    act, start, rows, cmds, items = [], [0], [], [], []
+    through_core = 0
+    for i, (core, got) in enumerate(zip(cores, inbox, strict=True)):
+        h, d = core.command_horizon(), core.deadline
+        if not got:
+            continue
+        if h > t_end + 1e-12 and d is not None:
+            t_i = core.t
+            part = sorted(((max(at, t_i), c) for at, c in got), key=lambda x: x[0])
+            cmds += [(at, c.t + c.valid_for_s, c.u_p, c.u_n) for at, c in part]
+            act.append(i)
+            start.append(len(cmds))
+            rows.append((h, d, *core.limits))
+            items.append(got)
+        else:
+            through_core += 1
+            for at, c in got:
+                core.submit(c, at)
+    bulk = 0
+    if act:
+        c, r = np.array(cmds), np.array(rows)
+        out = apply_commands(
+            fleet, t_end, np.array(act), np.array(start), r[:, 0].copy(), r[:, 1].copy(),
+            np.ascontiguousarray(r[:, 2:]), c[:, 0].copy(), c[:, 1].copy(),
+            np.ascontiguousarray(c[:, 2:]),
+        )  # fmt: skip
+        for i, got, (done, applied, clamped, late, d, last_t) in zip(
+            act, items, out.tolist(), strict=True
+        ):
+            if done:
+                bulk += 1
+                cores[i].commit_commands(int(applied), int(clamped), int(late), d, last_t)
+            else:
+                through_core += 1
+                for at, cmd in got:
+                    cores[i].submit(cmd, at)
+    return bulk, through_core
+
+
+def test_compiled_commands_follow_the_core_bit_for_bit() -> None:
+    """Commands applied in one compiled call per tick give the adapter core's samples, states
+    and counters exactly: one or a burst of commands per tick (more segments than a flush
+    holds), late ones, clamped ones, arrivals before the actuator's clock and after the
+    tick, and a silence that lets the deadline fall due (hold, then the core again)."""
+    cfgs = [c for c in _configs() if c.integration_dt_s == 2e-4][:2] + [reference_bench()]
+    settings = LinkSettings(
+        grant_delay_s=0.0, idle_integration_dt_s=1e-3, active_integration_dt_s=2e-4
+    )
+    y0 = [0.004, -0.012, 0.0]
+
+    def build() -> tuple[PlantFleet, list[SimActuator]]:
+        init = [initial_state(c, settings, y) for c, y in zip(cfgs, y0, strict=True)]
+        fleet = PlantFleet(
+            cfgs, y0=y0, seeds=[3, 4, 5], p_p0=[a[0] for a in init], p_n0=[a[1] for a in init],
+            u_p0=[a[2] for a in init], u_n0=[a[3] for a in init],
+        )  # fmt: skip
+        cores = [
+            SimActuator(c, y0=y, seed=s, settings=settings, plant=fleet.slot(i))
+            for i, (c, y, s) in enumerate(zip(cfgs, y0, [3, 4, 5], strict=True))
+        ]
+        for k, core in enumerate(cores):
+            core.request_window(f"c{k}", 30.0)
+        return fleet, cores
+
+    fa, ref = build()
+    fb, bulk = build()
+    assert compiled_valves(fb).all()
+    rng = np.random.default_rng(17)
+    pending: list[list[tuple[float, ValveCommand]]] = [[] for _ in cfgs]
+    n_bulk = n_core = 0
+    for tick in range(1, 1300):
+        t_end = tick * 1e-3
+        inbox: list[list[tuple[float, ValveCommand]]] = [[] for _ in cfgs]
+        for k in range(len(cfgs)):  # what has arrived by the end of the tick (or just after)
+            inbox[k] = [x for x in pending[k] if x[0] <= t_end + 3e-4]
+            pending[k] = [x for x in pending[k] if x[0] > t_end + 3e-4]
+        for core, got in zip(ref, inbox, strict=True):
+            for at, c in got:
+                core.submit(c, at)
+        b, c = _bulk_tick(bulk, fb, t_end, inbox)
+        n_bulk, n_core = n_bulk + b, n_core + c
+        for k, (a, b_) in enumerate(zip(ref, bulk, strict=True)):
+            a.advance_to(t_end)
+            b_.advance_to(t_end)
+            ea, eb = a.emit_due(), b_.emit_due()
+            assert ea == eb, (tick, k)
+            for ev in ea:
+                if not isinstance(ev, PressureSample) or 0.60 < ev.t < 0.63:
+                    continue  # 30 ms without commands: the deadline falls due
+                burst = 1 + int(rng.integers(0, 12)) if rng.random() < 0.03 else 1
+                for _ in range(burst):
+                    du = 0.4 * math.sin(2 * math.pi * 3 * ev.t) + rng.normal(0.0, 0.05)
+                    u_p = 12.0 if rng.random() < 0.02 else cfgs[k].valve_p.u_neutral_v + du
+                    valid = 5e-4 if rng.random() < 0.03 else 0.02  # some arrive too late
+                    lat = rng.uniform(-2e-4, 1.6e-3)  # negative: before the plant's clock
+                    cmd = ValveCommand(ev.t, ev.seq, u_p, cfgs[k].valve_n.u_neutral_v - du, valid)
+                    pending[k].append((ev.t + lat, cmd))
+    np.testing.assert_array_equal(fa._st, fb._st)
+    np.testing.assert_array_equal(fa._t, fb._t)
+    np.testing.assert_array_equal(fa.u_p, fb.u_p)
+    for a, b_ in zip(ref, bulk, strict=True):
+        assert a.counters == b_.counters
+        assert [x.summary() for x in a.accounts.values()] == [
+            x.summary() for x in b_.accounts.values()
+        ]
+        assert a.counters["holds"] >= 1 and a.counters["late"] > 0 and a.counters["clamped"] > 0
+    assert n_bulk > 0.9 * 3 * 1200 and n_core >= 3  # mostly compiled; the core after the holds

@@ -1,0 +1,282 @@
+"""The adapter core's command path for many actuators at once, compiled.
+
+While the service drives an actuator's valves, a tick of the networked adapter
+(:mod:`plant_adapter.zenoh_adapter`) usually brings it one valve command and nothing
+else. :func:`apply_commands` takes every such actuator's commands of the tick in one
+compiled call: it is :meth:`SimActuator.advance_to
+<plant_adapter.sim.adapter_core.SimActuator.advance_to>` for that case, with the same
+segments (a command switches the valves at its arrival), the same lateness rule, the
+same clamping and counting, so the fleet follows the same trajectory bit for bit
+(``tests/sim/test_sim_fleet.py``). An actuator whose tick has anything else (a deadline
+falling due, a command arriving after the tick) is left untouched and goes through its
+core.
+
+The kernel reproduces :meth:`PlantFleet.set_valves_one
+<plant_adapter.sim.fleet.PlantFleet.set_valves_one>` for valves whose spool set point
+is the plain linear map of the command (:func:`compiled_valves` checks it on each
+valve's own functions); the others take the core's path.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._ops import FloatArray
+from .fleet import PlantFleet, _jit, _run_segments
+from .valve import ValvePhysics
+
+__all__ = ["apply_commands", "compiled_valves", "warm_up"]
+
+
+@_jit
+def _spool_of(u: float, lo: float, hi: float, mid: float) -> float:
+    """ValvePhysics.command_to_spool_scalar: the spool set point of a command (V)."""
+    u = lo if lo > u else u  # min(max(u, lo), hi), as Python evaluates it
+    u = hi if hi < u else u
+    if u >= mid:
+        return (u - mid) / (hi - mid)
+    return (u - mid) / (mid - lo)
+
+
+@_jit
+def _record_one(
+    prm: FloatArray,
+    st: FloatArray,
+    zc: FloatArray,
+    t: FloatArray,
+    inp: FloatArray,
+    hmax: FloatArray,
+    seg_n: NDArray[np.int64],
+    seg: FloatArray,
+    i: int,
+    dt: float,
+) -> None:
+    """PlantFleet.record: a segment of ``dt`` for actuator ``i`` (integrating every recorded
+    segment first when its buffer is full)."""
+    k = seg_n[i]
+    if k == seg.shape[1]:
+        _run_segments(prm, st, zc, seg_n, seg)
+        k = 0
+    seg[i, k, 0] = dt
+    seg[i, k, 1] = inp[i, 0]
+    seg[i, k, 2] = inp[i, 1]
+    seg[i, k, 3] = inp[i, 2]
+    seg[i, k, 4] = hmax[i]
+    seg_n[i] = k + 1
+    t[i] += dt
+
+
+@_jit
+def _commands_fit(
+    t0: float, t_end: float, d: float, at: FloatArray, dl: FloatArray, k0: int, k1: int
+) -> bool:
+    """Dry run of SimActuator.advance_to over the commands ``k0:k1``: True if no deadline
+    falls due up to ``t_end`` and every command is taken by then."""
+    t = t0
+    k = k0
+    while t < t_end - 1e-12:
+        nxt = t_end
+        if k < k1 and at[k] < nxt:
+            nxt = at[k] if at[k] > t else t
+        if t < d < nxt:
+            return False
+        if nxt > t:
+            t += nxt - t
+        while k < k1 and at[k] <= t + 1e-12:
+            if not t > dl[k] + 1e-12:
+                d = dl[k]
+            k += 1
+        if t >= d - 1e-12:
+            return False
+    return k == k1 and d > t_end + 1e-12
+
+
+@_jit
+def _apply_commands(
+    prm: FloatArray,
+    st: FloatArray,
+    zc: FloatArray,
+    t: FloatArray,
+    inp: FloatArray,
+    hmax: FloatArray,
+    seg_n: NDArray[np.int64],
+    seg: FloatArray,
+    u: FloatArray,
+    lim: FloatArray,
+    clamps: NDArray[np.int64],
+    t_end: float,
+    act: NDArray[np.int64],
+    start: NDArray[np.int64],
+    horizon: FloatArray,
+    deadline: FloatArray,
+    core_lim: FloatArray,
+    at: FloatArray,
+    dl: FloatArray,
+    cu: FloatArray,
+    out: FloatArray,
+) -> None:
+    """SimActuator.advance_to(t_end) for actuators in service mode whose only events up to
+    ``t_end`` are the valve commands ``start[a]:start[a+1]`` (sorted by arrival ``at``;
+    deadlines ``dl``, commands ``cu[k] = (u_p, u_n)``), applied as SimActuator._apply does.
+
+    ``out[a] = (done, applied, clamped, late, deadline, last_t)``; an actuator whose
+    commands do not fit (:func:`_commands_fit`, or the tick reaches ``horizon[a]``) is
+    left untouched with ``done = 0``.
+    """
+    for a in range(act.shape[0]):
+        i = act[a]
+        k0, k1 = start[a], start[a + 1]
+        d = deadline[a]
+        out[a, 0] = 0.0
+        if not (horizon[a] > t_end + 1e-12 and _commands_fit(t[i], t_end, d, at, dl, k0, k1)):
+            continue
+        lo_p, hi_p, mid_p, lo_n, hi_n, mid_n = (
+            core_lim[a, 0], core_lim[a, 1], core_lim[a, 2],
+            core_lim[a, 3], core_lim[a, 4], core_lim[a, 5],
+        )  # fmt: skip
+        applied = clamped = late = 0
+        last_t = math.nan
+        k = k0
+        while True:
+            tt = t[i]
+            if tt >= t_end - 1e-12:
+                break
+            nxt = t_end
+            if k < k1 and at[k] < nxt:
+                nxt = at[k] if at[k] > tt else tt
+            if nxt > tt:
+                _record_one(prm, st, zc, t, inp, hmax, seg_n, seg, i, nxt - tt)
+                tt = t[i]
+            while k < k1 and at[k] <= tt + 1e-12:
+                if tt > dl[k] + 1e-12:
+                    late += 1
+                else:
+                    up, un = cu[k, 0], cu[k, 1]
+                    hit = False
+                    if not lo_p <= up <= hi_p:  # out of range or NaN
+                        hit = True
+                        up = mid_p if not math.isfinite(up) else (lo_p if lo_p > up else hi_p)
+                    if not lo_n <= un <= hi_n:
+                        hit = True
+                        un = mid_n if not math.isfinite(un) else (lo_n if lo_n > un else hi_n)
+                    if hit:
+                        clamped += 1
+                    applied += 1
+                    d = dl[k]
+                    last_t = tt
+                    # PlantFleet.set_valves_one
+                    cp = lim[i, 0] if lim[i, 0] > up else up
+                    cp = lim[i, 1] if lim[i, 1] < cp else cp
+                    cn = lim[i, 3] if lim[i, 3] > un else un
+                    cn = lim[i, 4] if lim[i, 4] < cn else cn
+                    if cp != up or cn != un:
+                        clamps[i] += 1
+                    u[i, 0] = cp
+                    u[i, 1] = cn
+                    inp[i, 0] = _spool_of(cp, lim[i, 0], lim[i, 1], lim[i, 2])
+                    inp[i, 1] = _spool_of(cn, lim[i, 3], lim[i, 4], lim[i, 5])
+                k += 1
+        out[a, 0] = 1.0
+        out[a, 1] = applied
+        out[a, 2] = clamped
+        out[a, 3] = late
+        out[a, 4] = d
+        out[a, 5] = last_t
+
+
+def _linear_set_point(vm: ValvePhysics) -> bool:
+    """True if ``vm``'s spool set point is the map :func:`_spool_of` computes, without
+    memory: checked against the valve's own :meth:`ValvePhysics.command_to_spool_scalar`
+    over and beyond the command range, and its hysteresis (``play``), where modelled."""
+    cfg = vm.config
+    lo, hi, mid = cfg.u_min_v, cfg.u_max_v, cfg.u_neutral_v
+    probes = [*np.linspace(lo - 1.0, hi + 1.0, 121).tolist(), mid, mid - 1e-3, mid + 1e-3]
+    if any(vm.command_to_spool_scalar(u) != _spool_of(u, lo, hi, mid) for u in probes):
+        return False
+    play: Any = getattr(vm, "play", None)  # a valve instance's hysteresis, where modelled
+    return play is None or all(play(x, y) == x for x, y in ((0.5, -0.5), (-0.5, 0.5)))
+
+
+def compiled_valves(fleet: PlantFleet) -> NDArray[np.bool_]:
+    """Per actuator, whether :func:`apply_commands` may set its valves (both valves have the
+    plain set point; see the module docstring)."""
+    return np.array(
+        [all(_linear_set_point(vm) for vm in pair) for pair in fleet._vm], dtype=np.bool_
+    )
+
+
+def apply_commands(
+    fleet: PlantFleet,
+    t_end: float,
+    act: NDArray[np.int64],
+    start: NDArray[np.int64],
+    horizon: FloatArray,
+    deadline: FloatArray,
+    limits: FloatArray,
+    at: FloatArray,
+    dl: FloatArray,
+    u: FloatArray,
+) -> FloatArray:
+    """Integrate actuators ``act`` of ``fleet`` up to ``t_end``, switching their valves at the
+    arrival of each of their commands (one compiled call for all of them).
+
+    Parameters
+    ----------
+    fleet : PlantFleet
+        The plant; its actuators ``act`` must pass :func:`compiled_valves`.
+    t_end : float, s
+        End of the tick.
+    act : ndarray of int64, shape (A,)
+        Fleet indices of the actuators.
+    start : ndarray of int64, shape (A + 1,)
+        Actuator ``act[a]``'s commands are ``start[a]:start[a + 1]``, in the order
+        :meth:`SimActuator.submit <plant_adapter.sim.adapter_core.SimActuator.submit>`
+        keeps (by arrival, clamped to the actuator's plant time; ties in order).
+    horizon : ndarray, shape (A,)
+        Their :meth:`~plant_adapter.sim.adapter_core.SimActuator.command_horizon`; an
+        actuator whose tick reaches it is left alone.
+    deadline : ndarray, shape (A,)
+        Deadline of the command in force before the tick.
+    limits : ndarray, shape (A, 6)
+        ``(u_min, u_max, u_neutral)`` of the P then N valve (the description's), V.
+    at, dl : ndarray, shape (K,)
+        Plant time of arrival and deadline (``t + valid_for_s``) of each command.
+    u : ndarray, shape (K, 2)
+        ``(u_p, u_n)`` of each command, V.
+
+    Returns
+    -------
+    ndarray, shape (A, 6)
+        Per actuator ``(done, applied, clamped, late, deadline, last_t)``: ``done`` is 0
+        if its commands did not fit in the tick (a deadline falls due, or one arrives
+        after ``t_end``), and then it is untouched; otherwise the commands applied, of
+        which clamped, those that arrived after their deadline (not applied), the
+        deadline in force and the plant time of the last application
+        (:meth:`~plant_adapter.sim.adapter_core.SimActuator.commit_commands`).
+    """
+    out = np.empty((act.shape[0], 6))
+    f = fleet
+    _apply_commands(
+        f._prm, f._st, f._zc, f._t, f._inp, f._hmax, f._seg_n, f._seg, f._u, f._lim,
+        f._clamps, float(t_end), act, start, horizon, deadline, limits, at, dl, u, out,
+    )  # fmt: skip
+    f._pending = True
+    return out
+
+
+def warm_up() -> None:
+    """Compile (or load from Numba's cache) the kernel now, with the real argument types, so
+    that its first call does not stall a real-time loop."""
+    from .config import reference_bench
+
+    f = PlantFleet([reference_bench()], y0=0.0, seeds=0)
+    lim = f._lim.copy()
+    one = np.ones(1)
+    apply_commands(
+        f, 1e-3, np.zeros(1, dtype=np.int64), np.array([0, 1], dtype=np.int64), one, one,
+        lim, np.full(1, 5e-4), one, np.full((1, 2), 5.0),
+    )  # fmt: skip
