@@ -19,8 +19,9 @@ offset error against the truth (p95, max); max |F − F0|; the true piston
 displacement (the plant's own, not the sensor's); late commands (plant ticks
 between the service's first command and its release with no unexpired command
 applied); the command latency (publication of a pressure sample → arrival of
-its command at the adapter; median, p99) beside the ping-pong's; the service
-CPU per checked actuator; the plant's real-time factor.
+its command at the adapter, timed in a callback as the ping-pong does; median,
+p99) beside the ping-pong's; the service CPU per checked actuator; the plant's
+real-time factor (its slowest 1 s window).
 
     python -m bench.fleet [--n 1 10 20 50] [--seed 1] [--quick]
 
@@ -203,7 +204,8 @@ def processes(n: int, seed: int, tmp: Path) -> Iterator[tuple[int, subprocess.Po
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     plant = subprocess.Popen(
         [sys.executable, "-m", "plant_adapter.cli", "--plant", str(tmp / "plant.toml"),
-         "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "-m", "peer"],
+         "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "-m", "peer",
+         "--measure-latency", "--report-interval-s", "1"],
         cwd=ROOT, env=env, stdout=open(tmp / "plant.log", "wb"), stderr=subprocess.STDOUT,
     )  # fmt: skip
     service = subprocess.Popen(
@@ -336,8 +338,10 @@ def _row(
             missed += int(c.get("missed_deadlines", 0))
         if "true_y_m" in st:
             disp.append(abs(float(st["true_y_m"]) - truth[aid]["y_m"]))
-        if st.get("real_time_factor") is not None:
-            rtf.append(float(st["real_time_factor"]))
+        # the plant's slowest 1 s window of the run (the last one is idle, after the checks)
+        low = st.get("loop", {}).get("real_time_factor_min", st.get("real_time_factor"))
+        if low is not None:
+            rtf.append(float(low))
     reasons: dict[str, int] = {}
     for r in aborted:
         key = str(r.get("reason", "")).split(":")[0][:40]
@@ -391,7 +395,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['late_commands']:>5} "
             f"{_f(r['latency_median_ms']):>6}/{_f(r['latency_p99_ms']):<8} "
             f"{_f(pp.get('median_ms')):>5}/{_f(pp.get('p99_ms')):<7} "
-            f"{_f(r['service_cpu_per_actuator'], '.3f'):>8} {_f(r['plant_rtf'], '.1f'):>5}"
+            f"{_f(r['service_cpu_per_actuator'], '.3f'):>8} {_f(r['plant_rtf'], '.2f'):>5}"
         )
         if r["abort_reasons"]:
             lines.append(f"    aborted: {r['abort_reasons']}")
