@@ -13,9 +13,9 @@ This module imports neither Zenoh nor FastAPI.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, Protocol, cast, runtime_checkable
+from typing import Any, Protocol, TypeVar, cast, runtime_checkable
 
 from .core.params import ActuatorParams
 from .core.results import HEALTH_NAMES, CheckResult, CheckState, Health
@@ -24,6 +24,10 @@ from .engine.store import CalibrationRecord, CheckPage
 from .engine.store import CheckRecord as StoredCheck
 
 __all__ = [
+    "Coverage",
+    "CoveredList",
+    "CoveredPage",
+    "FleetAware",
     "ActuatorView",
     "CheckView",
     "Readiness",
@@ -116,6 +120,45 @@ class PortMetrics:
     loop_utilisation: float | None = None
     loop_cost_s_per_sample: float | None = None
     loop_lateness_p99_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """Which instances of a fleet answered a question asked of all of them, in time."""
+
+    answered: tuple[str, ...] = ()
+    unanswered: tuple[str, ...] = ()
+    """Live instances (liveliness) that gave no answer within ``timeout_s``."""
+    timeout_s: float | None = None
+    latency_s: Mapping[str, float] = field(default_factory=dict)
+    """Per answering instance, the time its answer took."""
+
+
+_T = TypeVar("_T")
+
+
+class CoveredList(list[_T]):
+    """A list merged from a fleet's answers, with their :class:`Coverage`."""
+
+    def __init__(self, items: Iterable[_T] = (), coverage: Coverage | None = None) -> None:
+        super().__init__(items)
+        self.coverage = coverage
+
+
+@dataclass(frozen=True)
+class CoveredPage(CheckPage):
+    """A history page merged from a fleet's stores, with their :class:`Coverage`."""
+
+    coverage: Coverage | None = None
+
+
+@runtime_checkable
+class FleetAware(Protocol):
+    """A port in front of several instances (:class:`service.engine.fleet_port.FleetPort`)."""
+
+    def fleet(self) -> Coverage:
+        """Ask every instance now: who answers, who does not."""
+        ...
 
 
 class HistoryReader(Protocol):

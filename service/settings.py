@@ -41,6 +41,9 @@ keyword arguments > environment > file > defaults.
     kind = "homing"
     on_appear = true
 
+    [fleet]                           # several instances on one plant
+    pin = ["line1-$*"]                # actuators this instance drives while it lives
+
     [opcua]                           # in the REST process; off by default
     enabled = true
     endpoint = "opc.tcp://10.0.0.5:4840/standstill/"
@@ -90,6 +93,7 @@ __all__ = [
     "ScheduleRuleSettings",
     "ScheduleSettings",
     "ZenohSettings",
+    "FleetSettings",
     "OpcUaSettings",
     "is_loopback_host",
     "default_instance",
@@ -412,6 +416,42 @@ class ScheduleSettings(_Section):
         return self
 
 
+class FleetSettings(_Section):
+    """Several instances on one plant: who drives what, and the REST fan-out."""
+
+    pin: list[str] = Field(
+        default_factory=list,
+        description="Actuator selectors pinned to this instance (a line per host): `*`, an "
+        "id, or `line1-$*`. While it lives it drives them; rendezvous hashing places the "
+        "others (and these, when it is gone).",
+    )
+    settle_s: float = Field(
+        default=1.0,
+        ge=0.6,
+        le=30.0,
+        description="A claimed lease is used only after this long with no other holder, s "
+        "(above the routers' token propagation and the adapter's 0.5 s silence rule).",
+    )
+    timeout_s: float = Field(
+        default=1.0,
+        gt=0,
+        le=30.0,
+        description="How long the REST process waits for the other instances' answers, s.",
+    )
+
+    @field_validator("pin", mode="before")
+    @classmethod
+    def _pin_list(cls, v: Any) -> Any:
+        return [v] if isinstance(v, str) else v
+
+    @field_validator("pin")
+    @classmethod
+    def _pins(cls, v: list[str]) -> list[str]:
+        for sel in v:
+            validate_selector(sel)
+        return v
+
+
 class ZenohSettings(_Section):
     """The Zenoh session (command-line flags override these)."""
 
@@ -529,6 +569,7 @@ class Settings(BaseSettings):
     store: StoreSettings = Field(default_factory=StoreSettings)
     schedule: ScheduleSettings = Field(default_factory=ScheduleSettings)
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    fleet: FleetSettings = Field(default_factory=FleetSettings)
     opcua: OpcUaSettings = Field(default_factory=OpcUaSettings)
 
     @field_validator("instance")

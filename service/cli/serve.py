@@ -230,18 +230,33 @@ class WebProcess:
 
     It is a Zenoh client of this service's own session (its loopback locators), so
     that the web server's work never competes with the real-time loop for the GIL.
+    A service that listens nowhere (a client of the plant's routers) gives it its own
+    Zenoh configuration instead: the REST process is then a client of the same
+    routers, with the service's identity.
     """
 
     def __init__(self, args: argparse.Namespace, settings: Settings, locators: list[str]) -> None:
         loopback = [loc for loc in locators if "127.0.0.1" in loc or "[::1]" in loc] or locators
-        if not loopback:
-            raise RuntimeError("the service listens nowhere; its REST process cannot reach it")
         self.cmd = [
             sys.executable, "-m", "service.cli", "web", "--instance", settings.instance,
             "-m", "client", "--no-multicast-scouting",
         ]  # fmt: skip
-        for loc in loopback:
-            self.cmd += ["-e", loc]
+        if loopback:
+            for loc in loopback:
+                self.cmd += ["-e", loc]
+        else:
+            z = settings.zenoh
+            if z.config_file is None and not z.connect:
+                raise RuntimeError(
+                    "the service listens nowhere and connects nowhere; its REST process "
+                    "cannot reach it"
+                )
+            if z.config_file is not None:
+                self.cmd += ["-c", str(z.config_file)]
+            for ep in z.connect or []:
+                self.cmd += ["-e", ep]
+            for kv in getattr(args, "cfg", None) or []:
+                self.cmd += ["--cfg", kv]
         if getattr(args, "settings", None):
             self.cmd += ["--settings", args.settings]
         self.cmd += ["--http-port", str(settings.http.port)]
@@ -287,8 +302,9 @@ class WebProcess:
 
 
 def cmd_web(args: argparse.Namespace) -> int:
-    """The REST API and dashboard alone, in front of a service over Zenoh."""
-    from ..engine.remote_port import RemotePort
+    """The REST API and dashboard alone, in front of a service over Zenoh: for every
+    actuator of its fleet (:class:`~service.engine.fleet_port.FleetPort`)."""
+    from ..engine.fleet_port import FleetPort
     from ..engine.service import zenoh_options
     from ..protocol.zenoh_config import build_config
 
@@ -306,7 +322,7 @@ def cmd_web(args: argparse.Namespace) -> int:
 
         with contextlib.ExitStack() as stack:
             session = stack.enter_context(zenoh.open(build_config(zenoh_options(settings))))
-            port = stack.enter_context(RemotePort(session, settings))
+            port = stack.enter_context(FleetPort(session, settings))
             http = stack.enter_context(
                 HttpServer(create_app(settings, port), settings.http.host, settings.http.port)
             )

@@ -5,6 +5,11 @@ instances use it. Each operation takes the query's JSON payload (an object,
 possibly empty) and answers one JSON reply, or an error reply
 ``{"error": code, "reason": ...}`` (a refusal's :meth:`~service.core.errors.CheckRefused.to_json`).
 
+Every reply's key is the instance's own (``diag/service/<instance>/api/<op>``), so one
+wildcard get on ``diag/service/*/api/<op>`` fans an operation out to the whole fleet
+and says who answered (:mod:`service.engine.fleet_port`); error replies carry
+``"instance"``.
+
 Answers are small (no actuator descriptions in lists, no traces decoded): the
 trace op replies with the stored, compressed blob as it is, so the engine
 spends no time on it. Every handler runs on the node's query thread, never on
@@ -13,9 +18,13 @@ the real-time loop.
 ==================  ==========================================  =====================
 op                  payload                                     reply
 ==================  ==========================================  =====================
-``actuators``       ``{}``                                      ``[ActuatorView]``
-``actuator``        ``{"aid"}``                                 ``ActuatorView`` + description
-``start``           ``{"aid", "kind"}``                         ``CheckView``
+``actuators``       ``{"owned"?}``                              ``[ActuatorView]`` (``owned``:
+                                                                those this instance answers for)
+``actuator``        ``{"aid", "owned"?}``                       ``ActuatorView`` + description
+                                                                (``owned``: null unless it answers)
+``start``           ``{"aid", "kind", "check_id"?}``            ``CheckView``, or ``not_owner``
+                                                                with ``owner`` (ask that one)
+``ownership``       ``{}``                                      serve, pins, leases, checks
 ``check``           ``{"check_id"}``                            ``CheckView`` or null
 ``queue``           ``{}``                                      ``[CheckView]``
 ``readiness``       ``{}``                                      ``{"ready", "reasons", "details"}``
@@ -49,6 +58,7 @@ from ..port import actuator_view_to_json, check_view_to_json
 from ..protocol.codec import encode
 from .local_port import LocalPort
 from .node import ZenohNode
+from .ownership import Ownership
 
 __all__ = ["EngineApi"]
 
@@ -62,10 +72,14 @@ MAX_PAYLOAD = 64 * 1024
 class EngineApi:
     """Answers the API operations of one service through its :class:`LocalPort`."""
 
-    def __init__(self, port: LocalPort, node: ZenohNode) -> None:
+    def __init__(
+        self, port: LocalPort, node: ZenohNode, ownership: Ownership | None = None
+    ) -> None:
         self.port = port
         self.node = node
+        self.ownership = ownership
         self.ops: dict[str, Callable[[dict[str, Any]], Any]] = {
+            "ownership": self._ownership,
             "actuators": self._actuators,
             "actuator": self._actuator,
             "start": self._start,
@@ -97,23 +111,32 @@ class EngineApi:
     def _handler(self, op: str) -> Callable[[zenoh.Query], None]:
         fn = self.ops[op]
 
+        key = self.node.dkeys.api(self.node.instance, op)
+        me = self.node.instance
+
         def handle(q: zenoh.Query) -> None:
             try:
                 args = _args(q)
                 body = fn(args)
             except CheckRefused as exc:
-                self.node.reply_err(q, exc.to_json())
+                self.node.reply_err(q, {**exc.to_json(), "instance": me})
                 return
             except UnknownCheck as exc:
-                self.node.reply_err(q, {"error": "unknown_check", "reason": str(exc)})
+                self.node.reply_err(
+                    q, {"error": "unknown_check", "reason": str(exc), "instance": me}
+                )
                 return
             except (ValueError, TypeError, KeyError) as exc:
-                self.node.reply_err(q, {"error": "bad_request", "reason": str(exc)[:300]})
+                self.node.reply_err(
+                    q, {"error": "bad_request", "reason": str(exc)[:300], "instance": me}
+                )
                 return
             except StandstillError as exc:
-                self.node.reply_err(q, {"error": "refused", "reason": str(exc)[:300]})
+                self.node.reply_err(
+                    q, {"error": "refused", "reason": str(exc)[:300], "instance": me}
+                )
                 return
-            q.reply(q.key_expr, encode({"ok": body}), encoding=_JSON)
+            q.reply(key, encode({"ok": body}), encoding=_JSON)
 
         return handle
 
@@ -128,18 +151,39 @@ class EngineApi:
         return asdict(rec) if rec is not None else None
 
     # ----------------------------------------------------------------- ops
+    def _answers(self, aid: str) -> bool:
+        return self.ownership is None or self.ownership.answers(aid)
+
     def _actuators(self, a: dict[str, Any]) -> Any:
-        return [actuator_view_to_json(v) for v in self.port.list_actuators()]
+        owned = a.get("owned") is True
+        return [
+            actuator_view_to_json(v)
+            for v in self.port.list_actuators()
+            if not owned or self._answers(v.aid)
+        ]
 
     def _actuator(self, a: dict[str, Any]) -> Any:
-        return actuator_view_to_json(self.port.get_actuator(_str(a, "aid")), True)
+        aid = _str(a, "aid")
+        if a.get("owned") is True and not self._answers(aid):
+            return None
+        return actuator_view_to_json(self.port.get_actuator(aid), True)
 
     def _start(self, a: dict[str, Any]) -> Any:
         aid, kind = _str(a, "aid"), _str(a, "kind")
+        cid_in = a.get("check_id")
+        if cid_in is not None:
+            cid_in = _str(a, "check_id")
         self.node.refetch_if_needed(aid)
-        cid = self.port.svc.start_check(aid, kind, source="rest")
+        source = "handover" if a.get("adopt") is True else "rest"
+        cid = self.port.svc.start_check(aid, kind, source=source, check_id=cid_in)
         view = self.port.get_check(cid)
         return check_view_to_json(view) if view is not None else None
+
+    def _ownership(self, a: dict[str, Any]) -> Any:
+        if self.ownership is None:
+            return {"instance": self.node.instance, "serve": list(self.node.serve), "pin": [],
+                    "leases": [], "checks": [], "members": [self.node.instance]}
+        return self.ownership.describe()
 
     def _check(self, a: dict[str, Any]) -> Any:
         v = self.port.get_check(_str(a, "check_id"))
@@ -197,9 +241,10 @@ class EngineApi:
             self.node.reply_err(q, {"error": "bad_request", "reason": str(exc)[:300]})
             return
         if blob is None:
-            self.node.reply_err(q, {"error": "no_trace", "reason": f"no stored trace of {cid}"})
+            self.node.reply_err(q, {"error": "no_trace", "reason": f"no stored trace of {cid}",
+                                    "instance": self.node.instance})
             return
-        q.reply(q.key_expr, blob, encoding=_BLOB)
+        q.reply(self.node.dkeys.api(self.node.instance, "trace"), blob, encoding=_BLOB)
 
 
 def _args(q: zenoh.Query) -> dict[str, Any]:

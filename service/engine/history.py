@@ -10,6 +10,8 @@ version, apply, revert) lives here too, so it works without HTTP.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import math
@@ -18,7 +20,7 @@ import queue
 import threading
 import time
 from collections import Counter, OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -70,6 +72,7 @@ def open_store(settings: Settings) -> CheckStore:
             max_rows_per_actuator=st.retention_max_checks,
         ),
         trace_max_points=st.trace_max_points,
+        instance=settings.instance,
     )
 
 
@@ -78,16 +81,40 @@ class Spool:
 
     Each :meth:`append` is on disk when it returns; :meth:`take` reads what is there
     (a torn last line — a crash mid-write — is skipped) and :meth:`drop` removes the
-    first ``n`` records atomically (rewrite and rename).
+    first ``n`` records atomically (rewrite and rename). Instances that share one
+    database share its spool: :meth:`locked` also holds an advisory lock on
+    ``<spool>.lock`` so that one process's take-replay-drop never drops what another
+    appended or replayed (replaying a record twice is harmless: writes are upserts).
     """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
+        self._depth = 0
+        self._fd: int | None = None
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the spool against this process's threads and other processes."""
+        with self._lock:
+            if self._depth == 0:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                fd = os.open(str(self.path) + ".lock", os.O_RDWR | os.O_CREAT, 0o600)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                self._fd = fd
+            self._depth += 1
+            try:
+                yield
+            finally:
+                self._depth -= 1
+                if self._depth == 0 and self._fd is not None:
+                    fcntl.flock(self._fd, fcntl.LOCK_UN)
+                    os.close(self._fd)
+                    self._fd = None
 
     def append(self, record: dict[str, Any]) -> None:
         line = (json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n").encode()
-        with self._lock:
+        with self.locked():
             self.path.parent.mkdir(parents=True, exist_ok=True)
             with open(self.path, "ab") as f:
                 f.write(line)
@@ -95,7 +122,7 @@ class Spool:
                 os.fsync(f.fileno())
 
     def take(self) -> list[dict[str, Any]]:
-        with self._lock:
+        with self._lock:  # the caller holds locked() when it drops what it took
             if not self.path.exists():
                 return []
             out = []
@@ -109,7 +136,7 @@ class Spool:
             return out
 
     def drop(self, n: int) -> None:
-        with self._lock:
+        with self.locked():
             if not self.path.exists():
                 return
             lines = self.path.read_bytes().splitlines(keepends=True)[n:]
@@ -304,6 +331,12 @@ class History:
             return
         store = self.store
         assert store is not None
+        with self.spool.locked():
+            self._replay_locked(store)
+        if not len(self.spool):
+            self.store_error = None
+
+    def _replay_locked(self, store: CheckStore) -> None:
         done = 0
         for rec in self.spool.take():
             try:
@@ -324,8 +357,6 @@ class History:
         if done:
             self.spool.drop(done)
             log.warning("replayed %d spooled history record(s) into the database", done)
-        if not len(self.spool):
-            self.store_error = None
 
     def _done(self, check_id: str) -> None:
         """The result of ``check_id`` is written (or could not be): wake who waits for it."""

@@ -66,7 +66,7 @@ from .realtime import (
 )
 from .registry import Registry
 
-__all__ = ["CheckRecord", "Lifecycle", "LoopPort", "Admission", "CHECK_KINDS"]
+__all__ = ["CheckRecord", "Lifecycle", "LoopPort", "OwnershipGate", "Admission", "CHECK_KINDS"]
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +79,19 @@ class LoopPort(Protocol):
 
     def submit(self, job: CheckJob) -> None: ...
     def submit_cancel(self, check_id: str, reason: str, restore: bool = True) -> None: ...
+
+
+class OwnershipGate(Protocol):
+    """Which actuators this instance may take checks of and drive
+    (:class:`~service.engine.ownership.Ownership`); called under the registry's lock."""
+
+    def accepts(self, aid: str) -> str | None:
+        """None if a check of ``aid`` may be queued here; else the instance to ask."""
+        ...
+
+    def drivable(self, aid: str) -> bool:
+        """A queued check of ``aid`` may start now."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -184,15 +197,23 @@ class Lifecycle:
         self.last_load: LoadReport | None = None
         self.started_total = 0
         self.finished_total: dict[tuple[str, str], int] = {}
+        self.gate: OwnershipGate | None = None
+        """Set by the service when it runs in a fleet: checks wait for the lease."""
 
     # --------------------------------------------------------- requests
-    def request(self, aid: str, kind: str, source: str = "local") -> CheckRecord:
+    def request(
+        self, aid: str, kind: str, source: str = "local", check_id: str | None = None
+    ) -> CheckRecord:
         """Accept a check (queued) or refuse it.
+
+        ``check_id`` keeps the id of a check taken over from another instance (its
+        queue was handed over, or it went away); a new id is made otherwise.
 
         Raises
         ------
         CheckRefused
-            One subclass per reason (:mod:`service.core.errors`).
+            One subclass per reason (:mod:`service.core.errors`); ``not_owner`` (with
+            ``owner``) when another instance of the fleet serves the actuator.
         """
         if kind not in CHECK_KINDS:
             raise CheckNotApplicable(
@@ -211,6 +232,15 @@ class Lifecycle:
                 raise ActuatorAbsent(
                     f"actuator {aid!r} is not present (no liveliness)", aid=aid
                 )
+            if self.gate is not None:
+                other = self.gate.accepts(aid)
+                if other is not None:
+                    raise ServiceUnavailable(
+                        f"actuator {aid!r} is served by instance {other}",
+                        code="not_owner",
+                        aid=aid,
+                        owner=other,
+                    )
             if a.active_check is not None:
                 raise CheckBusy(
                     f"check {a.active_check} is already queued or running on {aid!r}",
@@ -232,8 +262,11 @@ class Lifecycle:
                 raise ServiceUnavailable(
                     f"{len(self._queue)} checks are already waiting", code="queue_full"
                 )
+            if check_id is not None and (not AID_RE.match(check_id) or check_id in self._checks):
+                raise CheckNotApplicable(f"check id {check_id!r} is taken or invalid",
+                                         code="bad_check_id")
             rec = CheckRecord(
-                check_id=uuid.uuid4().hex[:16],
+                check_id=check_id or uuid.uuid4().hex[:16],
                 aid=aid,
                 kind=ck,
                 state="queued",
@@ -294,6 +327,8 @@ class Lifecycle:
                     continue
                 if not a.fetched:
                     continue  # its description is on the way
+                if self.gate is not None and not self.gate.drivable(rec.aid):
+                    continue  # the lease is not ours alone yet (another instance, settling)
                 if a.params is None:
                     self._queue.remove(cid)
                     finished.append((rec, f"cannot run: {a.description_error}", True))
@@ -500,6 +535,28 @@ class Lifecycle:
         else:
             self.loop.submit_cancel(check_id, reason, restore)
         return True
+
+    def forget(self, check_id: str) -> CheckRecord | None:
+        """Drop a queued check without a result (it is handed over to another instance
+        under the same id); the record, or None if it is not queued."""
+        with self._lock:
+            rec = self._checks.get(check_id)
+            if rec is None or rec.state != "queued" or check_id not in self._queue:
+                return None
+            self._queue.remove(check_id)
+            del self._checks[check_id]
+            a = self.registry.get(rec.aid)
+            if a is not None and a.active_check == check_id:
+                a.active_check = None
+            self.registry.changed.notify_all()
+        self.pump()
+        return rec
+
+    def end_forgotten(self, rec: CheckRecord, reason: str) -> None:
+        """End a check :meth:`forget` dropped whose hand-over failed (aborted, with reason)."""
+        with self._lock:
+            self._checks[rec.check_id] = rec
+        self._finish_unrun(rec, reason, True)
 
     def actuator_gone(self, aid: str, check_id: str, reason: str) -> None:
         """The adapter of ``aid`` went away: its data is gone, release at once."""

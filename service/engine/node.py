@@ -167,6 +167,10 @@ class ZenohNode:
         self._unsubscribe: list[Callable[[], None]] = []
         self.api_handlers: dict[str, Callable[[zenoh.Query], None]] = {}
         """Extra queryables ``diag/service/<instance>/api/<op>`` (the service's own API)."""
+        self.answers: Callable[[str], bool] = lambda aid: True
+        """Whether this instance speaks for an actuator (its check and latest-result
+        queries, its health); in a fleet, :meth:`~service.engine.ownership.Ownership.answers`:
+        the others keep silent, so one get reaches one instance's answer."""
 
     # ------------------------------------------------------------ lifetime
     def start(self) -> ZenohNode:
@@ -212,9 +216,20 @@ class ZenohNode:
         self._token = s.liveliness().declare_token(self.dkeys.service_token(self.instance))
         return self
 
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Abort the checks (with restore), stop the loop and threads, undeclare everything."""
+    def close(
+        self, timeout_s: float = 10.0, before_undeclare: Callable[[], None] | None = None
+    ) -> None:
+        """Abort the checks (with restore), stop the loop and threads, undeclare everything.
+
+        ``before_undeclare`` runs once the checks have ended, before the instance's token
+        goes (the service withdraws its leases there).
+        """
         self.lifecycle.close(timeout_s=timeout_s)
+        if before_undeclare is not None:
+            try:
+                before_undeclare()
+            except Exception:
+                log.exception("closing the ownership failed")
         self.loop.stop(timeout_s=2.0)
         self._stop.set()
         undeclare(self._token, *self._decls)
@@ -273,20 +288,21 @@ class ZenohNode:
         self.publish(self.dkeys.live(ev.aid), ev.to_json(), kind="live")
 
     def _on_health(self, ev: HealthChanged) -> None:
-        self.publish(self.dkeys.health(ev.aid), ev.health.to_json(ev.aid))
+        if self.answers(ev.aid):
+            self.publish(self.dkeys.health(ev.aid), ev.health.to_json(ev.aid))
 
     def _on_queued(self, ev: CheckQueued) -> None:
         self.publish(
             self.dkeys.state(ev.aid),
             {"check_id": ev.check_id, "aid": ev.aid, "kind": ev.kind, "state": "queued",
-             "position": ev.position, "time": ev.queued_at},
+             "position": ev.position, "time": ev.queued_at, "service": self.instance},
         )
 
     def _on_started(self, ev: CheckStarted) -> None:
         self.publish(
             self.dkeys.state(ev.aid),
             {"check_id": ev.check_id, "aid": ev.aid, "kind": ev.kind, "state": "running",
-             "position": None, "time": ev.started_at},
+             "position": None, "time": ev.started_at, "service": self.instance},
         )
 
     def _on_finished(self, ev: CheckFinished) -> None:
@@ -310,7 +326,8 @@ class ZenohNode:
         self.publish(
             self.dkeys.state(r.aid),
             {"check_id": r.check_id, "aid": r.aid, "kind": r.kind, "state": "finished",
-             "outcome": r.outcome.value, "position": None, "time": r.ended_at},
+             "outcome": r.outcome.value, "position": None, "time": r.ended_at,
+             "service": r.service or self.instance},
         )
 
     # --------------------------------------------------------- discovery
@@ -420,10 +437,13 @@ class ZenohNode:
         key = str(q.key_expr)
         aid = self.dkeys.aid_of(key, "check")
         if aid is None:
-            self.reply_err(
-                q, {"error": "bad_aid", "reason": f"{key}: a check needs one actuator id"}
-            )
+            if self.answers(key):
+                self.reply_err(
+                    q, {"error": "bad_aid", "reason": f"{key}: a check needs one actuator id"}
+                )
             return
+        if not self.answers(aid):
+            return  # another instance of the fleet answers for it
         kind = q.parameters.get("kind")
         self.refetch_if_needed(aid)
         try:
@@ -450,6 +470,8 @@ class ZenohNode:
         aid = self.dkeys.aid_of(key, "result/latest")
         statuses = self.registry.statuses()
         if aid is not None:
+            if not self.answers(aid):
+                return
             st = statuses.get(aid)
             latest = {aid: st.latest} if st is not None and st.latest is not None else {}
         else:
@@ -458,6 +480,7 @@ class ZenohNode:
                 a: st.latest
                 for a, st in statuses.items()
                 if st.latest is not None and ke.intersects(self.dkeys.result_latest(a))
+                and self.answers(a)
             }
         if aid is not None and not latest:
             self.reply_err(
@@ -471,11 +494,14 @@ class ZenohNode:
 
     def _answer_api(self, q: zenoh.Query) -> None:
         key = str(q.key_expr)
-        head = self.dkeys.api(self.instance, "")
-        op = key[len(head):] if key.startswith(head) else ""
+        # diag/service/<this instance or *>/api/<op>: a wildcard get fans out to the fleet
+        head = f"{self.dkeys.prefix}/service/"
+        parts = key[len(head):].split("/", 2) if key.startswith(head) else []
+        op = parts[2] if len(parts) == 3 and parts[1] == "api" else ""
         handler = self.api_handlers.get(op)
         if handler is None:
-            self.reply_err(q, {"error": "unknown_operation", "reason": f"no operation {op!r}"})
+            self.reply_err(q, {"error": "unknown_operation", "reason": f"no operation {op!r}",
+                               "instance": self.instance})
             return
         handler(q)
 
@@ -487,7 +513,7 @@ class ZenohNode:
             due: list[tuple[str, Health]] = []
             with self.registry.lock:
                 for a in self.registry.records():
-                    if a.present and now - a.health_sent >= period:
+                    if a.present and now - a.health_sent >= period and self.answers(a.aid):
                         a.health_sent = now
                         due.append((a.aid, a.health))
             for aid, h in due:

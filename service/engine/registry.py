@@ -189,6 +189,21 @@ class Registry:
             a.health_sent = now
             return True
 
+    def adopt(
+        self, aid: str, health: Health | None = None, latest: CheckResult | None = None
+    ) -> None:
+        """What another instance of the fleet published about ``aid``: its health, or a
+        result newer than the one held (so this instance is up to date if it takes over)."""
+        with self.changed:
+            a = self._by_aid.get(aid)
+            if a is None:
+                return
+            if health is not None:
+                a.health = health
+            if latest is not None and (a.latest is None or latest.ended_at >= a.latest.ended_at):
+                a.latest = latest
+            self.changed.notify_all()
+
     def notify(self) -> None:
         with self.changed:
             self.changed.notify_all()

@@ -37,6 +37,7 @@ from .driver import CheckDriver
 from .events import EventBus
 from .lifecycle import Admission, CheckRecord, Lifecycle
 from .node import ZenohNode
+from .ownership import Ownership
 from .realtime import LoadReport, LoopSettings
 from .registry import ActuatorStatus, Registry
 
@@ -102,6 +103,8 @@ class StandstillService:
         self._stack = contextlib.ExitStack()
         self.node: ZenohNode | None = None
         self.lifecycle: Lifecycle | None = None
+        self.ownership: Ownership | None = None
+        """Which actuators this instance drives in its fleet (``diag/lease/<aid>/*``)."""
         self.extensions: list[Any] = []
         """Parts started after the node and closed before it (history, scheduler, ...)."""
 
@@ -182,12 +185,28 @@ class StandstillService:
         node_ref.append(self.node)
         from .api_server import EngineApi
         from .local_port import LocalPort
+        from .ownership import MemberInfo, Ownership
 
-        EngineApi(LocalPort(self), self.node).install()
+        self.ownership = Ownership(
+            self.session,
+            MemberInfo(s.instance, tuple(s.actuators.serve), tuple(s.fleet.pin)),
+            s.plant_keys,
+            s.diag_keys,
+            self.registry,
+            self.lifecycle,
+            self.bus,
+            settle_s=s.fleet.settle_s,
+            api_timeout_s=max(2.0, s.fleet.timeout_s),
+            health_policy=self.lifecycle.health_policy,
+        )
+        self.lifecycle.gate = self.ownership
+        self.node.answers = self.ownership.answers
+        EngineApi(LocalPort(self), self.node, self.ownership).install()
         for ext in self.extensions:
             if hasattr(ext, "attach"):
                 ext.attach(self)
         self.node.start()
+        self.ownership.start()
         for ext in self.extensions:
             if hasattr(ext, "start"):
                 ext.start()
@@ -197,7 +216,7 @@ class StandstillService:
         if self._session is None:
             return
         if self.node is not None:
-            self.node.close(timeout_s)
+            self.node.close(timeout_s, before_undeclare=self._close_ownership)
         for ext in reversed(self.extensions):
             if hasattr(ext, "close"):
                 try:
@@ -208,6 +227,10 @@ class StandstillService:
         self._session = None
         self._stack.close()
         log.info("standstill service %s closed", self.settings.instance)
+
+    def _close_ownership(self) -> None:
+        if self.ownership is not None:
+            self.ownership.close()
 
     def __enter__(self) -> StandstillService:
         return self.start()
@@ -221,18 +244,28 @@ class StandstillService:
             raise RuntimeError("the service is not started")
         return self.lifecycle
 
-    def start_check(self, aid: str, kind: str, source: str = "local") -> str:
+    def start_check(
+        self, aid: str, kind: str, source: str = "local", check_id: str | None = None
+    ) -> str:
         """Queue a check; return its id (the result comes on ``diag/<aid>/result``).
+
+        ``check_id`` keeps the id of a check another instance hands over.
 
         Raises
         ------
         CheckRefused
-            Why not (one subclass per reason).
+            Why not (one subclass per reason; ``not_owner`` names the instance that
+            serves the actuator in a fleet).
         """
         lc = self._lc()
         assert self.node is not None
         self.node.refetch_if_needed(aid)
-        return lc.request(aid, kind, source=source).check_id
+        return lc.request(aid, kind, source=source, check_id=check_id).check_id
+
+    def serves(self, aid: str) -> bool:
+        """This instance speaks for ``aid`` in its fleet (it holds the lease, or it is the
+        owner and nobody holds it); always True on its own."""
+        return self.ownership.answers(aid) if self.ownership is not None else True
 
     def check(self, check_id: str) -> CheckRecord:
         """A check held in memory (queued, running or recently finished)."""

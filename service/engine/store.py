@@ -4,14 +4,17 @@ One :class:`CheckStore` per process. It serialises every statement behind a
 lock (SQLite allows one writer at a time anyway), commits each write on its own
 (``synchronous=FULL`` in WAL mode), so a crash loses nothing that a method call
 had returned from. A check is recorded when it starts (state ``running``) and
-updated when it ends; on open, a check still marked running cannot be running
-any more and is closed as ``aborted`` with :data:`STOPPED_REASON`.
+updated when it ends. Each row names the instance that ran the check, so several
+instances may share one file: on open, a check still marked running *by this
+instance* (or by a release that did not record instances) cannot be running
+any more and is closed as ``aborted`` with :data:`STOPPED_REASON`; the live
+checks of other instances are left alone.
 
 Schema (``PRAGMA user_version`` = :data:`SCHEMA_VERSION`)::
 
     checks(check_id PK, aid, kind, state, outcome, reason, started_at, started_ts,
            ended_at, ended_ts, offset_m, result_json, trace_z, trace_points,
-           trace_source_points, record_version)
+           trace_source_points, record_version, instance)
     calibrations(id PK, aid, kind, version, created_at, created_ts,
                  source_check_id, data_json, record_version)   UNIQUE(aid, kind, version)
 
@@ -56,8 +59,9 @@ __all__ = [
     "parse_iso",
 ]
 
-SCHEMA_VERSION = 1
-"""``PRAGMA user_version`` of a database this module created."""
+SCHEMA_VERSION = 2
+"""``PRAGMA user_version`` of a database this module created (2: ``checks.instance``;
+a version-1 file is migrated on open)."""
 RECORD_VERSION = 1
 """Version of the payload format written into ``record_version``."""
 STOPPED_REASON = "service stopped while the check was running"
@@ -185,6 +189,8 @@ class CheckRecord:
     trace_points: int
     trace_source_points: int
     record_version: int
+    instance: str | None = None
+    """The service instance that ran the check (None: recorded before instances were)."""
 
 
 @dataclass(frozen=True)
@@ -246,7 +252,8 @@ CREATE TABLE IF NOT EXISTS checks (
     trace_z BLOB,
     trace_points INTEGER NOT NULL DEFAULT 0,
     trace_source_points INTEGER NOT NULL DEFAULT 0,
-    record_version INTEGER NOT NULL
+    record_version INTEGER NOT NULL,
+    instance TEXT
 );
 CREATE INDEX IF NOT EXISTS checks_aid_started ON checks (aid, started_ts DESC);
 CREATE INDEX IF NOT EXISTS checks_started ON checks (started_ts DESC);
@@ -267,7 +274,7 @@ CREATE TABLE IF NOT EXISTS calibrations (
 
 _COLUMNS = (
     "check_id, aid, kind, state, outcome, reason, started_at, ended_at, offset_m, "
-    "result_json, trace_points, trace_source_points, record_version"
+    "result_json, trace_points, trace_source_points, record_version, instance"
 )
 
 
@@ -287,6 +294,7 @@ def _row_to_record(row: sqlite3.Row) -> CheckRecord:
         trace_points=row["trace_points"],
         trace_source_points=row["trace_source_points"],
         record_version=row["record_version"],
+        instance=row["instance"],
     )
 
 
@@ -314,6 +322,10 @@ class CheckStore:
         Rows kept of each trace (:func:`downsample_trace`).
     clock
         Unix seconds, for ``started_at``/``ended_at`` defaults and retention.
+    instance
+        The service instance that opens it: on open, only its own checks (and those
+        of no recorded instance) left running are closed as aborted. None closes
+        every running check (one instance per file).
     """
 
     def __init__(
@@ -322,8 +334,10 @@ class CheckStore:
         retention: Retention | None = None,
         trace_max_points: int = 2000,
         clock: Callable[[], float] = time.time,
+        instance: str | None = None,
     ) -> None:
         self.path = str(path)
+        self.instance = instance
         self.retention = retention or Retention()
         self.trace_max_points = trace_max_points
         self._clock = clock
@@ -369,15 +383,23 @@ class CheckStore:
                     f"{self.path} has schema version {version}; this release reads "
                     f"{SCHEMA_VERSION} at most"
                 )
+            with self._tx() as db:
+                cols = {r[1] for r in db.execute("PRAGMA table_info(checks)").fetchall()}
+                if cols and "instance" not in cols:  # a version-1 file
+                    db.execute("ALTER TABLE checks ADD COLUMN instance TEXT")
             self._conn.executescript(_SCHEMA)
+            self._conn.execute("CREATE INDEX IF NOT EXISTS checks_instance ON checks (instance)")
             self._conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
 
     def _abort_running(self) -> list[str]:
         now = self._clock()
+        sql = "SELECT check_id, aid, kind, started_at FROM checks WHERE state = 'running'"
+        args: tuple[Any, ...] = ()
+        if self.instance is not None:
+            sql += " AND (instance = ? OR instance IS NULL)"
+            args = (self.instance,)
         with self._tx() as db:
-            rows = db.execute(
-                "SELECT check_id, aid, kind, started_at FROM checks WHERE state = 'running'"
-            ).fetchall()
+            rows = db.execute(sql, args).fetchall()
             for row in rows:
                 result = {
                     "check_id": row["check_id"],
@@ -410,16 +432,23 @@ class CheckStore:
 
     # ---------------------------------------------------------------- writes
     def record_start(
-        self, check_id: str, aid: str, kind: str, started_at: str | None = None
+        self,
+        check_id: str,
+        aid: str,
+        kind: str,
+        started_at: str | None = None,
+        instance: str | None = None,
     ) -> None:
-        """Record a check that has just started (state ``running``)."""
+        """Record a check that has just started (state ``running``) on ``instance``
+        (this store's own by default)."""
         ts = parse_iso(started_at) if started_at else self._clock()
         try:
             with self._tx() as db:
                 db.execute(
                     "INSERT INTO checks (check_id, aid, kind, state, started_at, started_ts, "
-                    "record_version) VALUES (?, ?, ?, 'running', ?, ?, ?)",
-                    (check_id, aid, kind, iso_utc(ts), ts, RECORD_VERSION),
+                    "record_version, instance) VALUES (?, ?, ?, 'running', ?, ?, ?, ?)",
+                    (check_id, aid, kind, iso_utc(ts), ts, RECORD_VERSION,
+                     instance or self.instance),
                 )
         except sqlite3.IntegrityError:
             raise StoreError(f"check {check_id!r} is already recorded") from None
@@ -461,20 +490,23 @@ class CheckStore:
             blob = encode_trace(small)
         offset = result.get("offset_m") if outcome == "ok" and kind == "homing" else None
         offset_f = float(offset) if isinstance(offset, (int, float)) else None
+        ran_on = result.get("service")
+        instance = str(ran_on) if isinstance(ran_on, str) and ran_on else self.instance
         with self._tx() as db:
             # one upsert: a check recorded at its start keeps its aid, kind and record version
             db.execute(
                 "INSERT INTO checks (check_id, aid, kind, state, outcome, reason, "
                 "started_at, started_ts, ended_at, ended_ts, offset_m, result_json, "
-                "trace_z, trace_points, trace_source_points, record_version) "
-                "VALUES (?, ?, ?, 'finished', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) "
+                "trace_z, trace_points, trace_source_points, record_version, instance) "
+                "VALUES (?, ?, ?, 'finished', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) "
                 "ON CONFLICT(check_id) DO UPDATE SET state = 'finished', "
                 "outcome = excluded.outcome, reason = excluded.reason, "
                 "started_at = excluded.started_at, started_ts = excluded.started_ts, "
                 "ended_at = excluded.ended_at, ended_ts = excluded.ended_ts, "
                 "offset_m = excluded.offset_m, result_json = excluded.result_json, "
                 "trace_z = excluded.trace_z, trace_points = excluded.trace_points, "
-                "trace_source_points = excluded.trace_source_points",
+                "trace_source_points = excluded.trace_source_points, "
+                "instance = COALESCE(checks.instance, excluded.instance)",
                 (
                     check_id,
                     aid,
@@ -491,6 +523,7 @@ class CheckStore:
                     points,
                     source,
                     RECORD_VERSION,
+                    instance,
                 ),
             )
         self.prune(aid)

@@ -190,6 +190,37 @@ class DiagKeys:
         """Liveliness token of a service instance, ``diag/service/<instance>``."""
         return f"{self.prefix}/service/{validate_aid(instance)}"
 
+    def services(self) -> str:
+        """Key expression of every instance's liveliness token, ``diag/service/*``."""
+        return f"{self.prefix}/service/*"
+
+    def instance_of_token(self, key: str) -> str | None:
+        """The instance of a ``diag/service/<instance>`` token key, or None if it is not one."""
+        head = self.prefix + "/service/"
+        if not key.startswith(head):
+            return None
+        inst = key[len(head) :]
+        return inst if AID_RE.match(inst) else None
+
+    def lease(self, aid: str, instance: str) -> str:
+        """Liveliness token ``diag/lease/<aid>/<instance>``: ``instance`` holds the lease of
+        ``aid`` (a token has no payload, so its holder is the last chunk)."""
+        return f"{self.prefix}/lease/{validate_aid(aid)}/{validate_aid(instance)}"
+
+    def leases(self) -> str:
+        """Key expression of every lease token, ``diag/lease/*/*``."""
+        return f"{self.prefix}/lease/*/*"
+
+    def lease_of(self, key: str) -> tuple[str, str] | None:
+        """``(aid, instance)`` of a ``diag/lease/<aid>/<instance>`` key, or None."""
+        head = self.prefix + "/lease/"
+        if not key.startswith(head):
+            return None
+        parts = key[len(head) :].split("/")
+        if len(parts) != 2 or not all(AID_RE.match(p) for p in parts):
+            return None
+        return parts[0], parts[1]
+
     def check(self, aid: str) -> str:
         """Queryable ``diag/<aid>/check``."""
         return self._k(aid, "check")

@@ -412,7 +412,8 @@ def shutdown(env: Env) -> dict[str, Any]:
     """A second service instance closed while its homing drives the chambers."""
     aid = "hostile-1"
     before = stats(env, aid)
-    settings = Settings(instance="test-svc-2")
+    # pinned: in the fleet of two, the actuator moves to the second instance (between checks)
+    settings = Settings(instance="test-svc-2", fleet={"pin": [aid]})
     svc2 = StandstillService(settings, peer_config(connect=[env.plant_port])).start()
     ended: list[CheckResult] = []
     svc2.bus.subscribe("check_finished", lambda ev: ended.append(ev.result))
