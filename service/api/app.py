@@ -135,7 +135,7 @@ def create_app(settings: Settings, port: ServicePort) -> FastAPI:
         ],
     )
     app.state.ctx = ctx
-    install_error_handlers(app)
+    install_error_handlers(app, methods_at=lambda path: _methods_at(app, path))
     app.add_middleware(HttpGuard, counter=ctx.http, max_body_bytes=h.max_body_bytes)
 
     for router in ROUTERS:  # each names its full prefix: route templates are whole paths
@@ -159,6 +159,15 @@ def create_app(settings: Settings, port: ServicePort) -> FastAPI:
     else:
         log.warning("dashboard files not found; serving the API only (no /docs, no /redoc)")
     return app
+
+
+def _methods_at(app: FastAPI, path: str) -> list[str]:
+    """Every method the app's API routes serve at ``path`` (sorted)."""
+    methods: set[str] = set()
+    for route in [*app.routes, *(r for router in ROUTERS for r in router.routes)]:
+        if isinstance(route, APIRoute) and route.path_regex.match(path):
+            methods |= route.methods or set()
+    return sorted(methods)
 
 
 def _error_ref(description: str) -> dict[str, Any]:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -217,11 +217,21 @@ def validation_details(errors: Sequence[Mapping[str, Any]]) -> list[dict[str, An
     return out
 
 
-def install_error_handlers(app: FastAPI) -> None:
+def install_error_handlers(
+    app: FastAPI, methods_at: Callable[[str], Sequence[str]] | None = None
+) -> None:
     """Register the handlers that give every error the same body.
 
     Anything no handler takes is the last resort of :class:`~service.api.guard.HttpGuard`
     (500 ``internal_error`` with an error id, logged once).
+
+    Parameters
+    ----------
+    app
+        The app.
+    methods_at
+        Every method the app serves at a path: a 405's ``Allow`` header names them all
+        (Starlette's names those of the first route that matched the path only).
     """
 
     async def api_error(_: Request, exc: Exception) -> JSONResponse:
@@ -245,13 +255,18 @@ def install_error_handlers(app: FastAPI) -> None:
         details = validation_details(exc.errors())
         return JSONResponse(_body("validation_error", "the request is not valid", details), 422)
 
-    async def http_error(_: Request, exc: Exception) -> JSONResponse:
+    async def http_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StarletteHTTPException)
         code = _HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}")
         message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         if exc.status_code == 404 and message == "Not Found":
             message = "no such resource"
-        return JSONResponse(_body(code, message), exc.status_code, headers=dict(exc.headers or {}))
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405 and methods_at is not None:
+            allowed = methods_at(request.url.path)
+            if allowed:
+                headers["Allow"] = ", ".join(allowed)
+        return JSONResponse(_body(code, message), exc.status_code, headers=headers)
 
     app.add_exception_handler(ApiError, api_error)
     app.add_exception_handler(StandstillError, refusal)

@@ -1,10 +1,14 @@
-"""Strict JSON request bodies: RFC 8259 and nothing more, refused as 422 otherwise.
+"""Strict requests: JSON bodies of RFC 8259 and nothing more, no unknown query parameter.
 
 Python's :func:`json.loads` takes ``NaN``, ``Infinity`` and ``-Infinity``, turns ``1e309``
 into an infinity and an integer of any length into an ``int``. None of these is a value the
 API can use, and each used to reach the handlers as a float no JSON encoder can write back.
 :class:`StrictJsonRoute` (the ``route_class`` of every router) parses bodies with
 :func:`strict_loads` instead; what it refuses becomes FastAPI's ``json_invalid`` 422.
+
+A query parameter the route does not name is refused too (422 ``extra_forbidden``),
+after the token is checked: a typo (``limt=5``) must not leave a default silently in
+force, as in the settings and the bodies (``extra="forbid"``).
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ import math
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi import Request, Response
+from fastapi import Depends, Request, Response
+from fastapi.dependencies.models import Dependant
+from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 
 __all__ = ["MAX_INT", "StrictJsonRequest", "StrictJsonRoute", "strict_loads"]
@@ -78,8 +84,54 @@ class StrictJsonRequest(Request):
         return self._json
 
 
+def _query_names(dependant: Dependant) -> frozenset[str]:
+    names: set[str] = set()
+    todo = [dependant]
+    while todo:
+        d = todo.pop()
+        names.update(f.alias for f in d.query_params)
+        todo.extend(d.dependencies)
+    return frozenset(names)
+
+
+_NAMES: dict[int, frozenset[str]] = {}
+
+
+def _no_unknown_query(request: Request) -> None:
+    """Refuse a query parameter the matched route does not declare (422)."""
+    route = request.scope.get("route")
+    if not isinstance(route, APIRoute):
+        return
+    known = _NAMES.get(id(route))
+    if known is None:
+        known = _NAMES[id(route)] = _query_names(route.dependant)
+    unknown = [k for k in request.query_params if k not in known]
+    if unknown:
+        raise RequestValidationError(
+            [
+                {
+                    "type": "extra_forbidden",
+                    "loc": ("query", name),
+                    "msg": "unknown query parameter",
+                    "input": request.query_params.get(name),
+                }
+                for name in unknown
+            ]
+        )
+
+
+_NO_UNKNOWN_QUERY = Depends(_no_unknown_query)
+
+
 class StrictJsonRoute(APIRoute):
-    """An :class:`APIRoute` whose handler reads bodies with :class:`StrictJsonRequest`."""
+    """An :class:`APIRoute` that reads bodies with :class:`StrictJsonRequest` and refuses
+    unknown query parameters (its last dependency: after the token checks)."""
+
+    def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
+        deps = list(kwargs.pop("dependencies", None) or [])
+        if _NO_UNKNOWN_QUERY not in deps:
+            deps.append(_NO_UNKNOWN_QUERY)
+        super().__init__(path, endpoint, dependencies=deps, **kwargs)
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         """The route's handler, given a :class:`StrictJsonRequest`."""

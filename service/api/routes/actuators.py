@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Path, Query, Response
+from pydantic import BeforeValidator
 
 from ...engine.store import parse_iso
 from ..deps import CtxDep, ReadAccess, WriteAccess
@@ -64,9 +66,22 @@ OutcomeQuery = Annotated[
     Literal["ok", "fault", "aborted", "running"] | None,
     Query(description="Only checks with this outcome (`running`: not ended)."),
 ]
+_ISO_DATETIME = re.compile(
+    r"\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}(:\d{2}(\.\d{1,9})?)?([Zz]|[+-]\d{2}:?\d{2})?"
+)
+
+
+def _iso_text(value: Any) -> Any:
+    """Only ISO 8601 date-times: pydantic would also take Unix seconds and bare dates."""
+    if isinstance(value, str) and not _ISO_DATETIME.fullmatch(value):
+        raise ValueError("must be an ISO 8601 date-time, e.g. 2026-11-02T08:00:00Z")
+    return value
+
+
 TimeQuery = Annotated[
     datetime | None,
-    Query(description="ISO 8601 bound on the start time (UTC if no offset), years 1970–9999."),
+    BeforeValidator(_iso_text),
+    Query(description="ISO 8601 bound on the start time (UTC if no offset)."),
 ]
 LimitQuery = Annotated[int, Query(ge=1, le=500, description="Page size.")]
 MAX_OFFSET = 1_000_000_000
@@ -74,25 +89,18 @@ OffsetQuery = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="Rows to ski
 
 
 def _unix(name: str, value: datetime | None) -> float | None:
-    """``value`` in Unix seconds (naive is UTC); 422 outside 1970–9999 or unrepresentable."""
+    """``value`` in Unix seconds (naive is UTC); 422 if it has none."""
     if value is None:
         return None
     try:
-        t = parse_iso(value.isoformat())
+        return parse_iso(value.isoformat())
     except (ValueError, OverflowError, OSError):
-        t = -1.0
-    if not 0.0 <= t < _YEAR_10000:
         raise ApiError(
             422,
             "validation_error",
-            f"'{name}' must be between 1970 and 9999 (UTC)",
+            f"'{name}' is not a time this service can compare",
             [{"loc": ["query", name], "msg": "out of range", "type": "value_error"}],
-        )
-    return t
-
-
-_YEAR_10000 = 253402300800.0
-"""Unix seconds of 10000-01-01T00:00:00Z."""
+        ) from None
 
 
 def history_page(
@@ -108,12 +116,12 @@ def history_page(
     """A page of the history (shared with ``GET /checks``)."""
     s = _unix("since", since)
     u = _unix("until", until)
-    if s is not None and u is not None and u <= s:
+    if s is not None and u is not None and u < s:  # equal: an empty interval, an empty page
         raise ApiError(
             422,
             "validation_error",
-            "'until' must be later than 'since'",
-            [{"loc": ["query", "until"], "msg": "must be later than since", "type": "value_error"}],
+            "'until' must not be earlier than 'since'",
+            [{"loc": ["query", "until"], "msg": "earlier than since", "type": "value_error"}],
         )
     page = ctx.require_store().history(
         aid, kind=kind, outcome=outcome, since=s, until=u, limit=limit, offset=offset
