@@ -97,7 +97,9 @@ def add_demo_parser(sub: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--data", default="data", help="directory for the SQLite history")
     p.add_argument("--http-port", type=int, default=8080, help="REST and dashboard port (0: any)")
-    p.add_argument("--token", default="", help="bearer token for mutating calls (default: random)")
+    p.add_argument(
+        "--token", default="", help="bearer token to read and start checks (default: random)"
+    )
     p.add_argument("--exit", action="store_true", help="stop after the table instead of serving")
     p.add_argument("-v", "--verbose", action="store_true", help="log the service's INFO lines")
     p.set_defaults(func=cmd_demo)
@@ -167,7 +169,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
             http = stack.enter_context(
                 HttpServer(create_app(settings, LocalPort(svc)), "127.0.0.1", http_port)
             )
-            print(f"dashboard and REST API: {http.url}/   (token for starting checks: {token})")
+            print(
+                f"dashboard and REST API: {http.url}/   "
+                f"(token to read and to start checks: {token})"
+            )
             for aid, _ in PLAN:
                 if not svc.wait_actuator(aid, timeout_s=30.0):
                     print(f"actuator {aid} did not appear; see {data / 'plant.log'}")
@@ -210,7 +215,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print()
             if args.exit:
                 return 0
-            print(f"dashboard: {http.url}/  — Ctrl-C to stop")
+            print(f"dashboard: {http.url}/  (enter the token above)  — Ctrl-C to stop", flush=True)
             stop.wait()
     finally:
         for sig, h in old.items():
