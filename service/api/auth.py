@@ -176,14 +176,14 @@ class TokenRegistry:
                 403,
                 "reads_disabled",
                 "no API token is configured, so nothing can be read over HTTP; set "
-                "STANDSTILL_HTTP__TOKENS or a token file, or allow anonymous reads",
+                "[http] tokens or token_file (STANDSTILL_HTTP__TOKEN_FILE), or anonymous_read",
             )
         if need == "write" and not tokens.write:
             raise ApiError(
                 403,
                 "writes_disabled",
-                "no API token is configured, so checks cannot be started over HTTP; "
-                "set STANDSTILL_TOKENS or STANDSTILL_TOKEN_FILE",
+                "no write token is configured, so checks cannot be started over HTTP; "
+                "set [http] tokens or token_file (STANDSTILL_HTTP__TOKEN_FILE)",
             )
         if not authorization:
             raise ApiError(
