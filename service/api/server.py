@@ -34,6 +34,7 @@ class HttpServer:
                 log_level="warning",
                 lifespan="on",
                 timeout_graceful_shutdown=3,
+                server_header=False,  # no "server: uvicorn": nothing to fingerprint
             )
         )
         self._thread = threading.Thread(target=self._server.run, name="http", daemon=True)

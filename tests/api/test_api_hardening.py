@@ -276,7 +276,8 @@ def test_a_500_on_a_real_server_is_logged_once(
     with HttpServer(create_app(fake.settings, fake), "127.0.0.1", 0) as http:
         for _ in range(3):
             r = httpx.get(f"{http.url}/api/v1/actuators", headers=READER, timeout=10)
-            assert r.status_code == 500
+            assert r.status_code == 500 and r.json()["error"]["code"] == "internal_error"
+            assert "server" not in r.headers  # uvicorn does not name itself
     lines = [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
     assert len(lines) == 3, [(rec.name, rec.getMessage()) for rec in lines]
     assert {rec.name for rec in lines} == {"service.api.guard"}

@@ -56,7 +56,7 @@ def readyz(ctx: CtxDep) -> JSONResponse:
             "content": {"text/plain": {"example": "standstill_active_checks 0\n"}},
             "description": "Prometheus text exposition format 0.0.4.",
         },
-        **error_responses(401),
+        **error_responses(401, 503),
     },
 )
 def metrics(ctx: CtxDep) -> Response:
