@@ -28,7 +28,7 @@ from fastapi.staticfiles import StaticFiles
 
 from ..port import ServicePort
 from ..settings import Settings
-from .auth import TokenRegistry
+from .auth import Scope, TokenRegistry
 from .deps import BEARER_SCHEME, AppContext, access_of
 from .errors import install_error_handlers
 from .guard import HttpGuard
@@ -170,6 +170,26 @@ def _methods_at(app: FastAPI, path: str) -> list[str]:
     return sorted(methods)
 
 
+def _document_operation(path: str, op: dict[str, Any], guarded: bool) -> None:
+    """One operation's security and error responses (see :func:`_document`)."""
+    responses = op.setdefault("responses", {})
+    if guarded:
+        op["security"] = [{BEARER_SCHEME: []}]
+        responses.setdefault("401", _error_ref("Missing or invalid bearer token"))
+    else:
+        op.pop("security", None)
+        responses.pop("401", None)
+    if op.get("parameters") or "requestBody" in op:
+        # FastAPI's own 422 names its {"detail"} body, which the API never sends
+        if "HTTPValidationError" in str(responses.get("422")):
+            del responses["422"]
+        responses.setdefault("422", _error_ref("Invalid request"))
+    if "requestBody" in op:
+        responses.setdefault("413", _error_ref("Request body too large"))
+    if path.startswith(API_PREFIX + "/"):
+        responses.setdefault("503", _error_ref("Not available now"))
+
+
 def _error_ref(description: str) -> dict[str, Any]:
     return {
         "description": description,
@@ -193,32 +213,22 @@ def _document(app: FastAPI, anonymous_read: bool) -> None:
             return app.openapi_schema
         schema = generate()
         paths = schema.get("paths", {})
-        routes = [r for router in ROUTERS for r in router.routes]
-        for route in routes:
-            if not isinstance(route, APIRoute) or not route.include_in_schema:
-                continue
-            need = access_of(route)
-            guarded = need == "write" or (need == "read" and not anonymous_read)
-            for method in route.methods or ():
-                op = paths.get(route.path_format, {}).get(method.lower())
-                if op is None:
-                    continue
-                responses = op.setdefault("responses", {})
-                if guarded:
-                    op["security"] = [{BEARER_SCHEME: []}]
-                    responses.setdefault("401", _error_ref("Missing or invalid bearer token"))
+        needs: dict[tuple[str, str], Scope | None] = {}
+        for route in (r for router in ROUTERS for r in router.routes):
+            if isinstance(route, APIRoute) and route.include_in_schema:
+                for method in route.methods or ():
+                    needs[(route.path_format, method.lower())] = access_of(route)
+        for path, ops in paths.items():
+            for method, op in ops.items():
+                if (path, method) in needs:
+                    need = needs[(path, method)]
+                elif "security" in op:  # a router of its own: FastAPI saw a token check
+                    need = "read" if method in ("get", "head") else "write"
                 else:
-                    op.pop("security", None)
-                    responses.pop("401", None)
-                if op.get("parameters") or "requestBody" in op:
-                    # FastAPI's own 422 names its {"detail"} body, which the API never sends
-                    if "HTTPValidationError" in str(responses.get("422")):
-                        del responses["422"]
-                    responses.setdefault("422", _error_ref("Invalid request"))
-                if "requestBody" in op:
-                    responses.setdefault("413", _error_ref("Request body too large"))
-                if route.path_format.startswith(API_PREFIX + "/"):
-                    responses.setdefault("503", _error_ref("Not available now"))
+                    need = None
+                _document_operation(
+                    path, op, need == "write" or (need == "read" and not anonymous_read)
+                )
         components = schema.get("components", {}).get("schemas", {})
         if "HTTPValidationError" not in str(paths):
             components.pop("HTTPValidationError", None)

@@ -63,8 +63,11 @@ def parse_token_file(text: str) -> tuple[list[str], list[str]]:
 
 
 def exposed_mode(mode: int) -> str:
-    """How a token file's mode exposes it ("" if it does not): to other users, or to
-    writers in its group (who could add a token of their own)."""
+    """How a token file's mode exposes it; "" if it does not.
+
+    Other users may read (or write) it, or its group may write it (and add a token of its
+    own). A group that may only read is how a service's group is meant to reach it.
+    """
     what = []
     if mode & (stat.S_IROTH | stat.S_IWOTH):
         what.append("readable or writable by other users")

@@ -107,8 +107,10 @@ WriteAccess = Depends(_write_access)
 
 
 def access_of(route: APIRoute) -> Scope | None:
-    """The token a route asks for: ``write``, ``read`` (which ``anonymous_read`` may waive),
-    or None for an open route."""
+    """The token a route asks for: ``write``, ``read``, or None (an open route).
+
+    ``read`` is what ``anonymous_read`` waives; ``write`` is never waived.
+    """
     calls: set[Any] = set()
     todo = [route.dependant]
     while todo:

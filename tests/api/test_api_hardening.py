@@ -382,26 +382,27 @@ def test_openapi_security_is_what_is_enforced(
         spec = c.get("/openapi.json").json()
         assert set(spec["components"]["securitySchemes"]) == {"HTTPBearer"}
         assert "HTTPValidationError" not in json.dumps(spec)
-        guarded = open_ = 0
+        seen = 0
         for path, ops in spec["paths"].items():
             for method, op in ops.items():
                 url = re.sub(r"\{[^}]+\}", "press-7", path)
                 r = c.request(method.upper(), url, json={"kind": "homing"})
-                if "security" in op:
+                # what the service must enforce: writes always, reads unless anonymous
+                is_read = method == "get" and (path.startswith("/api/v1/") or path == "/metrics")
+                must = method == "post" or (is_read and not anonymous)
+                assert ("security" in op) is must, (method, path)
+                if must:
                     assert op["security"] == [{"HTTPBearer": []}], (path, method)
                     assert "401" in op["responses"]
                     assert r.status_code == 401, (method, path, r.status_code)
-                    guarded += 1
                 else:
                     assert "401" not in op["responses"], (path, method)
                     assert r.status_code != 401, (method, path, r.text)
-                    open_ += 1
                 assert "422" not in op["responses"] or "ErrorResponse" in json.dumps(
                     op["responses"]["422"]
                 )
-        writes = 3
-        reads = 15
-        assert (guarded, open_) == ((writes, reads + 2) if anonymous else (writes + reads, 2))
+                seen += 1
+        assert seen >= 20
         for probe in ("/healthz", "/readyz"):
             assert "security" not in spec["paths"][probe]["get"]
         assert ("security" in spec["paths"]["/metrics"]["get"]) is not anonymous
