@@ -7,16 +7,19 @@ For each N this starts, on loopback (peers, multicast scouting off):
 * in this process, an *echo service*: it asks every actuator for a window and,
   once granted, answers each pressure sample with a valve command (a 3 Hz,
   ±0.3 V excitation about the valves' neutral, ``valid_for_s`` 20 ms), as a
-  check does; Zenoh callbacks queue, one worker thread publishes, as the
-  service does. ``--idle`` sends nothing (the actuators rest, vented);
+  check does; one thread drains a FIFO channel of the samples and publishes,
+  as the service's loop does. ``--idle`` sends nothing (the actuators rest,
+  vented);
 * with ``--load``, a CPU burner process on top (a busy loop at normal priority).
 
 After ``--seconds`` it reads every actuator's ``stats`` (the adapter's
-``real_time_factor``, loop timing, overruns, and per check the late ticks:
-pressure samples between the first command and the release with no unexpired
-command applied), releases, and stops the plant. It prints one row per N.
+``real_time_factor``, loop timing and CPU, overruns, and per check the late
+ticks: pressure samples between the first command and the release with no
+unexpired command applied, and with ``--measure-latency`` the command latency
+at arrival), releases, and stops the plant. It prints one row per N.
 
     python -m plant_adapter.fleet_bench [--n 1 10 20 50] [--seconds 10] [--load] [--idle]
+        [--measure-latency]
 
 ``python -m plant_adapter.sim.plant --fleet 1 10 20 50`` runs the same.
 """
@@ -27,7 +30,6 @@ import argparse
 import json
 import math
 import os
-import queue
 import signal
 import socket
 import subprocess
@@ -86,7 +88,7 @@ class _Echo:
         self.send = send
         self.granted: set[str] = set()
         self.samples = 0
-        self._q: queue.SimpleQueue[tuple[str, float, int] | None] = queue.SimpleQueue()
+        self._stop = threading.Event()
         self._pubs = {
             a: session.declare_publisher(
                 f"plant/{a}/valves",
@@ -97,10 +99,10 @@ class _Echo:
             )
             for a in aids
         }
-        self._subs = [
-            session.declare_subscriber("plant/*/pressure", self._on_pressure),
-            session.declare_subscriber("plant/*/window", self._on_window),
-        ]
+        self._samples = session.declare_subscriber(
+            "plant/*/pressure", zenoh.handlers.FifoChannel(1 << 16)
+        )
+        self._subs = [self._samples, session.declare_subscriber("plant/*/window", self._on_window)]
         self._worker = threading.Thread(target=self._work, daemon=True)
         self._worker.start()
 
@@ -109,24 +111,24 @@ class _Echo:
         if obj.get("granted"):
             self.granted.add(str(smp.key_expr).split("/")[1])
 
-    def _on_pressure(self, smp: zenoh.Sample) -> None:
-        self.samples += 1
-        if self.send:
-            obj = json.loads(smp.payload.to_bytes())
-            self._q.put((str(smp.key_expr).split("/")[1], obj["t"], obj["seq"]))
-
     def _work(self) -> None:
         w = 2.0 * math.pi * 3.0
-        while True:
-            item = self._q.get()
-            if item is None:
-                return
-            aid, t, seq = item
-            if aid not in self.granted:
+        sub, loads, granted = self._samples, json.loads, self.granted
+        while not self._stop.is_set():
+            smp = sub.try_recv()
+            if smp is None:
+                time.sleep(1e-4)
                 continue
-            du = 0.3 * math.sin(w * t)
+            self.samples += 1
+            if not self.send:
+                continue
+            aid = str(smp.key_expr).split("/")[1]
+            if aid not in granted:
+                continue
+            obj = loads(smp.payload.to_bytes())
+            t, du = obj["t"], 0.3 * math.sin(w * obj["t"])
             self._pubs[aid].put(
-                f'{{"t":{t!r},"seq":{seq},"u_p":{5.0 + du!r},"u_n":{5.0 - du!r},'
+                f'{{"t":{t!r},"seq":{obj["seq"]},"u_p":{5.0 + du!r},"u_n":{5.0 - du!r},'
                 '"valid_for_s":0.02}'
             )
 
@@ -143,7 +145,7 @@ class _Echo:
         )
 
     def close(self) -> None:
-        self._q.put(None)
+        self._stop.set()
         self._worker.join(2.0)
         for d in (*self._subs, *self._pubs.values()):
             d.undeclare()  # type: ignore[attr-defined]
@@ -157,7 +159,9 @@ def _stats(session: zenoh.Session, aid: str) -> dict[str, Any]:
     raise RuntimeError(f"no stats from {aid}")
 
 
-def run_row(n: int, seconds: float, load: bool, idle: bool, tmp: Path) -> dict[str, Any]:
+def run_row(
+    n: int, seconds: float, load: bool, idle: bool, tmp: Path, measure_latency: bool = False
+) -> dict[str, Any]:
     """One row: N actuators for ``seconds`` of wall time."""
     port = _free_port()
     aids = [f"ax-{i}" for i in range(n)] if n > 1 else ["ax"]
@@ -165,6 +169,7 @@ def run_row(n: int, seconds: float, load: bool, idle: bool, tmp: Path) -> dict[s
         sys.executable, "-m", "plant_adapter.cli", "--count", str(n), "--aid", "ax",
         "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "-m", "peer",
         "--report-interval-s", str(max(1.0, seconds / 2.0)),
+        *(["--measure-latency"] if measure_latency else []),
     ]  # fmt: skip
     conf = build_config(
         ZenohOptions(mode="peer", connect=[f"tcp/127.0.0.1:{port}"], no_multicast_scouting=True)
@@ -216,10 +221,14 @@ def run_row(n: int, seconds: float, load: bool, idle: bool, tmp: Path) -> dict[s
             echo.close()
     st0 = stats[aids[0]]
     late = ticks = 0
+    lat: list[float] = []
     for a in aids:
-        acc = stats[a]["checks"].get(f"bench-{a}", {}).get("account", {})
+        chk = stats[a]["checks"].get(f"bench-{a}", {})
+        acc = chk.get("account", {})
         late += int(acc.get("late_ticks", 0))
         ticks += int(acc.get("ticks", 0))
+        if (m := chk.get("latency", {}).get("median_s")) is not None:
+            lat.append(float(m))
     lp = st0["loop"]
     return {
         "n": n,
@@ -230,6 +239,8 @@ def run_row(n: int, seconds: float, load: bool, idle: bool, tmp: Path) -> dict[s
         "busy_fraction": lp.get("busy_fraction"),
         "tick_median_us": lp.get("tick_us", {}).get("median"),
         "tick_p99_us": lp.get("tick_us", {}).get("p99"),
+        "loop_cpu": lp.get("loop_cpu"),
+        "latency_median_ms": 1e3 * sorted(lat)[len(lat) // 2] if lat else None,
         "overruns": st0["overruns"],
         "plant_cpu": cpu / wall,
         "samples_per_s": samples / wall,
@@ -250,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--load", action="store_true", help="a CPU burner process on top")
     ap.add_argument("--idle", action="store_true", help="no windows, no commands")
+    ap.add_argument(
+        "--measure-latency", action="store_true", help="the plant times commands at arrival"
+    )
     ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = ap.parse_args(argv)
     import tempfile
@@ -257,15 +271,21 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as d:
         for n in args.n:
-            rows.append(run_row(n, args.seconds, args.load, args.idle, Path(d)))
+            rows.append(
+                run_row(n, args.seconds, args.load, args.idle, Path(d), args.measure_latency)
+            )
             r = rows[-1]
+            lat_ms = r["latency_median_ms"]
+            lat_txt = "" if lat_ms is None else f"command latency median {lat_ms:.2f} ms, "
             print(  # noqa: T201 - the bench's output
                 f"N={r['n']:3d} {'idle' if r['idle'] else 'checking'}"
                 f"{' +load' if r['load'] else ''}: real-time factor "
                 f"{_fmt(r['real_time_factor'], '.3f')}, capacity {_fmt(r['capacity'], '.2f')}×, "
                 f"tick median {_fmt(r['tick_median_us'], '.0f')} µs p99 "
                 f"{_fmt(r['tick_p99_us'], '.0f')} µs, overruns {r['overruns']}, plant CPU "
-                f"{r['plant_cpu']:.2f} core, {r['samples_per_s']:.0f} samples/s received, "
+                f"{r['plant_cpu']:.2f} core (loop {_fmt(r['loop_cpu'], '.2f')}), "
+                f"{r['samples_per_s']:.0f} samples/s received, "
+                f"{lat_txt}"
                 f"late ticks {r['late_ticks']} of {r['ticks']}, granted {r['granted']}",
                 flush=True,
             )

@@ -346,8 +346,13 @@ class _Served:
         self.pub_wall = [0.0] * _RING
         self.checks: dict[str, _CheckStats] = {}
         self.current: _CheckStats | None = None
-        self.received = {"valves": 0, "window_requests": 0, "releases": 0, "unmatched": 0,
-                         "second_source": 0}
+        self.received = {
+            "valves": 0,
+            "window_requests": 0,
+            "releases": 0,
+            "unmatched": 0,
+            "second_source": 0,
+        }
         self.cmd_seq = -1  # newest seq commanded (the double-drive detector in _drain)
         self.last_t = -math.inf  # plant time and wall time of the newest published sample
         self.last_wall = -math.inf
@@ -398,6 +403,11 @@ class LoopStats:
         loop could run (``real_time_factor / busy_fraction``).
     tick_us : dict
         Median, p99 and max of the work per tick in that window, µs.
+    loop_cpu, process_cpu : float or None
+        CPU seconds per wall second in that window of the loop thread and of the
+        whole process (Zenoh's threads included). Work that is not CPU (a put
+        blocked by a slow subscriber, a host that gives the loop no core) is busy
+        time but not loop CPU.
     """
 
     real_time_factor: float | None = None
@@ -405,6 +415,8 @@ class LoopStats:
     busy_fraction: float | None = None
     capacity: float | None = None
     tick_us: dict[str, float | None] = field(default_factory=dict)
+    loop_cpu: float | None = None
+    process_cpu: float | None = None
     ticks: int = 0
     window_s: float = 0.0
 
@@ -475,6 +487,7 @@ class PlantAdapter:
         for x in self.served:
             x.attach(self.fleet)
         self._compiled = compiled_valves(self.fleet).tolist()  # may take the compiled path
+        self._limits = np.array([x.core.limits for x in self.served])
         _warm_up_commands()
         n = len(self.served)
         self._quiet = np.full(n, -math.inf)  # SimActuator.quiet_until of each actuator
@@ -899,49 +912,46 @@ class PlantAdapter:
 
     def _apply_commands(self, t_next: float) -> None:
         """This tick's valve commands (:meth:`_drain`): in one compiled call
-        (:meth:`PlantFleet.apply_commands`) for the actuators due now whose only events
-        before ``t_next`` are commands (:meth:`SimActuator.command_horizon`), which
-        then join the bulk path; through their cores for the others."""
+        (:func:`~plant_adapter.sim.fleet_commands.apply_commands`) for the actuators due
+        now whose only events before ``t_next`` are commands
+        (:meth:`SimActuator.command_horizon`), which then join the bulk path; through
+        their cores for the others."""
         commands = self._commands
         served = self.served
         plant_t = self.fleet._t
         tp = self._tp
-        bulk = self._compiled
+        compiled = self._compiled
         act: list[int] = []
         start = [0]
-        rows: list[tuple[float, ...]] = []
+        state: list[tuple[float, float]] = []
         cmds: list[tuple[float, float, float, float]] = []
         for j, items in commands.items():
             core = served[j].core
             h = core.command_horizon()
             d = core.deadline
-            if h > t_next + _EPS and tp[j] <= t_next + _EPS and d is not None and bulk[j]:
+            if h > t_next + _EPS and tp[j] <= t_next + _EPS and d is not None and compiled[j]:
                 t_j = float(plant_t[j])
                 # SimActuator.submit: arrival clamped to the plant's time, then by arrival
+                k = len(cmds)
                 for at, dl, u_p, u_n, _ in items:
                     cmds.append((t_j if t_j > at else at, dl, u_p, u_n))
                 if len(items) > 1:
-                    cmds[start[-1] :] = sorted(cmds[start[-1] :], key=_first)
+                    cmds[k:] = sorted(cmds[k:], key=_first)
                 act.append(j)
                 start.append(len(cmds))
-                rows.append((h, d, *core.limits))
+                state.append((h, d))
             else:
                 for item in items:
                     self._submit(j, item)
         if act:
-            c = np.array(cmds)
-            r = np.array(rows)
             out = apply_commands(
                 self.fleet,
                 t_next,
                 np.array(act, dtype=np.int64),
                 np.array(start, dtype=np.int64),
-                r[:, 0].copy(),
-                r[:, 1].copy(),
-                np.ascontiguousarray(r[:, 2:]),
-                c[:, 0].copy(),
-                c[:, 1].copy(),
-                np.ascontiguousarray(c[:, 2:]),
+                np.array(state),
+                self._limits,
+                np.array(cmds),
             ).tolist()
             quiet = self._quiet
             for j, (done, applied, clamped, late, dl, last_t) in zip(act, out, strict=True):
@@ -1006,7 +1016,7 @@ class PlantAdapter:
         if fast_idx.size:
             head = f'{{"t":{t_next!r},"seq":'
             nxt = []
-            put = self._put_pressure
+            clock = self.clock
             t_rep = repr(t_next)
             for i, p_p, p_n in zip(fast_idx.tolist(), p_ps, p_ns, strict=True):
                 s = served[i]
@@ -1014,7 +1024,15 @@ class PlantAdapter:
                 seq, t_s, t_p = core.pressure_tick(p_p, p_n)
                 nxt.append(t_p)
                 h = head if t_s == t_next else f'{{"t":{t_s!r},"seq":'  # same tick, rounded
-                put(s, h, t_s, seq, p_p, p_n)
+                # _put_pressure, inline
+                r = seq % _RING
+                wall = clock()
+                s.pub_seq[r] = seq
+                s.pub_wall[r] = wall
+                s.last_t = t_s
+                s.last_wall = wall
+                if (put := s.put_pressure) is not None:
+                    put(f'{h}{seq},"p_p":{p_p!r},"p_n":{p_n!r}}}')
                 y = core.position_tick(t_next)
                 if y is not None:
                     s.pubs["position"].put(f'{{"t":{t_rep}{s.position_head}{y!r}}}')
@@ -1025,9 +1043,11 @@ class PlantAdapter:
             for ev in events:
                 self._publish(s, ev)
 
-    def _report(self, sim_s: float, wall_s: float, busy_s: float) -> None:
+    def _report(self, sim_s: float, wall_s: float, busy_s: float, cpu: tuple[float, float]) -> None:
         lp = self.loop
         lp.window_s = wall_s
+        lp.loop_cpu = cpu[0] / wall_s if wall_s > 0 else None
+        lp.process_cpu = cpu[1] / wall_s if wall_s > 0 else None
         lp.real_time_factor = sim_s / wall_s if wall_s > 0 else None
         if lp.real_time_factor is not None:
             lo = lp.real_time_factor_min
@@ -1049,13 +1069,15 @@ class PlantAdapter:
         active = sum(1 for s in self.served if s.core.granted or s.core.controlled)
         log.info(
             "plant loop: %d actuators (%d in a window), real-time factor %.3f, busy %.0f %% "
-            "(capacity %.1f× real time), tick median %.0f µs p99 %.0f µs, max lag %.1f ms, "
-            "overruns %d",
+            "(capacity %.1f× real time), CPU %.2f core (loop %.2f), tick median %.0f µs "
+            "p99 %.0f µs, max lag %.1f ms, overruns %d",
             len(self.served),
             active,
             lp.real_time_factor or 0.0,
             100.0 * (lp.busy_fraction or 0.0),
             lp.capacity or 0.0,
+            lp.process_cpu or 0.0,
+            lp.loop_cpu or 0.0,
             lp.tick_us.get("median") or 0.0,
             lp.tick_us.get("p99") or 0.0,
             self.max_lag_s * 1e3,
@@ -1081,6 +1103,7 @@ class PlantAdapter:
         t_sim0 = float(self._due.min())
         self._epoch = clock() - t_sim0
         win_wall, win_sim, busy = clock(), t_sim0, 0.0
+        win_cpu = (time.thread_time(), time.process_time())
         ticks = self._ticks_us
         while not stop.is_set():
             t_next = float(self._due.min())
@@ -1105,6 +1128,9 @@ class PlantAdapter:
             ticks.append((done - now) * 1e6)
             if done - win_wall >= interval:
                 sim = float(self._due.min())
-                self._report(sim - win_sim, done - win_wall, busy)
-                win_wall, win_sim, busy = done, sim, 0.0
+                cpu = (time.thread_time(), time.process_time())
+                self._report(
+                    sim - win_sim, done - win_wall, busy, (cpu[0] - win_cpu[0], cpu[1] - win_cpu[1])
+                )
+                win_wall, win_sim, busy, win_cpu = done, sim, 0.0, cpu
                 ticks = self._ticks_us

@@ -71,24 +71,22 @@ def _record_one(
 
 
 @_jit
-def _commands_fit(
-    t0: float, t_end: float, d: float, at: FloatArray, dl: FloatArray, k0: int, k1: int
-) -> bool:
+def _commands_fit(t0: float, t_end: float, d: float, cmd: FloatArray, k0: int, k1: int) -> bool:
     """Dry run of SimActuator.advance_to over the commands ``k0:k1``: True if no deadline
     falls due up to ``t_end`` and every command is taken by then."""
     t = t0
     k = k0
     while t < t_end - 1e-12:
         nxt = t_end
-        if k < k1 and at[k] < nxt:
-            nxt = at[k] if at[k] > t else t
+        if k < k1 and cmd[k, 0] < nxt:
+            nxt = cmd[k, 0] if cmd[k, 0] > t else t
         if t < d < nxt:
             return False
         if nxt > t:
             t += nxt - t
-        while k < k1 and at[k] <= t + 1e-12:
-            if not t > dl[k] + 1e-12:
-                d = dl[k]
+        while k < k1 and cmd[k, 0] <= t + 1e-12:
+            if not t > cmd[k, 1] + 1e-12:
+                d = cmd[k, 1]
             k += 1
         if t >= d - 1e-12:
             return False
@@ -111,32 +109,30 @@ def _apply_commands(
     t_end: float,
     act: NDArray[np.int64],
     start: NDArray[np.int64],
-    horizon: FloatArray,
-    deadline: FloatArray,
+    state: FloatArray,
     core_lim: FloatArray,
-    at: FloatArray,
-    dl: FloatArray,
-    cu: FloatArray,
+    cmd: FloatArray,
     out: FloatArray,
 ) -> None:
     """SimActuator.advance_to(t_end) for actuators in service mode whose only events up to
-    ``t_end`` are the valve commands ``start[a]:start[a+1]`` (sorted by arrival ``at``;
-    deadlines ``dl``, commands ``cu[k] = (u_p, u_n)``), applied as SimActuator._apply does.
+    ``t_end`` are the valve commands ``start[a]:start[a+1]``, ``cmd[k] = (arrival,
+    deadline, u_p, u_n)`` sorted by arrival, applied as SimActuator._apply does
+    (``state[a] = (horizon, deadline in force)``, ``core_lim[i]`` the core's limits).
 
     ``out[a] = (done, applied, clamped, late, deadline, last_t)``; an actuator whose
-    commands do not fit (:func:`_commands_fit`, or the tick reaches ``horizon[a]``) is
-    left untouched with ``done = 0``.
+    commands do not fit (:func:`_commands_fit`, or the tick reaches its horizon) is left
+    untouched with ``done = 0``.
     """
     for a in range(act.shape[0]):
         i = act[a]
         k0, k1 = start[a], start[a + 1]
-        d = deadline[a]
+        d = state[a, 1]
         out[a, 0] = 0.0
-        if not (horizon[a] > t_end + 1e-12 and _commands_fit(t[i], t_end, d, at, dl, k0, k1)):
+        if not (state[a, 0] > t_end + 1e-12 and _commands_fit(t[i], t_end, d, cmd, k0, k1)):
             continue
         lo_p, hi_p, mid_p, lo_n, hi_n, mid_n = (
-            core_lim[a, 0], core_lim[a, 1], core_lim[a, 2],
-            core_lim[a, 3], core_lim[a, 4], core_lim[a, 5],
+            core_lim[i, 0], core_lim[i, 1], core_lim[i, 2],
+            core_lim[i, 3], core_lim[i, 4], core_lim[i, 5],
         )  # fmt: skip
         applied = clamped = late = 0
         last_t = math.nan
@@ -146,16 +142,16 @@ def _apply_commands(
             if tt >= t_end - 1e-12:
                 break
             nxt = t_end
-            if k < k1 and at[k] < nxt:
-                nxt = at[k] if at[k] > tt else tt
+            if k < k1 and cmd[k, 0] < nxt:
+                nxt = cmd[k, 0] if cmd[k, 0] > tt else tt
             if nxt > tt:
                 _record_one(prm, st, zc, t, inp, hmax, seg_n, seg, i, nxt - tt)
                 tt = t[i]
-            while k < k1 and at[k] <= tt + 1e-12:
-                if tt > dl[k] + 1e-12:
+            while k < k1 and cmd[k, 0] <= tt + 1e-12:
+                if tt > cmd[k, 1] + 1e-12:
                     late += 1
                 else:
-                    up, un = cu[k, 0], cu[k, 1]
+                    up, un = cmd[k, 2], cmd[k, 3]
                     hit = False
                     if not lo_p <= up <= hi_p:  # out of range or NaN
                         hit = True
@@ -166,7 +162,7 @@ def _apply_commands(
                     if hit:
                         clamped += 1
                     applied += 1
-                    d = dl[k]
+                    d = cmd[k, 1]
                     last_t = tt
                     # PlantFleet.set_valves_one
                     cp = lim[i, 0] if lim[i, 0] > up else up
@@ -214,12 +210,9 @@ def apply_commands(
     t_end: float,
     act: NDArray[np.int64],
     start: NDArray[np.int64],
-    horizon: FloatArray,
-    deadline: FloatArray,
+    state: FloatArray,
     limits: FloatArray,
-    at: FloatArray,
-    dl: FloatArray,
-    u: FloatArray,
+    commands: FloatArray,
 ) -> FloatArray:
     """Integrate actuators ``act`` of ``fleet`` up to ``t_end``, switching their valves at the
     arrival of each of their commands (one compiled call for all of them).
@@ -236,17 +229,17 @@ def apply_commands(
         Actuator ``act[a]``'s commands are ``start[a]:start[a + 1]``, in the order
         :meth:`SimActuator.submit <plant_adapter.sim.adapter_core.SimActuator.submit>`
         keeps (by arrival, clamped to the actuator's plant time; ties in order).
-    horizon : ndarray, shape (A,)
-        Their :meth:`~plant_adapter.sim.adapter_core.SimActuator.command_horizon`; an
-        actuator whose tick reaches it is left alone.
-    deadline : ndarray, shape (A,)
-        Deadline of the command in force before the tick.
-    limits : ndarray, shape (A, 6)
-        ``(u_min, u_max, u_neutral)`` of the P then N valve (the description's), V.
-    at, dl : ndarray, shape (K,)
-        Plant time of arrival and deadline (``t + valid_for_s``) of each command.
-    u : ndarray, shape (K, 2)
-        ``(u_p, u_n)`` of each command, V.
+    state : ndarray, shape (A, 2)
+        Per actuator its
+        :meth:`~plant_adapter.sim.adapter_core.SimActuator.command_horizon` (an
+        actuator whose tick reaches it is left alone) and the deadline of the command
+        in force before the tick.
+    limits : ndarray, shape (N, 6)
+        Per fleet actuator ``(u_min, u_max, u_neutral)`` of the P then N valve (the
+        description's, :attr:`~plant_adapter.sim.adapter_core.SimActuator.limits`), V.
+    commands : ndarray, shape (K, 4)
+        ``(arrival, deadline, u_p, u_n)`` of each command: plant time of arrival,
+        ``t + valid_for_s``, V, V.
 
     Returns
     -------
@@ -262,7 +255,7 @@ def apply_commands(
     f = fleet
     _apply_commands(
         f._prm, f._st, f._zc, f._t, f._inp, f._hmax, f._seg_n, f._seg, f._u, f._lim,
-        f._clamps, float(t_end), act, start, horizon, deadline, limits, at, dl, u, out,
+        f._clamps, float(t_end), act, start, state, limits, commands, out,
     )  # fmt: skip
     f._pending = True
     return out
@@ -274,9 +267,7 @@ def warm_up() -> None:
     from .config import reference_bench
 
     f = PlantFleet([reference_bench()], y0=0.0, seeds=0)
-    lim = f._lim.copy()
-    one = np.ones(1)
     apply_commands(
-        f, 1e-3, np.zeros(1, dtype=np.int64), np.array([0, 1], dtype=np.int64), one, one,
-        lim, np.full(1, 5e-4), one, np.full((1, 2), 5.0),
+        f, 1e-3, np.zeros(1, dtype=np.int64), np.array([0, 1], dtype=np.int64),
+        np.ones((1, 2)), f._lim.copy(), np.array([[5e-4, 1.0, 5.0, 5.0]]),
     )  # fmt: skip

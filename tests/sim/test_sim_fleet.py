@@ -173,7 +173,7 @@ def _bulk_tick(
 ) -> tuple[int, int]:
     """One adapter tick through the compiled command path where it applies, the core's
     elsewhere (as PlantAdapter._apply_commands does): (bulk, through the core)."""
-    act, start, rows, cmds, items = [], [0], [], [], []
+    act, start, state, cmds, items = [], [0], [], [], []
     through_core = 0
     for i, (core, got) in enumerate(zip(cores, inbox, strict=True)):
         h, d = core.command_horizon(), core.deadline
@@ -185,7 +185,7 @@ def _bulk_tick(
             cmds += [(at, c.t + c.valid_for_s, c.u_p, c.u_n) for at, c in part]
             act.append(i)
             start.append(len(cmds))
-            rows.append((h, d, *core.limits))
+            state.append((h, d))
             items.append(got)
         else:
             through_core += 1
@@ -193,11 +193,10 @@ def _bulk_tick(
                 core.submit(c, at)
     bulk = 0
     if act:
-        c, r = np.array(cmds), np.array(rows)
+        limits = np.array([c.limits for c in cores])
         out = apply_commands(
-            fleet, t_end, np.array(act), np.array(start), r[:, 0].copy(), r[:, 1].copy(),
-            np.ascontiguousarray(r[:, 2:]), c[:, 0].copy(), c[:, 1].copy(),
-            np.ascontiguousarray(c[:, 2:]),
+            fleet, t_end, np.array(act), np.array(start), np.array(state), limits,
+            np.array(cmds),
         )  # fmt: skip
         for i, got, (done, applied, clamped, late, d, last_t) in zip(
             act, items, out.tolist(), strict=True
