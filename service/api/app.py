@@ -32,7 +32,7 @@ from .auth import Scope, TokenRegistry
 from .deps import BEARER_SCHEME, AppContext, access_of
 from .errors import install_error_handlers
 from .guard import HttpGuard
-from .routes import actuators, calibrations, checks, system
+from .routes import actuators, calibrations, checks, fleet, system
 from .views import API_PREFIX
 
 __all__ = ["DASHBOARD_CSP", "DOCS_CSP", "create_app", "web_directory"]
@@ -62,6 +62,7 @@ ROUTERS = (
     checks.router,
     calibrations.router,
     system.schedule_router,
+    fleet.router,
     system.probes,
     system.metrics_router,
 )

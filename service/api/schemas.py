@@ -146,13 +146,36 @@ class ActuatorOut(BaseModel):
     )
     last_result: ResultOut | None = None
     links: dict[str, str] = Field(default_factory=dict)
+    service: str | None = Field(
+        default=None,
+        description="The service instance that answered for it: in a fleet, the holder of "
+        "its lease (the one that drives it).",
+    )
+
+
+class FleetOut(BaseModel):
+    """Which instances of the fleet answered, within ``timeout_s``."""
+
+    answered: list[str] = Field(default_factory=list)
+    unanswered: list[str] = Field(
+        default_factory=list,
+        description="Live instances that gave no answer in time: what only they hold is "
+        "missing, or shown as another instance last saw it.",
+    )
+    timeout_s: float | None = None
+    latency_ms: dict[str, float] = Field(
+        default_factory=dict, description="Per answering instance, how long its answer took."
+    )
 
 
 class ActuatorList(BaseModel):
-    """Every actuator the service has seen."""
+    """Every actuator the service (in a fleet: any instance of it) has seen."""
 
     items: list[ActuatorOut]
     count: int
+    fleet: FleetOut | None = Field(
+        default=None, description="In a fleet: the instances that answered for this list."
+    )
 
 
 class StartCheckIn(BaseModel):
@@ -242,6 +265,9 @@ class CheckPageOut(BaseModel):
     limit: int
     offset: int
     next_offset: int | None = Field(default=None, description="Offset of the next page, if any.")
+    fleet: FleetOut | None = Field(
+        default=None, description="In a fleet: the instances whose history this page merges."
+    )
 
 
 class OffsetOut(BaseModel):

@@ -10,10 +10,10 @@ from ..core.check import TRACE_FIELDS
 from ..core.errors import UnknownActuator
 from ..core.results import CheckResult
 from ..engine.store import CheckRecord, trace_table
-from ..port import ActuatorView, CheckView
+from ..port import ActuatorView, CheckView, Coverage
 from .deps import AppContext
 from .errors import ApiError
-from .schemas import ActuatorOut, CheckLinks, CheckOut, HealthOut, ResultOut
+from .schemas import ActuatorOut, CheckLinks, CheckOut, FleetOut, HealthOut, ResultOut
 
 __all__ = [
     "API_PREFIX",
@@ -26,6 +26,7 @@ __all__ = [
     "known_actuator",
     "ordered_fields",
     "json_trace",
+    "fleet_out",
 ]
 
 API_PREFIX = "/api/v1"
@@ -163,6 +164,19 @@ def actuator_out(ctx: AppContext, aid: str, st: ActuatorView | None) -> Actuator
             "offset": f"{base}/offset",
             "latest_result": f"{base}/result/latest",
         },
+        service=st.service if st is not None else None,
+    )
+
+
+def fleet_out(cov: Coverage | None) -> FleetOut | None:
+    """Who answered a fleet-wide question (None outside a fleet)."""
+    if cov is None:
+        return None
+    return FleetOut(
+        answered=list(cov.answered),
+        unanswered=list(cov.unanswered),
+        timeout_s=cov.timeout_s,
+        latency_ms={k: v * 1e3 for k, v in cov.latency_s.items()},
     )
 
 

@@ -58,7 +58,7 @@ from ..protocol.handles import undeclare
 from ..settings import Settings
 from .remote_port import EngineUnreachable, RemotePort
 from .scheduler import PlannedCheck
-from .store import CalibrationRecord, CheckPage, CheckRecord, decode_trace
+from .store import STOPPED_REASON, CalibrationRecord, CheckPage, CheckRecord, decode_trace
 
 __all__ = ["FleetPort", "FleetHistory", "merge_pages"]
 
@@ -386,13 +386,14 @@ class FleetPort:
 
 
 def _prefer(a: CheckRecord, b: CheckRecord) -> CheckRecord:
-    """Of two stored copies of one check: the finished one, then the instance's own
-    account of it over another's failover record of it."""
+    """Of two stored copies of one check: the finished one; then not the stub a restart
+    writes for a check it found running; then the one that ended last (a check taken
+    over from a cut-off instance ended there, and then ran here)."""
     if (a.state == "finished") != (b.state == "finished"):
         return a if a.state == "finished" else b
-    b_own = not (b.result or {}).get("restore", {}).get("recorded_by")
-    a_own = not (a.result or {}).get("restore", {}).get("recorded_by")
-    return b if b_own and not a_own else a
+    if (a.reason == STOPPED_REASON) != (b.reason == STOPPED_REASON):
+        return b if a.reason == STOPPED_REASON else a
+    return b if (b.ended_at or "") > (a.ended_at or "") else a
 
 
 def merge_pages(

@@ -352,12 +352,21 @@ class Ownership:
         """(monotonic time, aid, "claimed" | "drivable" | "withdrawn"), the latest 4096."""
 
     # ------------------------------------------------------------ readers
+    def _outranked(self, s: _Snapshot, aid: str) -> list[str]:
+        """The other holders of ``aid`` that outrank this instance, strongest first."""
+        out = [h for h in s.holders.get(aid, frozenset())
+               if outranks(aid, s.members.get(h) or MemberInfo(h), self.me)]
+        return sorted(out, key=lambda h: -score(aid, s.members.get(h) or MemberInfo(h)))
+
     def accepts(self, aid: str) -> str | None:
-        """None if a check of ``aid`` may be queued here (this instance holds its lease, or
-        owns it: the check waits until the lease is its alone); else the instance that
-        should take it (the holder of its lease, or its owner)."""
+        """None if a check of ``aid`` may be queued here: this instance holds its lease, or
+        owns it, and no holder outranks it (the check waits until the lease is its alone);
+        else the instance that should take it (the strongest holder, or the owner)."""
         with self._lock:
             s = self._snap
+            stronger = self._outranked(s, aid)
+            if stronger:
+                return stronger[0]
             if aid in s.claims:
                 return None
             owner = owner_of(aid, s.members.values())
@@ -378,14 +387,15 @@ class Ownership:
             return aid in s.drivable and aid in s.claims and not s.holders.get(aid)
 
     def answers(self, aid: str) -> bool:
-        """This instance speaks for ``aid``: it holds the lease, or nobody does and it is
-        the owner (so exactly one instance answers, also for unknown ids)."""
+        """This instance speaks for ``aid``: it holds the lease and no other holder outranks
+        it, or nobody holds it and it is the owner. Ranks are pairwise, so exactly one
+        instance answers, also while two hold the lease and for unknown ids."""
         with self._lock:
             s = self._snap
             if not AID_RE.match(aid):  # not one actuator: the first member answers
                 return min(s.members) == self.instance
             if aid in s.claims:
-                return True
+                return not self._outranked(s, aid)
             if s.holders.get(aid):
                 return False
             return owner_of(aid, s.members.values()) == self.instance
@@ -792,13 +802,25 @@ class Ownership:
         taken = self.lifecycle.forget(rec.check_id)
         if taken is None:
             return  # it started or ended meanwhile
-        try:
-            self.call(winner, "start", {"aid": rec.aid, "kind": rec.kind,
-                                        "check_id": rec.check_id, "adopt": True})
-        except CheckRefused as exc:
+        args = {"aid": rec.aid, "kind": rec.kind, "check_id": rec.check_id, "adopt": True}
+        for _ in range(2):  # one redirect: the winner may name a stronger one it has seen
+            try:
+                self.call(winner, "start", args)
+                break
+            except CheckRefused as exc:
+                owner = exc.details.get("owner")
+                if exc.code == "not_owner" and isinstance(owner, str) and owner != winner:
+                    winner = owner
+                    continue
+                self.lifecycle.end_forgotten(
+                    taken, f"actuator {rec.aid} moved to instance {winner}, which refused the "
+                    f"queued check: {exc.message}"
+                )
+                return
+        else:
             self.lifecycle.end_forgotten(
-                taken, f"actuator {rec.aid} moved to instance {winner}, which refused the "
-                f"queued check: {exc.message}"
+                taken, f"actuator {rec.aid} moved while the check was queued; no instance "
+                "took it"
             )
             return
         self.adopted_out.append(rec.check_id)

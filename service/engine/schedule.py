@@ -115,8 +115,11 @@ class ScheduleDriver:
     # ------------------------------------------------------- as extension
     def attach(self, svc: StandstillService) -> None:
         self._start_check = lambda aid, kind: svc.start_check(aid, kind, source="schedule")
+        # in a fleet, each instance schedules the actuators it speaks for
         self._present = lambda: [
-            (a.aid, a.sensor_kind) for a in svc.actuators().values() if a.present
+            (a.aid, a.sensor_kind)
+            for a in svc.actuators().values()
+            if a.present and svc.serves(a.aid)
         ]
         history = next((e for e in svc.extensions if hasattr(e, "store")), None)
         store = getattr(history, "store", None)

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Body, Path, Query, Response
 from pydantic import BeforeValidator
 
 from ...engine.store import parse_iso
+from ...port import CoveredList, CoveredPage
 from ..deps import CtxDep, ReadAccess, WriteAccess
 from ..errors import ApiError, error_responses
 from ..schemas import (
@@ -29,6 +30,7 @@ from ..views import (
     actuator_out,
     check_from_record,
     check_links,
+    fleet_out,
     known_actuator,
 )
 
@@ -132,6 +134,7 @@ def history_page(
         limit=page.limit,
         offset=page.offset,
         next_offset=page.next_offset,
+        fleet=fleet_out(page.coverage) if isinstance(page, CoveredPage) else None,
     )
 
 
@@ -140,13 +143,15 @@ def history_page(
 )
 def list_actuators(ctx: CtxDep) -> ActuatorList:
     """Every actuator the service has seen, and those its history knows."""
-    seen = {a.aid: a for a in ctx.port.list_actuators()}
+    listed = ctx.port.list_actuators()
+    seen = {a.aid: a for a in listed}
     items = [actuator_out(ctx, aid, st) for aid, st in sorted(seen.items())]
     store = ctx.store
     if store is not None:
         extra = [aid for aid in store.actuators() if aid not in seen]
         items += [actuator_out(ctx, aid, None) for aid in extra]
-    return ActuatorList(items=items, count=len(items))
+    cov = listed.coverage if isinstance(listed, CoveredList) else None
+    return ActuatorList(items=items, count=len(items), fleet=fleet_out(cov))
 
 
 @router.get(
