@@ -191,6 +191,21 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
             sync_api.expect(page.locator('tr[data-aid="home-ui"] .badge')).to_have_attribute(
                 "data-health", "NORMAL"
             )
+            # The downloads need the token too: fetched with it, handed over as blobs.
+            with page.expect_download() as download:
+                page.click("#link-csv")
+            csv = Path(download.value.path()).read_text()
+            assert csv.startswith("t,") and len(csv.splitlines()) > 100, csv[:200]
+            with page.expect_popup() as popup:
+                page.click("#link-png")
+            png = popup.value
+            png.wait_for_load_state()
+            assert png.url.startswith("blob:"), png.url
+            size = png.evaluate(
+                "() => [document.images[0].naturalWidth, document.images[0].naturalHeight]"
+            )
+            assert size == [810, 900], size  # 9 × 10 in at 90 dpi
+            png.close()
             shot_dir = Path(os.environ.get("STANDSTILL_SCREENSHOTS", str(tmp_path)))
             shot_dir.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(shot_dir / "dashboard.png"), full_page=True)
