@@ -77,7 +77,7 @@ from .sim.adapter_core import Event, LinkSettings, SimActuator, WindowPolicy, in
 from .sim.characterise import describe
 from .sim.config import PlantConfig, SensorConfig, reference_bench
 from .sim.fleet import PlantFleet
-from .sim.fleet_commands import apply_commands, compiled_valves
+from .sim.fleet_commands import apply_commands, apply_holds, compiled_valves
 from .sim.fleet_commands import warm_up as _warm_up_commands
 
 __all__ = [
@@ -488,6 +488,7 @@ class PlantAdapter:
             x.attach(self.fleet)
         self._compiled = compiled_valves(self.fleet).tolist()  # may take the compiled path
         self._limits = np.array([x.core.limits for x in self.served])
+        self._hold_params = np.array([x.core.controller.hold_params() for x in self.served])
         _warm_up_commands()
         n = len(self.served)
         self._quiet = np.full(n, -math.inf)  # SimActuator.quiet_until of each actuator
@@ -970,7 +971,10 @@ class PlantAdapter:
         Quiet actuators (:meth:`SimActuator.quiet_until` beyond ``t_next``) whose only
         event is their pressure sample, once this tick's commands are applied
         (:meth:`_apply_commands`), are integrated in bulk and sampled by the fleet's
-        vectorised sensor model; the others go through the adapter core.
+        vectorised sensor model, and so are held ones (:meth:`SimActuator.hold_horizon`),
+        whose controller's loops then run in one compiled call
+        (:func:`~plant_adapter.sim.fleet_commands.apply_holds`); the others go through
+        the adapter core.
         """
         eps = _EPS
         served = self.served
@@ -988,20 +992,36 @@ class PlantAdapter:
             # sample join the bulk path.
             emit: list[int] = []
             joined: list[int] = []
+            held: list[int] = []
+            compiled, tp = self._compiled, self._tp
             for i in slow:
                 core = served[i].core
+                if compiled[i] and tp[i] <= t_next + eps and core.hold_horizon() > t_next + eps:
+                    held.append(i)
+                    continue
                 core.advance_to(t_next)
                 q = core.quiet_until()
                 quiet[i] = q
                 quiet_now = q > t_next + eps and core.next_pressure_t <= t_next + eps
                 (joined if quiet_now else emit).append(i)
             fast_idx = np.flatnonzero(fast)
-            if joined:
-                fast_idx = np.concatenate((fast_idx, np.array(joined, dtype=np.int64)))
+            if joined or held:
+                fast_idx = np.concatenate((fast_idx, np.array(joined + held, dtype=np.int64)))
             if fast_idx.size:
                 fleet.advance_all_to(t_next, fast_idx)
                 pp, pn = fleet.measure_pressures(fast_idx)
                 p_ps, p_ns = pp.tolist(), pn.tolist()
+            if held:  # the controller's loops at this sample, then the valves they set
+                h_idx = fast_idx[-len(held) :]
+                out = apply_holds(
+                    fleet,
+                    h_idx,
+                    np.column_stack((pp[-len(held) :], pn[-len(held) :])),
+                    self._hold_params[h_idx],
+                    np.array([served[i].core.hold_inputs() for i in held]),
+                )
+                for i, (i_p, i_n, max_df, max_dy) in zip(held, out.tolist(), strict=True):
+                    served[i].core.hold_commit(i_p, i_n, max_df, max_dy)
             for i in emit:
                 core = served[i].core
                 events = list(core.outbox)
@@ -1039,6 +1059,8 @@ class PlantAdapter:
             # a quiet actuator's next event: its next sample, or what ends its quiet
             self._tp[fast_idx] = nxt
             self._due[fast_idx] = np.minimum(nxt, self._quiet[fast_idx])
+            for i in held:  # no quiet: the next event of the core
+                self._due[i] = served[i].core.next_due()
         for s, events in slow_events:
             for ev in events:
                 self._publish(s, ev)

@@ -527,6 +527,57 @@ class SimActuator:
             self._last_cmd_t + self.settings.release_silence_s,
         )
 
+    def hold_horizon(self) -> float:
+        """Plant time before which this actuator's only events are integration, pressure
+        and position samples and its controller's hold loop, or −inf.
+
+        While the plant's controller holds the chambers (after a deadline, or resting
+        pressurised) with nothing pending, a real-time owner may integrate and sample
+        it in bulk up to a tick before this horizon, book each sample with
+        :meth:`pressure_tick`, run the loop's compiled copy
+        (:func:`~plant_adapter.sim.fleet_commands.apply_holds`) on
+        :meth:`hold_inputs` and book it with :meth:`hold_commit`: that is
+        :meth:`advance_to` and :meth:`emit_due` for this case.
+        """
+        if (
+            self.controller.mode is not Mode.HOLD
+            or self._deadline is not None
+            or self._pending
+            or self._grant_at is not None
+            or self.settings.lost_sample_fraction
+        ):
+            return -math.inf
+        t = self._t_next_window
+        if self._controlled or self.granted:
+            t = min(t, self._grant_until, self._last_cmd_t + self.settings.release_silence_s)
+        return t
+
+    def hold_inputs(self) -> tuple[float, ...]:
+        """What the hold loop's compiled copy reads: the sample period, the controller's
+        :attr:`~plant_adapter.sim.controller.PlantController.hold_state`, and the check's
+        tracking of true excursions ``(on, F0, y0, max |F − F0|, max |y − y0|)``."""
+        tr = self._track
+        on = tr is not None and tr.true_f0_n is not None and tr.true_y0_m is not None
+        if tr is None or not on:
+            return (self._dt, *self.controller.hold_state, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return (
+            self._dt,
+            *self.controller.hold_state,
+            1.0,
+            tr.true_f0_n or 0.0,
+            tr.true_y0_m or 0.0,
+            tr.local_max_abs_df_n,
+            tr.local_max_abs_dy_m,
+        )
+
+    def hold_commit(self, i_p: float, i_n: float, max_df: float, max_dy: float) -> None:
+        """Book a sample of the compiled hold loop: its integrals and the tracked excursions."""
+        self.controller.set_integrals(i_p, i_n)
+        tr = self._track
+        if tr is not None:
+            tr.local_max_abs_df_n = max_df
+            tr.local_max_abs_dy_m = max_dy
+
     @property
     def deadline(self) -> float | None:
         """Plant time at which the command in force expires (None: no command in force)."""
@@ -683,8 +734,9 @@ class SimActuator:
         return self._t_next_pressure
 
     def pressure_tick(self, p_p: float, p_n: float) -> tuple[int, float, float]:
-        """A quiet sample (:meth:`quiet_until`), due now, whose readings the owner measured:
-        ``(seq, t of this sample, t of the next)``."""
+        """A sample of a quiet (:meth:`quiet_until`) or held (:meth:`hold_horizon`)
+        actuator, due now, whose readings the owner measured: ``(seq, t of this sample,
+        t of the next)``."""
         seq = self._seq
         self._seq = seq + 1
         t = self._t_next_pressure
@@ -692,7 +744,9 @@ class SimActuator:
         self._p_meas = (p_p, p_n)
         acc = self.account
         if acc is not None and acc.first_command_t is not None:
-            acc.ticks += 1  # quiet: an unexpired command drives the valves
+            acc.ticks += 1
+            if self._deadline is None:  # held: no unexpired command drives the valves
+                acc.late_ticks += 1
         return seq, t, t + self._dt
 
     def position_tick(self, t: float) -> float | None:

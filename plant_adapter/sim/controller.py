@@ -329,6 +329,31 @@ class PlantController:
             out.append(s)
         return self._spool_to_u(0, out[0]), self._spool_to_u(1, out[1])
 
+    def hold_params(self) -> tuple[float, ...]:
+        """The constants of :meth:`update` in hold mode, for its compiled copy
+        (:func:`plant_adapter.sim.fleet_commands.apply_holds`): ``V̂/(γ r T_s)`` of both
+        chambers, τ, the integral time and bound, supply and exhaust pressure and
+        temperature, each catalogue valve's :func:`spool_for_flow` constants
+        (underlap, ``k_supply``, ``k_exhaust``, b, b_lam, x_lam, k_lam, ρ0·√T0), then
+        each valve's ``(u_neutral, u_max, u_min)``, and the piston area."""
+        st = self.settings
+        row = [*self._kq, st.tau_s, st.integral_s, st.integral_max_pa_s, *self._res]
+        for vm in self._vm:
+            row += [vm.underlap, vm.k_supply, vm.k_exhaust, vm.b, vm.b_lam, vm.x_lam]
+            row += [vm.k_lam, vm.rho0_sqrt_t0]
+        for v in (self.config.valve_p, self.config.valve_n):
+            row += [v.u_neutral_v, v.u_max_v, v.u_min_v]
+        return (*row, self.area)
+
+    @property
+    def hold_state(self) -> tuple[float, float, float, float]:
+        """``(p_P^d, p_N^d, ∫e_P, ∫e_N)``: the references held and the loops' integrals."""
+        return self._ref[0], self._ref[1], self._integ[0], self._integ[1]
+
+    def set_integrals(self, i_p: float, i_n: float) -> None:
+        """The loops' integrals after samples computed elsewhere (the compiled hold)."""
+        self._integ = [i_p, i_n]
+
     def _spool_to_u(self, j: int, s: float) -> float:
         v = (self.config.valve_p, self.config.valve_n)[j]
         if s >= 0.0:

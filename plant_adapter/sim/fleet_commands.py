@@ -1,4 +1,5 @@
-"""The adapter core's command path for many actuators at once, compiled.
+"""The adapter core's per-tick work for many actuators at once, compiled: valve commands,
+and the plant controller's hold loop.
 
 While the service drives an actuator's valves, a tick of the networked adapter
 (:mod:`plant_adapter.zenoh_adapter`) usually brings it one valve command and nothing
@@ -11,7 +12,15 @@ same clamping and counting, so the fleet follows the same trajectory bit for bit
 falling due, a command arriving after the tick) is left untouched and goes through its
 core.
 
-The kernel reproduces :meth:`PlantFleet.set_valves_one
+While the plant's controller holds an actuator's chambers (after a missed deadline, or
+resting pressurised) its every sample runs two pressure loops in Python
+(:class:`~plant_adapter.sim.controller.PlantController`). :func:`apply_holds` runs them
+for every held actuator of a tick in one compiled call, with the same arithmetic (the
+service's stall, which puts every actuator on hold at once, would otherwise cost the
+plant ≈ 45 µs per actuator and sample, and make it fall behind when it can least
+afford to).
+
+Both kernels reproduce :meth:`PlantFleet.set_valves_one
 <plant_adapter.sim.fleet.PlantFleet.set_valves_one>` for valves whose spool set point
 is the plain linear map of the command (:func:`compiled_valves` checks it on each
 valve's own functions); the others take the core's path.
@@ -26,10 +35,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._ops import FloatArray
-from .fleet import PlantFleet, _jit, _run_segments
+from .fleet import _PN, _PP, _Y, PlantFleet, _edge, _jit, _run_segments
 from .valve import ValvePhysics
 
-__all__ = ["apply_commands", "compiled_valves", "warm_up"]
+__all__ = ["apply_commands", "apply_holds", "compiled_valves", "warm_up"]
 
 
 @_jit
@@ -40,6 +49,29 @@ def _spool_of(u: float, lo: float, hi: float, mid: float) -> float:
     if u >= mid:
         return (u - mid) / (hi - mid)
     return (u - mid) / (mid - lo)
+
+
+@_jit
+def _set_valves_one(
+    u: FloatArray,
+    inp: FloatArray,
+    lim: FloatArray,
+    clamps: NDArray[np.int64],
+    i: int,
+    u_p: float,
+    u_n: float,
+) -> None:
+    """PlantFleet.set_valves_one for a valve whose set point is the plain map."""
+    cp = lim[i, 0] if lim[i, 0] > u_p else u_p
+    cp = lim[i, 1] if lim[i, 1] < cp else cp
+    cn = lim[i, 3] if lim[i, 3] > u_n else u_n
+    cn = lim[i, 4] if lim[i, 4] < cn else cn
+    if cp != u_p or cn != u_n:
+        clamps[i] += 1
+    u[i, 0] = cp
+    u[i, 1] = cn
+    inp[i, 0] = _spool_of(cp, lim[i, 0], lim[i, 1], lim[i, 2])
+    inp[i, 1] = _spool_of(cn, lim[i, 3], lim[i, 4], lim[i, 5])
 
 
 @_jit
@@ -164,17 +196,7 @@ def _apply_commands(
                     applied += 1
                     d = cmd[k, 1]
                     last_t = tt
-                    # PlantFleet.set_valves_one
-                    cp = lim[i, 0] if lim[i, 0] > up else up
-                    cp = lim[i, 1] if lim[i, 1] < cp else cp
-                    cn = lim[i, 3] if lim[i, 3] > un else un
-                    cn = lim[i, 4] if lim[i, 4] < cn else cn
-                    if cp != up or cn != un:
-                        clamps[i] += 1
-                    u[i, 0] = cp
-                    u[i, 1] = cn
-                    inp[i, 0] = _spool_of(cp, lim[i, 0], lim[i, 1], lim[i, 2])
-                    inp[i, 1] = _spool_of(cn, lim[i, 3], lim[i, 4], lim[i, 5])
+                    _set_valves_one(u, inp, lim, clamps, i, up, un)
                 k += 1
         out[a, 0] = 1.0
         out[a, 1] = applied
@@ -182,6 +204,79 @@ def _apply_commands(
         out[a, 3] = late
         out[a, 4] = d
         out[a, 5] = last_t
+
+
+@_jit
+def _spool_for_flow(hp: FloatArray, o: int, q: float, p: float) -> float:
+    """controller.spool_for_flow with the catalogue valve's constants ``hp[o:o+8]`` and the
+    reservoirs ``hp[5:9]``."""
+    sp, stk, ep, etk = hp[5], hp[6], hp[7], hp[8]
+    d, k_s, k_e = hp[o], hp[o + 1], hp[o + 2]
+    b, bl, xl, kl, k0 = hp[o + 3], hp[o + 4], hp[o + 5], hp[o + 6], hp[o + 7]
+    a = _edge(sp, stk, p, stk, 1.0, b, bl, xl, kl, k0)[0]
+    e = _edge(ep, etk, p, stk, 1.0, b, bl, xl, kl, k0)[0]
+    cap_in = k_s * (0.0 if 0.0 > a else a)
+    cap_out = k_e * (0.0 if 0.0 > -e else -e)
+    if q >= cap_in * 2.0 * d:
+        s = q / cap_in - d if cap_in > 0.0 else 1.0
+    elif q <= -cap_out * 2.0 * d:
+        s = d + q / cap_out if cap_out > 0.0 else -1.0
+    else:
+        tot = cap_in + cap_out
+        s = (q - d * (cap_in - cap_out)) / tot if tot > 0.0 else 0.0
+    return -1.0 if s < -1.0 else (1.0 if s > 1.0 else s)
+
+
+@_jit
+def _hold_loop(
+    hp: FloatArray, j: int, ref: float, p: float, integ: float, dt: float
+) -> tuple[float, float]:
+    """One chamber of PlantController.update in hold mode: (new integral, command V)."""
+    e = ref - p
+    ii = integ + e * dt
+    lim = hp[4]
+    ii = -lim if ii < -lim else (lim if ii > lim else ii)
+    q = hp[j] * (0.0 + (e + ii / hp[3]) / hp[2])
+    s = _spool_for_flow(hp, 9 + 8 * j, q, p)
+    un, umax, umin = hp[25 + 3 * j], hp[26 + 3 * j], hp[27 + 3 * j]
+    if s >= 0.0:
+        return ii, un + s * (umax - un)
+    return ii, un + s * (un - umin)
+
+
+@_jit
+def _apply_holds(
+    st: FloatArray,
+    inp: FloatArray,
+    u: FloatArray,
+    lim: FloatArray,
+    clamps: NDArray[np.int64],
+    act: NDArray[np.int64],
+    readings: FloatArray,
+    params: FloatArray,
+    inputs: FloatArray,
+    out: FloatArray,
+) -> None:
+    """SimActuator._control for held actuators ``act`` at their sample (:func:`apply_holds`)."""
+    for a in range(act.shape[0]):
+        i = act[a]
+        hp = params[a]
+        dt, ref_p, ref_n, i_p, i_n = (
+            inputs[a, 0], inputs[a, 1], inputs[a, 2], inputs[a, 3], inputs[a, 4],
+        )  # fmt: skip
+        mdf, mdy = inputs[a, 8], inputs[a, 9]
+        if inputs[a, 5] != 0.0:  # the check's true excursions, before the loop acts
+            df = abs(hp[31] * (st[i, _PP] - st[i, _PN]) - inputs[a, 6])
+            dy = abs(st[i, _Y] - inputs[a, 7])
+            mdf = df if df > mdf else mdf
+            mdy = dy if dy > mdy else mdy
+        i_p, u_p = _hold_loop(hp, 0, ref_p, readings[a, 0], i_p, dt)
+        i_n, u_n = _hold_loop(hp, 1, ref_n, readings[a, 1], i_n, dt)
+        _set_valves_one(u, inp, lim, clamps, i, u_p, u_n)
+        out[a, 0] = i_p
+        out[a, 1] = i_n
+        out[a, 2] = mdf
+        out[a, 3] = mdy
 
 
 def _linear_set_point(vm: ValvePhysics) -> bool:
@@ -261,13 +356,64 @@ def apply_commands(
     return out
 
 
+def apply_holds(
+    fleet: PlantFleet,
+    act: NDArray[np.int64],
+    readings: FloatArray,
+    params: FloatArray,
+    inputs: FloatArray,
+) -> FloatArray:
+    """The plant controller's hold loop at one sample of each held actuator ``act``, as
+    :meth:`SimActuator.emit_due <plant_adapter.sim.adapter_core.SimActuator.emit_due>`
+    runs it (``_control``: the check's true excursions, then
+    :meth:`PlantController.update <plant_adapter.sim.controller.PlantController.update>`
+    and the valves set), in one compiled call. The fleet must be integrated to the
+    sample and flushed.
+
+    Parameters
+    ----------
+    fleet : PlantFleet
+        The plant; its actuators ``act`` must pass :func:`compiled_valves`.
+    act : ndarray of int64, shape (A,)
+        Fleet indices of the actuators (each in
+        :meth:`~plant_adapter.sim.adapter_core.SimActuator.hold_horizon`).
+    readings : ndarray, shape (A, 2)
+        Their pressure readings at the sample, Pa abs.
+    params : ndarray, shape (A, 32)
+        Their controllers'
+        :meth:`~plant_adapter.sim.controller.PlantController.hold_params`.
+    inputs : ndarray, shape (A, 10)
+        Their :meth:`~plant_adapter.sim.adapter_core.SimActuator.hold_inputs`.
+
+    Returns
+    -------
+    ndarray, shape (A, 4)
+        Per actuator the loops' new integrals and the tracked maxima of ``|F − F0|``
+        and ``|y − y0|``
+        (:meth:`~plant_adapter.sim.adapter_core.SimActuator.hold_commit`).
+    """
+    out = np.empty((act.shape[0], 4))
+    f = fleet
+    _apply_holds(f._st, f._inp, f._u, f._lim, f._clamps, act, readings, params, inputs, out)
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from Numba's cache) the kernel now, with the real argument types, so
     that its first call does not stall a real-time loop."""
     from .config import reference_bench
+    from .controller import PlantController
 
-    f = PlantFleet([reference_bench()], y0=0.0, seeds=0)
+    cfg = reference_bench()
+    f = PlantFleet([cfg], y0=0.0, seeds=0)
+    one = np.zeros(1, dtype=np.int64)
     apply_commands(
-        f, 1e-3, np.zeros(1, dtype=np.int64), np.array([0, 1], dtype=np.int64),
-        np.ones((1, 2)), f._lim.copy(), np.array([[5e-4, 1.0, 5.0, 5.0]]),
+        f, 1e-3, one, np.array([0, 1], dtype=np.int64), np.ones((1, 2)), f._lim.copy(),
+        np.array([[5e-4, 1.0, 5.0, 5.0]]),
+    )  # fmt: skip
+    ctl = PlantController(cfg, 0.0, "hold", (3e5, 3e5), 2.0)
+    f.flush()
+    apply_holds(
+        f, one, np.full((1, 2), 3e5), np.array([ctl.hold_params()]),
+        np.array([[1e-3, 3e5, 3e5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]]),
     )  # fmt: skip

@@ -12,9 +12,9 @@ from plant_adapter.sim import fleet as fleet_mod
 from plant_adapter.sim.adapter_core import LinkSettings, SimActuator, initial_state
 from plant_adapter.sim.config import PlantConfig, reference_bench
 from plant_adapter.sim.fleet import PlantFleet
-from plant_adapter.sim.fleet_commands import apply_commands, compiled_valves
+from plant_adapter.sim.fleet_commands import apply_commands, apply_holds, compiled_valves
 from plant_adapter.sim.plant import SimulatedPlant
-from service.core.types import PressureSample, ValveCommand
+from service.core.types import PositionSample, PressureSample, ValveCommand
 
 STATES = ("y", "v", "p_p", "p_n", "m_p", "m_n", "T_p", "T_n", "spool_p", "spool_n")
 
@@ -279,3 +279,98 @@ def test_compiled_commands_follow_the_core_bit_for_bit() -> None:
         ]
         assert a.counters["holds"] >= 1 and a.counters["late"] > 0 and a.counters["clamped"] > 0
     assert n_bulk > 0.9 * 3 * 1200 and n_core >= 3  # mostly compiled; the core after the holds
+
+
+def _held_tick(
+    cores: list[SimActuator], fleet: PlantFleet, t_end: float
+) -> tuple[list[list[object]], int]:
+    """The rest of an adapter tick: held actuators (SimActuator.hold_horizon) integrated and
+    sampled in bulk and their loops in one compiled call, as PlantAdapter.step does; the
+    others through their cores. Returns each actuator's events and how many were held."""
+    events: list[list[object]] = [[] for _ in cores]
+    held = [
+        i
+        for i, c in enumerate(cores)
+        if c.next_pressure_t <= t_end + 1e-12 and c.hold_horizon() > t_end + 1e-12
+    ]
+    for i, core in enumerate(cores):
+        if i not in held:
+            core.advance_to(t_end)
+            events[i] = list(core.emit_due())
+    if held:
+        idx = np.array(held, dtype=np.int64)
+        fleet.advance_all_to(t_end, idx)
+        pp, pn = fleet.measure_pressures(idx)
+        params = np.array([cores[i].controller.hold_params() for i in held])
+        inputs = np.array([cores[i].hold_inputs() for i in held])
+        out = apply_holds(fleet, idx, np.column_stack((pp, pn)), params, inputs)
+        for k, i in enumerate(held):
+            cores[i].hold_commit(*out[k].tolist())
+            seq, t_s, _ = cores[i].pressure_tick(float(pp[k]), float(pn[k]))
+            events[i].append(PressureSample(t=t_s, seq=seq, p_p=float(pp[k]), p_n=float(pn[k])))
+            y = cores[i].position_tick(t_end)
+            if y is not None:
+                kind = cores[i].config.sensors.position_kind
+                events[i].append(PositionSample(t=t_end, kind=kind, value=y))
+    return events, len(held)
+
+
+def test_compiled_hold_loops_follow_the_core() -> None:
+    """The controller's hold loops in one compiled call give the core's samples, states,
+    integrals, valves and tracked excursions bit for bit: a pressurised rest under a weight,
+    a check's hold after its commands stop (then the silence, the hand-back through the
+    core, the rest), and a vented rest beside them."""
+    weight = reference_bench().with_changes(external_force_n=-300.0)
+    cfgs = [weight, reference_bench(), reference_bench().with_changes(valve_p__gain_error=0.02)]
+    y0 = [0.012, -0.015, 0.004]
+    modes = ["hold", "vent", "vent"]
+
+    def build() -> tuple[PlantFleet, list[SimActuator]]:
+        sts = [
+            LinkSettings(grant_delay_s=0.0, idle_mode=m, idle_integration_dt_s=1e-3,
+                         active_integration_dt_s=2e-4)
+            for m in modes
+        ]  # fmt: skip
+        init = [initial_state(c, s, y) for c, s, y in zip(cfgs, sts, y0, strict=True)]
+        fleet = PlantFleet(
+            cfgs, y0=y0, seeds=[7, 8, 9], p_p0=[a[0] for a in init], p_n0=[a[1] for a in init],
+            u_p0=[a[2] for a in init], u_n0=[a[3] for a in init],
+        )  # fmt: skip
+        cores = [
+            SimActuator(c, y0=y, seed=s, settings=st, plant=fleet.slot(i))
+            for i, (c, y, s, st) in enumerate(zip(cfgs, y0, [7, 8, 9], sts, strict=True))
+        ]
+        cores[1].request_window("c1", 30.0)
+        return fleet, cores
+
+    fa, ref = build()
+    fb, bulk = build()
+    assert compiled_valves(fb).all()
+    n_held = 0
+    for tick in range(1, 1800):
+        t_end = tick * 1e-3
+        for core in (ref[1], bulk[1]):  # commands until 0.3 s, then silence: hold, hand-back
+            if 0.01 < t_end <= 0.3 and core.granted:
+                u0 = cfgs[1].valve_p.u_neutral_v
+                du = 0.2 * math.sin(2 * math.pi * 3 * t_end)
+                core.submit(ValveCommand(t_end - 1e-3, tick, u0 + du, u0 + du, 0.02), core.t)
+        ea = []
+        for core in ref:
+            core.advance_to(t_end)
+            ea.append(list(core.emit_due()))
+        eb, h = _held_tick(bulk, fb, t_end)
+        n_held += h
+        assert ea == eb, tick
+    np.testing.assert_array_equal(fa._st, fb._st)
+    np.testing.assert_array_equal(fa.u_p, fb.u_p)
+    np.testing.assert_array_equal(fa.u_n, fb.u_n)
+    for a, b_ in zip(ref, bulk, strict=True):
+        assert a.counters == b_.counters and a.mode is b_.mode
+        assert a.controller.hold_state == b_.controller.hold_state
+        assert [x.summary() for x in a.accounts.values()] == [
+            x.summary() for x in b_.accounts.values()
+        ]
+    acc = bulk[1].accounts["c1"]
+    assert bulk[1].counters["holds"] == 1 and acc.released_t is not None and acc.late_ticks > 400
+    assert acc.local_max_abs_df_n > 0.0 and acc.handback_end_t is not None
+    assert n_held > 1799 + 400  # the weighted rest all along, the check's hold for 0.5 s
