@@ -17,6 +17,9 @@
 #   --days N     validity of the issued certificates (default 397)
 #   --ca-days N  validity of a new CA (default 3650)
 #   --force      re-issue certificates that already exist (rotation); never the CA
+#   --peer       the -s/-a/-p/-n certificates may also serve TLS (serverAuth, with the
+#                SANs localhost, 127.0.0.1, ::1 and every -H): peer mode without a
+#                router, where a service or an adapter listens (zenoh/peer-tls.json5)
 #
 # The CA (DIR/ca.crt, DIR/ca.key) is created on the first run and reused afterwards, so
 # certificates can be added or rotated without redistributing ca.crt. Each certificate
@@ -29,6 +32,7 @@ out=./pki
 days=397
 ca_days=3650
 force=0
+peer=0
 router=""
 hosts=()
 clients=()  # "file-stem:CN"
@@ -40,7 +44,8 @@ while [ $# -gt 0 ]; do
   opt=$1
   case "$opt" in
     --force) force=1; shift; continue ;;
-    -h|--help) sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --peer) peer=1; shift; continue ;;
+    -h|--help) sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -o|-r|-H|-s|-a|-p|-n|--days|--ca-days) [ $# -ge 2 ] || die "$opt needs a value" ;;
     *) die "unknown argument '$opt' (see --help)" ;;
   esac
@@ -60,7 +65,8 @@ while [ $# -gt 0 ]; do
   esac
 done
 [[ "$days" =~ ^[1-9][0-9]*$ && "$ca_days" =~ ^[1-9][0-9]*$ ]] || die "--days and --ca-days take a number"
-[ ${#hosts[@]} -eq 0 ] || [ -n "$router" ] || die "-H needs -r NAME (the router certificate)"
+[ ${#hosts[@]} -eq 0 ] || [ -n "$router" ] || [ "$peer" = 1 ] \
+  || die "-H needs -r NAME (the router certificate) or --peer"
 san="DNS:localhost,IP:127.0.0.1,IP:::1"
 for h in "${hosts[@]}"; do
   if [[ "$h" =~ ^[0-9.]+$ || "$h" =~ ^[0-9A-Fa-f:]*:[0-9A-Fa-f:.]*$ ]]; then san="$san,IP:$h"
@@ -133,5 +139,9 @@ if [ -n "$router" ]; then
   issue "router-$router" "standstill-router-$router" "serverAuth, clientAuth" "$san"
 fi
 for c in "${clients[@]}"; do
-  issue "${c%%:*}" "${c#*:}" "clientAuth"
+  if [ "$peer" = 1 ]; then
+    issue "${c%%:*}" "${c#*:}" "serverAuth, clientAuth" "$san"
+  else
+    issue "${c%%:*}" "${c#*:}" "clientAuth"
+  fi
 done
