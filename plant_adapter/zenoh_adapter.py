@@ -915,8 +915,9 @@ class PlantAdapter:
         """This tick's valve commands (:meth:`_drain`): in one compiled call
         (:func:`~plant_adapter.sim.fleet_commands.apply_commands`) for the actuators due
         now whose only events before ``t_next`` are commands
-        (:meth:`SimActuator.command_horizon`), which then join the bulk path; through
-        their cores for the others."""
+        (:meth:`SimActuator.command_horizon`), which then join the bulk path, and for
+        held ones (:meth:`SimActuator.hold_horizon`) whose commands all come too late;
+        through their cores for the others."""
         commands = self._commands
         served = self.served
         plant_t = self.fleet._t
@@ -924,13 +925,14 @@ class PlantAdapter:
         compiled = self._compiled
         act: list[int] = []
         start = [0]
-        state: list[tuple[float, float]] = []
+        state: list[tuple[float, float, float]] = []
         cmds: list[tuple[float, float, float, float]] = []
         for j, items in commands.items():
             core = served[j].core
-            h = core.command_horizon()
-            d = core.deadline
-            if h > t_next + _EPS and tp[j] <= t_next + _EPS and d is not None and compiled[j]:
+            h, d, held = core.command_horizon(), core.deadline, 0.0
+            if d is None:  # held: only commands that come too late (counted) fit
+                h, d, held = core.hold_horizon(), math.inf, 1.0
+            if h > t_next + _EPS and tp[j] <= t_next + _EPS and compiled[j]:
                 t_j = float(plant_t[j])
                 # SimActuator.submit: arrival clamped to the plant's time, then by arrival
                 k = len(cmds)
@@ -940,7 +942,7 @@ class PlantAdapter:
                     cmds[k:] = sorted(cmds[k:], key=_first)
                 act.append(j)
                 start.append(len(cmds))
-                state.append((h, d))
+                state.append((h, d, held))
             else:
                 for item in items:
                     self._submit(j, item)

@@ -591,7 +591,8 @@ class SimActuator:
     def commit_commands(
         self, applied: int, clamped: int, late: int, deadline: float, last_t: float
     ) -> float:
-        """Book commands applied in bulk (:meth:`command_horizon`); returns :meth:`quiet_until`.
+        """Book commands applied in bulk (:meth:`command_horizon`), or too late for a held
+        actuator (:meth:`hold_horizon`); returns :meth:`quiet_until`.
 
         Parameters
         ----------
@@ -611,11 +612,13 @@ class SimActuator:
                 c["clamped"] += clamped
         if late:
             c["late"] += late
+        if self._deadline is None:  # held: the loops run at every sample
+            return -math.inf
         return min(
             self._t_next_window,
             self._grant_until,
             self._last_cmd_t + self.settings.release_silence_s,
-            self._deadline if self._deadline is not None else math.inf,
+            self._deadline,
         )
 
     def advance_to(self, t_end: float) -> None:

@@ -103,9 +103,12 @@ def _record_one(
 
 
 @_jit
-def _commands_fit(t0: float, t_end: float, d: float, cmd: FloatArray, k0: int, k1: int) -> bool:
+def _commands_fit(
+    t0: float, t_end: float, d: float, cmd: FloatArray, k0: int, k1: int, held: bool
+) -> bool:
     """Dry run of SimActuator.advance_to over the commands ``k0:k1``: True if no deadline
-    falls due up to ``t_end`` and every command is taken by then."""
+    falls due up to ``t_end``, every command is taken by then, and (``held``: the plant's
+    controller holds the chambers) every one arrives after its deadline."""
     t = t0
     k = k0
     while t < t_end - 1e-12:
@@ -118,6 +121,8 @@ def _commands_fit(t0: float, t_end: float, d: float, cmd: FloatArray, k0: int, k
             t += nxt - t
         while k < k1 and cmd[k, 0] <= t + 1e-12:
             if not t > cmd[k, 1] + 1e-12:
+                if held:  # in time: the service takes the valves back (the core does that)
+                    return False
                 d = cmd[k, 1]
             k += 1
         if t >= d - 1e-12:
@@ -149,7 +154,8 @@ def _apply_commands(
     """SimActuator.advance_to(t_end) for actuators in service mode whose only events up to
     ``t_end`` are the valve commands ``start[a]:start[a+1]``, ``cmd[k] = (arrival,
     deadline, u_p, u_n)`` sorted by arrival, applied as SimActuator._apply does
-    (``state[a] = (horizon, deadline in force)``, ``core_lim[i]`` the core's limits).
+    (``state[a] = (horizon, deadline in force, held)``, ``core_lim[i]`` the core's
+    limits); or held ones whose commands all arrive too late (counted, not applied).
 
     ``out[a] = (done, applied, clamped, late, deadline, last_t)``; an actuator whose
     commands do not fit (:func:`_commands_fit`, or the tick reaches its horizon) is left
@@ -160,7 +166,9 @@ def _apply_commands(
         k0, k1 = start[a], start[a + 1]
         d = state[a, 1]
         out[a, 0] = 0.0
-        if not (state[a, 0] > t_end + 1e-12 and _commands_fit(t[i], t_end, d, cmd, k0, k1)):
+        held = state[a, 2] != 0.0
+        fits = _commands_fit(t[i], t_end, d, cmd, k0, k1, held)
+        if not (state[a, 0] > t_end + 1e-12 and fits):
             continue
         lo_p, hi_p, mid_p, lo_n, hi_n, mid_n = (
             core_lim[i, 0], core_lim[i, 1], core_lim[i, 2],
@@ -324,11 +332,15 @@ def apply_commands(
         Actuator ``act[a]``'s commands are ``start[a]:start[a + 1]``, in the order
         :meth:`SimActuator.submit <plant_adapter.sim.adapter_core.SimActuator.submit>`
         keeps (by arrival, clamped to the actuator's plant time; ties in order).
-    state : ndarray, shape (A, 2)
+    state : ndarray, shape (A, 3)
         Per actuator its
         :meth:`~plant_adapter.sim.adapter_core.SimActuator.command_horizon` (an
-        actuator whose tick reaches it is left alone) and the deadline of the command
-        in force before the tick.
+        actuator whose tick reaches it is left alone), the deadline of the command in
+        force before the tick, and 0; or, for an actuator whose chambers the plant's
+        controller holds, its
+        :meth:`~plant_adapter.sim.adapter_core.SimActuator.hold_horizon`, +inf and 1:
+        then only commands that all arrive after their deadline fit (they are
+        counted; the loops run at the sample, :func:`apply_holds`).
     limits : ndarray, shape (N, 6)
         Per fleet actuator ``(u_min, u_max, u_neutral)`` of the P then N valve (the
         description's, :attr:`~plant_adapter.sim.adapter_core.SimActuator.limits`), V.
@@ -340,10 +352,11 @@ def apply_commands(
     -------
     ndarray, shape (A, 6)
         Per actuator ``(done, applied, clamped, late, deadline, last_t)``: ``done`` is 0
-        if its commands did not fit in the tick (a deadline falls due, or one arrives
-        after ``t_end``), and then it is untouched; otherwise the commands applied, of
-        which clamped, those that arrived after their deadline (not applied), the
-        deadline in force and the plant time of the last application
+        if its commands did not fit in the tick (a deadline falls due, one arrives
+        after ``t_end``, or one in time for a held actuator), and then it is
+        untouched; otherwise the commands applied, of which clamped, those that
+        arrived after their deadline (not applied), the deadline in force and the
+        plant time of the last application
         (:meth:`~plant_adapter.sim.adapter_core.SimActuator.commit_commands`).
     """
     out = np.empty((act.shape[0], 6))
@@ -408,7 +421,7 @@ def warm_up() -> None:
     f = PlantFleet([cfg], y0=0.0, seeds=0)
     one = np.zeros(1, dtype=np.int64)
     apply_commands(
-        f, 1e-3, one, np.array([0, 1], dtype=np.int64), np.ones((1, 2)), f._lim.copy(),
+        f, 1e-3, one, np.array([0, 1], dtype=np.int64), np.ones((1, 3)), f._lim.copy(),
         np.array([[5e-4, 1.0, 5.0, 5.0]]),
     )  # fmt: skip
     ctl = PlantController(cfg, 0.0, "hold", (3e5, 3e5), 2.0)

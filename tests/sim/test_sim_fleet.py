@@ -176,16 +176,18 @@ def _bulk_tick(
     act, start, state, cmds, items = [], [0], [], [], []
     through_core = 0
     for i, (core, got) in enumerate(zip(cores, inbox, strict=True)):
-        h, d = core.command_horizon(), core.deadline
+        h, d, held = core.command_horizon(), core.deadline, 0.0
+        if d is None:  # held: fits if every command comes too late
+            h, d, held = core.hold_horizon(), math.inf, 1.0
         if not got:
             continue
-        if h > t_end + 1e-12 and d is not None:
+        if h > t_end + 1e-12:
             t_i = core.t
             part = sorted(((max(at, t_i), c) for at, c in got), key=lambda x: x[0])
             cmds += [(at, c.t + c.valid_for_s, c.u_p, c.u_n) for at, c in part]
             act.append(i)
             start.append(len(cmds))
-            state.append((h, d))
+            state.append((h, d, held))
             items.append(got)
         else:
             through_core += 1
@@ -318,8 +320,8 @@ def _held_tick(
 def test_compiled_hold_loops_follow_the_core() -> None:
     """The controller's hold loops in one compiled call give the core's samples, states,
     integrals, valves and tracked excursions bit for bit: a pressurised rest under a weight,
-    a check's hold after its commands stop (then the silence, the hand-back through the
-    core, the rest), and a vented rest beside them."""
+    a check's hold after its commands come too late (counted in bulk), then stop (the
+    silence, the hand-back through the core, the rest), and a vented rest beside them."""
     weight = reference_bench().with_changes(external_force_n=-300.0)
     cfgs = [weight, reference_bench(), reference_bench().with_changes(valve_p__gain_error=0.02)]
     y0 = [0.012, -0.015, 0.004]
@@ -346,20 +348,28 @@ def test_compiled_hold_loops_follow_the_core() -> None:
     fa, ref = build()
     fb, bulk = build()
     assert compiled_valves(fb).all()
-    n_held = 0
+    n_held = n_late = 0
     for tick in range(1, 1800):
         t_end = tick * 1e-3
-        for core in (ref[1], bulk[1]):  # commands until 0.3 s, then silence: hold, hand-back
-            if 0.01 < t_end <= 0.3 and core.granted:
-                u0 = cfgs[1].valve_p.u_neutral_v
-                du = 0.2 * math.sin(2 * math.pi * 3 * t_end)
-                core.submit(ValveCommand(t_end - 1e-3, tick, u0 + du, u0 + du, 0.02), core.t)
+        # commands until 0.3 s, then only late ones (counted, the hold goes on) until 0.5 s,
+        # then silence: the hand-back
+        inbox: list[list[tuple[float, ValveCommand]]] = [[], [], []]
+        if 0.01 < t_end <= 0.5 and ref[1].granted:
+            u0 = cfgs[1].valve_p.u_neutral_v
+            du = 0.2 * math.sin(2 * math.pi * 3 * t_end)
+            valid = 0.02 if t_end <= 0.3 else 5e-4
+            at = ref[1].t + (3e-4 if t_end <= 0.3 else 7e-4)
+            inbox[1] = [(at, ValveCommand(t_end - 1e-3, tick, u0 + du, u0 + du, valid))]
+        for at, c in inbox[1]:
+            ref[1].submit(c, at)
+        _bulk_tick(bulk, fb, t_end, inbox)
         ea = []
         for core in ref:
             core.advance_to(t_end)
             ea.append(list(core.emit_due()))
         eb, h = _held_tick(bulk, fb, t_end)
         n_held += h
+        n_late += bool(inbox[1]) and bulk[1].hold_horizon() > -math.inf
         assert ea == eb, tick
     np.testing.assert_array_equal(fa._st, fb._st)
     np.testing.assert_array_equal(fa.u_p, fb.u_p)
@@ -373,4 +383,5 @@ def test_compiled_hold_loops_follow_the_core() -> None:
     acc = bulk[1].accounts["c1"]
     assert bulk[1].counters["holds"] == 1 and acc.released_t is not None and acc.late_ticks > 400
     assert acc.local_max_abs_df_n > 0.0 and acc.handback_end_t is not None
-    assert n_held > 1799 + 400  # the weighted rest all along, the check's hold for 0.5 s
+    assert bulk[1].counters["late"] > 150 and n_late > 150  # held, with late commands, in bulk
+    assert n_held > 1799 + 400  # the weighted rest all along, the check's hold for 0.48 s
