@@ -530,3 +530,83 @@ def test_no_token_is_ever_logged(
     assert "internal error" in text
     for secret in (WRITE, READ, wrong):
         assert secret not in text
+
+
+# ------------------------------------------------------------ token variants
+def _variants(token: str) -> list[bytes]:
+    """Authorization values near a valid write token that must not pass as it.
+
+    (Whitespace around the value is HTTP's optional whitespace: the same token.)
+    """
+    near = [
+        token[:-1],
+        token[1:],
+        token + "x",
+        "x" + token,
+        token.upper(),
+        token.swapcase(),
+        token[::-1],
+        token * 2,
+        token[: len(token) // 2],
+        token.replace("-", "_"),
+        token.replace("0", "O"),
+        token + "\x00",
+        "\x00" + token,
+        token[:5] + "\x00" + token[5:],
+        f"{token},{token}",
+        f"{token} {token}",
+        f'"{token}"',
+        READ,
+        READ + token,
+        "",
+        " ",
+        "null",
+        "undefined",
+        "*",
+        "%",
+    ]
+    values = [f"Bearer {v}".encode("latin-1") for v in near]
+    values += [
+        f"Basic {token}".encode(),
+        f"Token {token}".encode(),
+        f"Bearer: {token}".encode(),
+        f"Bearer={token}".encode(),
+        f"Bearer{token}".encode(),
+        f"{token}".encode(),
+        f"Bearer\t{token}".encode(),
+        f"Digest {token}".encode(),
+        f"Bearer {token.replace('e', 'е')}".encode(),  # a Cyrillic e
+        f"Bearer {token}\u200b".encode(),  # a zero-width space
+        f"Bearer {token}".encode("utf-16-le"),
+        f"Bearer {token[:-1]}\xe9".encode("latin-1"),
+        b"Bearer \xff\xfe" + token.encode(),
+        b"Bearer " + token.encode() + b"\x80",
+        b"Bearer " + b"A" * 8000,
+    ]
+    valid = f"Bearer {token}".encode()
+    assert all(v.strip() != valid for v in values)
+    return values
+
+
+def test_no_variant_of_a_token_starts_a_check(client: TestClient, fake: FakePort) -> None:
+    values = _variants(WRITE)
+    statuses: dict[int, int] = {}
+    for value in values:
+        for url, body in (
+            (START, {"kind": "homing"}),
+            ("/api/v1/actuators/press-7/calibrations/revert", None),
+        ):
+            r = client.post(url, json=body, headers={"Authorization": value})
+            statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+            assert r.status_code in (401, 403), (value[:60], r.status_code, r.text)
+    # and without the header at all, or with it twice (the first one counts, and it is wrong)
+    r = client.post(
+        START,
+        json={"kind": "homing"},
+        headers=[("Authorization", "Bearer x"), ("Authorization", f"Bearer {WRITE}")],
+    )
+    assert r.status_code == 401
+    assert client.post(START, json={"kind": "homing"}).status_code == 401
+    print(f"\n{len(values)} token variants x 2 mutations: {statuses}, 0 accepted")
+    assert len(values) >= 40 and fake.started == []
+    assert client.post(START, json={"kind": "homing"}, headers=AUTH).status_code == 202
