@@ -20,15 +20,14 @@ from pathlib import Path
 from typing import Any, cast
 
 import pytest
+import schemathesis  # a dev dependency: the suite fails, not skips, without it
+from hypothesis import HealthCheck, settings
 
-schemathesis = pytest.importorskip("schemathesis")
-from hypothesis import HealthCheck, settings  # noqa: E402
+from service.api import create_app
+from service.port import ServicePort
+from service.settings import Settings
 
-from service.api import create_app  # noqa: E402
-from service.port import ServicePort  # noqa: E402
-from service.settings import Settings  # noqa: E402
-
-from ..support.fake_service import FakePort  # noqa: E402
+from ..support.fake_service import FakePort
 
 WRITE = "fuzz-write-token-0123"
 READ = "fuzz-read-token-0123"
