@@ -80,6 +80,7 @@ class Proc:
                 env={**os.environ, "PYTHONUNBUFFERED": "1", **self.env},
                 stdout=out,
                 stderr=subprocess.STDOUT,
+                start_new_session=True,  # its own process group, like a unit's cgroup
             )
         self.starts += 1
         return self
@@ -92,9 +93,13 @@ class Proc:
         return self.popen is not None and self.popen.poll() is None
 
     def kill(self, sig: int = signal.SIGKILL) -> None:
-        """Send ``sig`` and wait for the process to exit."""
+        """Send ``sig`` to the process and its children (a service's REST process), as
+        systemd signals a unit's control group; wait for the process to exit."""
         if self.popen is not None and self.popen.poll() is None:
-            self.popen.send_signal(sig)
+            try:
+                os.killpg(self.popen.pid, sig)
+            except ProcessLookupError:
+                pass
             try:
                 self.popen.wait(30.0)
             except subprocess.TimeoutExpired:

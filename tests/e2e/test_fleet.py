@@ -40,7 +40,7 @@ pytestmark = pytest.mark.zenoh
 
 SETTLE_S = 1.0
 SETTINGS = {
-    "engine": "max_active = 2",
+    "engine": "max_active = 1",
     "fleet": f"settle_s = {SETTLE_S}",
     "check": "window_timeout_s = 5.0",
 }
@@ -128,7 +128,7 @@ def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
             def result_of(cid: str) -> dict[str, Any] | None:
                 if cid in seen.results:
                     return seen.results[cid]
-                rec = port.history.get(cid)  # its publication may have been lost with r2
+                rec = port.history_reader.get(cid)  # its publication may have been lost with r2
                 return rec.result if rec is not None and rec.state == "finished" else None
 
             def resolve(cids: list[str], timeout_s: float) -> None:
@@ -177,7 +177,7 @@ def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
 
             # every check accepted is in the fleet's history, finished; diag-2's own
             # results from before its death come from its own store
-            page = port.history.history(limit=500)
+            page = port.history_reader.history(limit=500)
             assert page.coverage is not None and set(page.coverage.answered) == set(c.instances)
             stored = {r.check_id: r for r in page.items}
             accepted = {cid for cids in attempts.values() for cid in cids}
@@ -185,7 +185,7 @@ def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
             assert all(stored[cid].state == "finished" for cid in accepted)
             assert before_kill, "diag-2 had finished nothing before it was killed"
             for cid, r in before_kill.items():
-                rec = port.history.get(cid)
+                rec = port.history_reader.get(cid)
                 assert rec is not None and rec.instance == "diag-2" and rec.result is not None
                 assert rec.result["outcome"] == r["outcome"]
 
