@@ -113,7 +113,7 @@ class _Echo:
 
     def _work(self) -> None:
         w = 2.0 * math.pi * 3.0
-        sub, loads, granted = self._samples, json.loads, self.granted
+        sub, granted, pubs = self._samples, self.granted, self._pubs
         while not self._stop.is_set():
             smp = sub.try_recv()
             if smp is None:
@@ -125,11 +125,15 @@ class _Echo:
             aid = str(smp.key_expr).split("/")[1]
             if aid not in granted:
                 continue
-            obj = loads(smp.payload.to_bytes())
-            t, du = obj["t"], 0.3 * math.sin(w * obj["t"])
-            self._pubs[aid].put(
-                f'{{"t":{t!r},"seq":{obj["seq"]},"u_p":{5.0 + du!r},"u_n":{5.0 - du!r},'
-                '"valid_for_s":0.02}'
+            # the plant writes '{"t":<t>,"seq":<seq>,"p_p":...': t and seq sliced, not parsed
+            raw = smp.payload.to_bytes()
+            i = raw.index(b',"seq":')
+            j = raw.index(b",", i + 7)
+            t = raw[5:i].decode()
+            du = 0.3 * math.sin(w * float(t))
+            pubs[aid].put(
+                f'{{"t":{t},"seq":{raw[i + 7 : j].decode()},"u_p":{5.0 + du!r},'
+                f'"u_n":{5.0 - du!r},"valid_for_s":0.02}}'
             )
 
     def request(self, aid: str, check_id: str) -> None:
