@@ -125,6 +125,9 @@ def characterise_valve(
         valve_config.spool_frequency_hz, valve_config.spool_damping, dt_s
     )
     s_cmd = model.command_to_spool(u)
+    if model.play_half_width > 0.0:  # each step starts from neutral: hysteresis towards it
+        s0 = model.command_to_spool(valve_config.u_neutral_v)
+        s_cmd = model.play(s_cmd, np.full_like(s_cmd, float(s0)))
     s = np.zeros_like(s_cmd)
     w = np.zeros_like(s_cmd)
     n_settle = max(1, round(settle_s / dt_s))
@@ -192,7 +195,18 @@ def describe(
     dict
         JSON-ready description, accepted by
         ``service.core.params.actuator_from_description``.
+
+    Notes
+    -----
+    Without ``nominal`` this is the **exact** description, the named case of a plant
+    described by its own truth (the reference bench of SCENARIO.md): it says so in the
+    optional quality fields of ``docs/protocol.md`` (no valve, dead-volume or sensor
+    uncertainty beyond the sensors' own stated errors) and states the bore and rod.
+    With a separate ``nominal`` it states nothing about its quality (the service's safe
+    defaults apply). A plant described as an integrator would describe it is
+    :func:`plant_adapter.sim.mismatch.datasheet_description`.
     """
+    exact = nominal is None
     nom = config if nominal is None else nominal
     cyl, gas = nom.cylinder, nom.gas
 
@@ -215,14 +229,20 @@ def describe(
                 u_grid,
                 p_grid,
             )
-        return {
+        out = {
             "u_neutral_v": v.u_neutral_v,
             "u_min_v": v.u_min_v,
             "u_max_v": v.u_max_v,
             "table": table,
         }
+        if exact:
+            out["flow_uncertainty_rel"] = 0.0
+            out["flow_uncertainty_kg_s"] = 0.0
+            out["null_flow_uncertainty_kg_s"] = 0.0
+            out["flow_uncertainty_small_rel"] = 0.0
+        return out
 
-    return {
+    desc: dict[str, Any] = {
         "protocol": 1,
         "aid": config.aid,
         "sample_rate_hz": config.sample_rate_hz,
@@ -246,6 +266,17 @@ def describe(
             "resolution_m": config.sensors.position_resolution_m,
         },
     }
+    if exact:
+        sc = config.sensors
+        desc["cylinder"]["dead_volume_uncertainty_rel"] = 0.0
+        desc["cylinder"]["bore_m"] = cyl.bore_m
+        desc["cylinder"]["rod_m"] = cyl.rod_m
+        desc["pressure_sensors"] = {
+            "span_uncertainty_rel": max(abs(sc.span_error_p), abs(sc.span_error_n)),
+            "offset_uncertainty_pa": max(abs(sc.offset_p_pa), abs(sc.offset_n_pa)),
+            "drift_uncertainty_pa_s": max(abs(sc.offset_drift_p_pa_s), abs(sc.offset_drift_n_pa_s)),
+        }
+    return desc
 
 
 def characterisation_run(

@@ -25,6 +25,7 @@ __all__ = [
     "GasConfig",
     "ValveConfig",
     "SensorConfig",
+    "LeakConfig",
     "PlantConfig",
     "PositionKind",
     "reference_bench",
@@ -180,6 +181,11 @@ class GasConfig:
         a sealed chamber at mid-stroke has the thermal time constant
         ``τ = m·c_v/(h·A_wall) = p·V/((γ−1)·T·h·A_wall)`` ≈ 1.0 s at 3 bar abs
         (0.34 s at 1 bar, 2.3 s at 7 bar). 0 makes the chambers adiabatic.
+    initial_temperature_k : float or None, K
+        Gas temperature of both chambers when the plant starts (a check begins a few
+        milliseconds later): air that has just been expanded by a motion is colder
+        than the wall, air that has been compressed is warmer. None: at the wall
+        temperature. ``SimulatedPlant(temperature0_k=...)`` overrides it.
     """
 
     r: float = 287.0
@@ -187,6 +193,7 @@ class GasConfig:
     supply_temperature_k: float = 293.15
     wall_temperature_k: float = 293.15
     heat_transfer_w_m2k: float = 20.0
+    initial_temperature_k: float | None = None
 
     def __post_init__(self) -> None:
         _check(
@@ -204,6 +211,11 @@ class GasConfig:
         _check(self.supply_temperature_k > 0, "gas.supply_temperature_k must be > 0")
         _check(self.wall_temperature_k > 0, "gas.wall_temperature_k must be > 0")
         _check(self.heat_transfer_w_m2k >= 0, "gas.heat_transfer_w_m2k must be >= 0")
+        t0 = self.initial_temperature_k
+        _check(
+            t0 is None or (_finite(t0) and t0 > 0),
+            "gas.initial_temperature_k must be None or a finite temperature > 0",
+        )
 
     @property
     def cv(self) -> float:
@@ -233,6 +245,19 @@ class ValveConfig:
     The spool follows the command as a second-order system,
     ``s̈ = ω²(s_cmd − s) − 2ζω·ṡ``, ω = 2π·spool_frequency_hz.
 
+    One valve *instance* differs from its type (:meth:`nominal`) by its gain errors
+    and by three deviations of its spool set point (:meth:`ValvePhysics.set_point
+    <plant_adapter.sim.valve.ValvePhysics.set_point>`)::
+
+        x     = normalised(u − null_offset_v)                    (null offset)
+        s*    = x + κ·b·tanh(x/b),  b = neutral_band_v/(u_max − u_neutral)
+        s_cmd = play(s*, width = hysteresis_v/(u_max − u_neutral))   (hysteresis)
+
+    κ = ``neutral_gain_error`` is the relative change of the flow gain at neutral,
+    fading out beyond ``neutral_band_v`` (flow nonlinearity near neutral, where the
+    excitation of a check runs); the play operator keeps ``s_cmd`` within half the
+    hysteresis width of ``s*`` and moves it only when pushed.
+
     Parameters
     ----------
     sonic_conductance_m3_s_pa : float, m³/(s·Pa)
@@ -257,6 +282,15 @@ class ValveConfig:
     gain_error_supply, gain_error_exhaust : float
         Relative conductance error of one edge, multiplied with ``gain_error``:
         +0.03 makes that edge's conductance 1.03 times the nominal one.
+    null_offset_v : float, V
+        Command at which this instance's spool sits at its geometric centre, minus
+        ``u_neutral_v``.
+    hysteresis_v : float, V
+        Total width of the spool's hysteresis band, in command volts (≥ 0).
+    neutral_gain_error : float
+        κ, the relative flow-gain deviation at neutral (> −1).
+    neutral_band_v : float, V
+        Width of the command band about neutral over which κ fades out (> 0).
     """
 
     sonic_conductance_m3_s_pa: float = 2.7e-8
@@ -273,6 +307,10 @@ class ValveConfig:
     gain_error: float = 0.0
     gain_error_supply: float = 0.0
     gain_error_exhaust: float = 0.0
+    null_offset_v: float = 0.0
+    hysteresis_v: float = 0.0
+    neutral_gain_error: float = 0.0
+    neutral_band_v: float = 0.25
 
     def __post_init__(self) -> None:
         _check(
@@ -291,6 +329,10 @@ class ValveConfig:
                 self.gain_error,
                 self.gain_error_supply,
                 self.gain_error_exhaust,
+                self.null_offset_v,
+                self.hysteresis_v,
+                self.neutral_gain_error,
+                self.neutral_band_v,
             ),
             "valve parameters must be finite",
         )
@@ -310,8 +352,15 @@ class ValveConfig:
         )
         _check(self.spool_frequency_hz > 0, "valve.spool_frequency_hz must be > 0")
         _check(self.spool_damping > 0, "valve.spool_damping must be > 0")
-        for name in ("gain_error", "gain_error_supply", "gain_error_exhaust"):
+        for name in ("gain_error", "gain_error_supply", "gain_error_exhaust", "neutral_gain_error"):
             _check(getattr(self, name) > -1.0, f"valve.{name} must be > -1")
+        _check(self.hysteresis_v >= 0, "valve.hysteresis_v must be >= 0")
+        _check(self.neutral_band_v > 0, "valve.neutral_band_v must be > 0")
+        _check(
+            abs(self.null_offset_v) < min(self.u_max_v - self.u_neutral_v,
+                                          self.u_neutral_v - self.u_min_v),
+            "valve.null_offset_v must lie within the command range",
+        )
 
     @property
     def supply_gain(self) -> float:
@@ -324,9 +373,23 @@ class ValveConfig:
         return (1.0 + self.gain_error) * (1.0 + self.gain_error_exhaust)
 
     def nominal(self) -> ValveConfig:
-        """The same valve without its gain errors (what the characterisation table states)."""
+        """The valve type: this valve without its instance's deviations (gain errors, null
+        offset, hysteresis, gain near neutral)."""
         return dataclasses.replace(
-            self, gain_error=0.0, gain_error_supply=0.0, gain_error_exhaust=0.0
+            self,
+            gain_error=0.0,
+            gain_error_supply=0.0,
+            gain_error_exhaust=0.0,
+            null_offset_v=0.0,
+            hysteresis_v=0.0,
+            neutral_gain_error=0.0,
+        )
+
+    @property
+    def ideal(self) -> bool:
+        """No instance deviation of the spool set point (null offset, hysteresis, κ)."""
+        return self.null_offset_v == 0.0 and self.hysteresis_v == 0.0 and (
+            self.neutral_gain_error == 0.0
         )
 
     def with_gain_error(self, gain_error: float) -> ValveConfig:
@@ -338,9 +401,9 @@ class ValveConfig:
 class SensorConfig:
     """Chamber pressure sensors and the position sensor.
 
-    Pressure reading (each sensor, each sample)::
+    Pressure reading (each sensor, each sample, t the plant time)::
 
-        p_meas = quantise(clip(p + offset + σ·N(0, 1), p_min, p_max))
+        p_meas = quantise(clip((1 + span)·p + offset + drift·t + σ·N(0, 1), p_min, p_max))
 
     with ``quantise`` rounding to the LSB ``(p_max − p_min)/(2^bits − 1)``.
 
@@ -359,6 +422,10 @@ class SensorConfig:
         White noise standard deviation, independent per sensor and sample.
     offset_p_pa, offset_n_pa : float, Pa
         Static offset of the P and N sensors.
+    span_error_p, span_error_n : float
+        Relative span (gain) error of the P and N sensors: +0.002 reads 0.2 % high.
+    offset_drift_p_pa_s, offset_drift_n_pa_s : float, Pa/s
+        Slow drift of each sensor's offset (thermal drift of the sensor), in plant time.
     position_kind : "incremental" | "absolute"
         Position sensor type (PROTOCOL.md ``position.kind``).
     position_resolution_m : float, m
@@ -377,6 +444,10 @@ class SensorConfig:
     pressure_noise_sigma_pa: float = 300.0
     offset_p_pa: float = 0.0
     offset_n_pa: float = 0.0
+    span_error_p: float = 0.0
+    span_error_n: float = 0.0
+    offset_drift_p_pa_s: float = 0.0
+    offset_drift_n_pa_s: float = 0.0
     position_kind: PositionKind = "incremental"
     position_resolution_m: float = 1e-6
     incremental_offset_m: float = 0.0
@@ -392,6 +463,10 @@ class SensorConfig:
                 self.pressure_noise_sigma_pa,
                 self.offset_p_pa,
                 self.offset_n_pa,
+                self.span_error_p,
+                self.span_error_n,
+                self.offset_drift_p_pa_s,
+                self.offset_drift_n_pa_s,
                 self.position_resolution_m,
                 self.incremental_offset_m,
                 self.absolute_bias_m,
@@ -412,11 +487,87 @@ class SensorConfig:
         )
         _check(self.position_resolution_m > 0, "sensors.position_resolution_m must be > 0")
         _check(self.position_noise_sigma_m >= 0, "sensors.position_noise_sigma_m must be >= 0")
+        _check(
+            self.span_error_p > -1.0 and self.span_error_n > -1.0,
+            "sensors.span_error_p/n must be > -1",
+        )
+
+    @property
+    def ideal_pressure(self) -> bool:
+        """No span error and no offset drift (the reading is p + offset + noise)."""
+        return (
+            self.span_error_p == 0.0
+            and self.span_error_n == 0.0
+            and self.offset_drift_p_pa_s == 0.0
+            and self.offset_drift_n_pa_s == 0.0
+        )
 
     @property
     def pressure_lsb_pa(self) -> float:
         """Quantisation step of the pressure reading, Pa."""
         return (self.pressure_max_pa - self.pressure_min_pa) / float(2**self.pressure_bits - 1)
+
+
+@dataclass(frozen=True)
+class LeakConfig:
+    """Air leaks of the cylinder and its fittings (none by default).
+
+    Each leak is stated by the flow it lets through at a reference condition, in
+    l/min (ANR, ISO 8778), and is physical from there on:
+
+    * **fitting** (a loose port fitting or a cracked tube, per chamber): an ISO 6358
+      orifice from the chamber to the atmosphere (the exhaust pressure) with critical
+      ratio ``fitting_critical_ratio_b``, sized so that it passes ``fitting_*_l_min`` from
+      a chamber at ``reference_pressure_pa`` and the wall temperature;
+    * **rod seal** (per chamber: the rod passes through both end caps): a laminar gap,
+      ``q = G·(p − p_atm)``, passing ``rod_*_l_min`` at ``reference_pressure_pa``;
+    * **piston seal**: a laminar gap between the chambers, ``q = G·(p_P − p_N)`` from P
+      to N, passing ``piston_l_min`` at a difference of ``piston_reference_dp_pa``.
+
+    Air leaving a chamber leaves at its temperature; air drawn in from the atmosphere
+    (a chamber below it) comes in at the wall temperature, across the piston seal at
+    the other chamber's.
+    """
+
+    fitting_p_l_min: float = 0.0
+    fitting_n_l_min: float = 0.0
+    rod_p_l_min: float = 0.0
+    rod_n_l_min: float = 0.0
+    piston_l_min: float = 0.0
+    reference_pressure_pa: float = 2.0e5
+    piston_reference_dp_pa: float = 1.0e5
+    fitting_critical_ratio_b: float = 0.5
+
+    def __post_init__(self) -> None:
+        vals = (
+            self.fitting_p_l_min,
+            self.fitting_n_l_min,
+            self.rod_p_l_min,
+            self.rod_n_l_min,
+            self.piston_l_min,
+            self.reference_pressure_pa,
+            self.piston_reference_dp_pa,
+            self.fitting_critical_ratio_b,
+        )
+        _check(_finite(*vals), "leak parameters must be finite")
+        _check(all(v >= 0 for v in vals[:5]), "leak flows must be >= 0")
+        _check(self.reference_pressure_pa > 0, "leaks.reference_pressure_pa must be > 0")
+        _check(self.piston_reference_dp_pa > 0, "leaks.piston_reference_dp_pa must be > 0")
+        _check(
+            0.0 <= self.fitting_critical_ratio_b < 0.99,
+            "leaks.fitting_critical_ratio_b must lie in [0, 0.99)",
+        )
+
+    @property
+    def any(self) -> bool:
+        """At least one leak is open."""
+        return (
+            self.fitting_p_l_min > 0
+            or self.fitting_n_l_min > 0
+            or self.rod_p_l_min > 0
+            or self.rod_n_l_min > 0
+            or self.piston_l_min > 0
+        )
 
 
 @dataclass(frozen=True)
@@ -431,6 +582,8 @@ class PlantConfig:
         The servovalves feeding chamber P and chamber N.
     sensors : SensorConfig
         Pressure and position sensors.
+    leaks : LeakConfig
+        Air leaks (none by default).
     supply_pressure_pa, exhaust_pressure_pa : float, Pa abs
         Regulated supply (7 bar abs, 40 l tank: constant) and exhaust (1.013 bar).
     sample_rate_hz : float, Hz
@@ -452,6 +605,7 @@ class PlantConfig:
     valve_p: ValveConfig = field(default_factory=ValveConfig)
     valve_n: ValveConfig = field(default_factory=ValveConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
+    leaks: LeakConfig = field(default_factory=LeakConfig)
     supply_pressure_pa: float = 7.0e5
     exhaust_pressure_pa: float = 1.013e5
     sample_rate_hz: float = 1000.0
@@ -513,7 +667,7 @@ class PlantConfig:
         )
 
     def nominal(self) -> PlantConfig:
-        """A copy whose valves carry no gain error."""
+        """A copy whose valves are their type (no gain error, no instance deviation)."""
         return dataclasses.replace(
             self, valve_p=self.valve_p.nominal(), valve_n=self.valve_n.nominal()
         )

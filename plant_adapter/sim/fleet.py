@@ -480,6 +480,18 @@ class PlantFleet:
         n = len(configs)
         if n < 1:
             raise ValueError("a fleet needs at least one actuator")
+        for c in configs:
+            missing = [
+                what
+                for what, on in (("leaks", c.leaks.any), ("pressure-sensor span or drift",
+                                                         not c.sensors.ideal_pressure))
+                if on
+            ]
+            if missing:
+                raise ValueError(
+                    f"{c.aid}: the fleet kernel does not model {' and '.join(missing)}; "
+                    "run it on a SimulatedPlant"
+                )
         self.n = n
         self.configs = list(configs)
         consts = [_Consts.from_config(c) for c in self.configs]
@@ -495,8 +507,14 @@ class PlantFleet:
         pn = pe.copy() if p_n0 is None else self._vec(p_n0, "p_n0")
         if np.any(pp <= 0) or np.any(pn <= 0):
             raise ValueError("initial pressures must be > 0")
-        tw = p[:, _TWALL]
-        temp = tw.copy() if temperature0_k is None else self._vec(temperature0_k, "T0")
+        if temperature0_k is None:  # each config's initial gas temperature (the wall's)
+            temperature0_k = [
+                c.gas.wall_temperature_k
+                if c.gas.initial_temperature_k is None
+                else c.gas.initial_temperature_k
+                for c in self.configs
+            ]
+        temp = self._vec(temperature0_k, "T0")
         if np.any(temp <= 0):
             raise ValueError("initial temperature must be > 0")
         vol_p = p[:, _VP0] + p[:, _AREA] * y
@@ -611,8 +629,9 @@ class PlantFleet:
         u[i, 0] = cp
         u[i, 1] = cn
         vp, vn = self._vm[i]
-        inp[i, 0] = vp.command_to_spool_scalar(cp)
-        inp[i, 1] = vn.command_to_spool_scalar(cn)
+        # the hysteresis (if any) moves each set point only as far as it is pushed
+        inp[i, 0] = vp.play(vp.command_to_spool_scalar(cp), float(inp[i, 0]))
+        inp[i, 1] = vn.play(vn.command_to_spool_scalar(cn), float(inp[i, 1]))
 
     def set_valves(self, u_p: ArrayLike, u_n: ArrayLike) -> None:
         """Command every actuator's valves (arrays of shape (N,) or scalars)."""

@@ -55,7 +55,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._ops import SCALAR, VECTOR, Cond, FloatArray, Ops, X
 from .config import PlantConfig, reference_bench
-from .valve import ValvePhysics, spool_transition
+from .valve import LeakPhysics, ValvePhysics, spool_transition
 
 __all__ = ["SimulatedPlant", "real_time_factor", "thermal_time_constant_s"]
 
@@ -114,6 +114,8 @@ class _Consts:
     ha1: float
     valve_p: ValvePhysics
     valve_n: ValvePhysics
+    leaks: LeakPhysics | None = None
+    """The leaks' constants; None when the plant has none (the common case: no cost)."""
 
     @classmethod
     def from_config(cls, cfg: PlantConfig) -> _Consts:
@@ -142,6 +144,11 @@ class _Consts:
             ha1=gas.heat_transfer_w_m2k * a1,
             valve_p=ValvePhysics.from_config(cfg.valve_p),
             valve_n=ValvePhysics.from_config(cfg.valve_n),
+            leaks=(
+                LeakPhysics.from_config(cfg.leaks, cfg.exhaust_pressure_pa, gas.wall_temperature_k)
+                if cfg.leaks.any
+                else None
+            ),
         )
 
 
@@ -154,14 +161,18 @@ def _chamber_step(
     p: X,
     vol: X,
     h: float,
+    leak: tuple[X, X, X, X] | None = None,
 ) -> tuple[X, X]:
     """Flows and heat over one substep for one chamber at fixed volume: new (m, p).
 
     Linearly implicit Euler in p::
 
-        f  = [γr(T_s·q_s + T_e·q_e) + (γ−1)·h_w·A(V)·(T_w − T)]/V
-        λ  = [(γ−1)·h_w·A·T/p − γr(T_s·∂q_s/∂p + T_e·∂q_e/∂p)]/V    (∂T/∂p = T/p at fixed m, V)
-        Δp* = h·f/(1 + h·λ),   Δm* = h·(q_s + q_e + (∂q_s/∂p + ∂q_e/∂p)·Δp*)
+        f  = [γr(T_s·q_s + T_e·q_e + H_l) + (γ−1)·h_w·A(V)·(T_w − T)]/V
+        λ  = [(γ−1)·h_w·A·T/p − γr(T_s·∂q_s/∂p + T_e·∂q_e/∂p + ∂H_l/∂p)]/V   (∂T/∂p = T/p)
+        Δp* = h·f/(1 + h·λ),   Δm* = h·(q_s + q_e + Q_l + (∂q_s/∂p + ∂q_e/∂p + ∂Q_l/∂p)·Δp*)
+
+    ``leak = (Q_l, ∂Q_l/∂p, H_l, ∂H_l/∂p)`` are the leaks' mass flow into the chamber and
+    its enthalpy weight ``Σ T_flow·q`` (:meth:`LeakPhysics.chamber_flows`), or None.
 
     which satisfies ``V·Δp*/(γ−1) = Σ c_p·T_flow·Δm*_edge + Q̇·h`` (energy) with the
     same linearised flows as the mass. Limiter, only active far beyond the
@@ -176,8 +187,15 @@ def _chamber_step(
         xp, s, p, t, k.supply_p, k.supply_t, k.exhaust_p, k.ambient_t
     )
     ha = k.ha0 + k.ha1 * vol
-    f = (gr * (t_s * q_s + t_e * q_e) + gm1 * ha * (k.wall_t - t)) / vol
-    lam = (gm1 * ha * t / p - gr * (t_s * dq_s + t_e * dq_e)) / vol
+    if leak is None:
+        f = (gr * (t_s * q_s + t_e * q_e) + gm1 * ha * (k.wall_t - t)) / vol
+        lam = (gm1 * ha * t / p - gr * (t_s * dq_s + t_e * dq_e)) / vol
+    else:
+        q_l, dq_l, h_l, dh_l = leak
+        f = (gr * (t_s * q_s + t_e * q_e + h_l) + gm1 * ha * (k.wall_t - t)) / vol
+        lam = (gm1 * ha * t / p - gr * (t_s * dq_s + t_e * dq_e + dh_l)) / vol
+        q_s = q_s + q_l  # the mass step below carries the leak with the valve's flows
+        dq_s = dq_s + dq_l
     dp_lin = h * f / (1.0 + h * lam)
     lo = xp.where(p > k.exhaust_p, k.exhaust_p - p, -0.5 * p)
     hi = xp.where(p < k.supply_p, k.supply_p - p, math.inf)
@@ -211,6 +229,7 @@ def _integrate(
     h_m = h / k.mass
     gam = k.gamma
     vm_p, vm_n = k.valve_p, k.valve_n
+    lk, pe, tw = k.leaks, k.exhaust_p, k.wall_t
     vol_p = vp0 + area * y
     vol_n = vn0 - area * y
     for _ in range(n_steps):
@@ -236,9 +255,18 @@ def _integrate(
         p_p = p_p * (vol_p / vol_p_new) ** gam
         p_n = p_n * (vol_n / vol_n_new) ** gam
         vol_p, vol_n = vol_p_new, vol_n_new
-        # 3. flows and heat, linearly implicit
-        m_p, p_p = _chamber_step(xp, k, vm_p, s_p, m_p, p_p, vol_p, h)
-        m_n, p_n = _chamber_step(xp, k, vm_n, s_n, m_n, p_n, vol_n, h)
+        # 3. flows and heat, linearly implicit (the leaks with the other chamber's state
+        #    at the start of the substep)
+        if lk is None:
+            m_p, p_p = _chamber_step(xp, k, vm_p, s_p, m_p, p_p, vol_p, h)
+            m_n, p_n = _chamber_step(xp, k, vm_n, s_n, m_n, p_n, vol_n, h)
+        else:
+            t_p = p_p * vol_p / (m_p * k.r)
+            t_n = p_n * vol_n / (m_n * k.r)
+            l_p = lk.chamber_flows(xp, p_p, t_p, p_n, t_n, lk.c_fit_p, lk.g_rod_p, pe, tw)
+            l_n = lk.chamber_flows(xp, p_n, t_n, p_p, t_p, lk.c_fit_n, lk.g_rod_n, pe, tw)
+            m_p, p_p = _chamber_step(xp, k, vm_p, s_p, m_p, p_p, vol_p, h, l_p)
+            m_n, p_n = _chamber_step(xp, k, vm_n, s_n, m_n, p_n, vol_n, h, l_n)
         # 4. spools, exact
         s_p, w_p = (
             zp[0] * s_p + zp[1] * w_p + zp[4] * c_p,
@@ -318,9 +346,10 @@ class SimulatedPlant:
         pn = self._vec(cfg.exhaust_pressure_pa if p_n0 is None else p_n0, "p_n0")
         if np.any(pp <= 0) or np.any(pn <= 0):
             raise ValueError("initial pressures must be > 0")
-        temp = self._vec(
-            cfg.gas.wall_temperature_k if temperature0_k is None else temperature0_k, "T0"
-        )
+        if temperature0_k is None:
+            t_init = cfg.gas.initial_temperature_k
+            temperature0_k = cfg.gas.wall_temperature_k if t_init is None else t_init
+        temp = self._vec(temperature0_k, "T0")
         if np.any(temp <= 0):
             raise ValueError("initial temperature must be > 0")
         vol_p = k.v_p0 + k.area * y
@@ -403,12 +432,15 @@ class SimulatedPlant:
             return
         up, un = self._clamp(self._vec(u_p, "u_p"), self._vec(u_n, "u_n"))
         self._u_p, self._u_n = up, un
-        sp = self._k.valve_p.command_to_spool(up)
-        sn = self._k.valve_n.command_to_spool(un)
-        if self._vector:
-            self._iv.s_cmd_p, self._iv.s_cmd_n = sp, sn
+        vp, vn = self._k.valve_p, self._k.valve_n
+        sp = vp.command_to_spool(up)
+        sn = vn.command_to_spool(un)
+        if self._vector:  # the hysteresis moves each set point only as far as it is pushed
+            self._iv.s_cmd_p = vp.play(sp, self._iv.s_cmd_p)
+            self._iv.s_cmd_n = vn.play(sn, self._iv.s_cmd_n)
         else:
-            self._is.s_cmd_p, self._is.s_cmd_n = float(sp[0]), float(sn[0])
+            self._is.s_cmd_p = vp.play(float(sp[0]), self._is.s_cmd_p)
+            self._is.s_cmd_n = vn.play(float(sn[0]), self._is.s_cmd_n)
 
     def _set_valves_scalar(self, u_p: float, u_n: float) -> None:
         """:meth:`set_valves` for one run and float commands, without NumPy overhead."""
@@ -420,8 +452,9 @@ class SimulatedPlant:
         if cp != u_p or cn != u_n:
             self._clamps[0] += 1
         self._u_p[0], self._u_n[0] = cp, cn
-        self._is.s_cmd_p = self._k.valve_p.command_to_spool_scalar(cp)
-        self._is.s_cmd_n = self._k.valve_n.command_to_spool_scalar(cn)
+        vp_, vn_ = self._k.valve_p, self._k.valve_n
+        self._is.s_cmd_p = vp_.play(vp_.command_to_spool_scalar(cp), self._is.s_cmd_p)
+        self._is.s_cmd_n = vn_.play(vn_.command_to_spool_scalar(cn), self._is.s_cmd_n)
 
     def set_external_force(self, f: ArrayLike) -> None:
         """External force on the piston (N, positive towards +y), held until changed."""
@@ -460,24 +493,36 @@ class SimulatedPlant:
     def measure_pressures(self) -> tuple[FloatArray, FloatArray]:
         """Pressure sensor readings ``(p_p, p_n)`` (Pa abs), arrays of shape (n,).
 
-        ``quantise(clip(p + offset + σ·N(0,1), p_min, p_max))`` per sensor (see
-        :class:`~plant_adapter.sim.config.SensorConfig`).
+        ``quantise(clip((1 + span)·p + offset + drift·t + σ·N(0,1), p_min, p_max))`` per
+        sensor (see :class:`~plant_adapter.sim.config.SensorConfig`).
         """
         sc = self.config.sensors
         lsb = sc.pressure_lsb_pa
+        off_p, off_n = sc.offset_p_pa, sc.offset_n_pa
+        g_p = g_n = 1.0
+        if not sc.ideal_pressure:
+            t = self._t
+            off_p = off_p + sc.offset_drift_p_pa_s * t
+            off_n = off_n + sc.offset_drift_n_pa_s * t
+            g_p, g_n = 1.0 + sc.span_error_p, 1.0 + sc.span_error_n
         if not self._vector:
             # Same draws and arithmetic as below, on floats.
             z0, z1 = self._rng.standard_normal(2)
             sig, lo, hi = sc.pressure_noise_sigma_pa, sc.pressure_min_pa, sc.pressure_max_pa
-            raw_p = min(max(self._ss.p_p + sc.offset_p_pa + float(z0) * sig, lo), hi)
-            raw_n = min(max(self._ss.p_n + sc.offset_n_pa + float(z1) * sig, lo), hi)
+            pp, pn = self._ss.p_p, self._ss.p_n
+            if g_p != 1.0 or g_n != 1.0:
+                pp, pn = g_p * pp, g_n * pn
+            raw_p = min(max(pp + off_p + float(z0) * sig, lo), hi)
+            raw_n = min(max(pn + off_n + float(z1) * sig, lo), hi)
             return (
                 np.array([lo + round((raw_p - lo) / lsb) * lsb]),
                 np.array([lo + round((raw_n - lo) / lsb) * lsb]),
             )
         noise = self._rng.standard_normal((2, self.n)) * sc.pressure_noise_sigma_pa
         out = []
-        for i, (p, off) in enumerate(((self.p_p, sc.offset_p_pa), (self.p_n, sc.offset_n_pa))):
+        for i, (p, off, g) in enumerate(((self.p_p, off_p, g_p), (self.p_n, off_n, g_n))):
+            if g != 1.0:
+                p = g * p
             raw = np.clip(p + off + noise[i], sc.pressure_min_pa, sc.pressure_max_pa)
             out.append(sc.pressure_min_pa + np.round((raw - sc.pressure_min_pa) / lsb) * lsb)
         return out[0], out[1]

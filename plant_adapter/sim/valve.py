@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._ops import SCALAR, VECTOR, Cond, FloatArray, Ops, X
-from .config import ValveConfig
+from .config import LeakConfig, ValveConfig
 
 __all__ = [
     "RHO0_ANR",
@@ -40,6 +40,7 @@ __all__ = [
     "spool_transition",
     "blocked_port_leakage",
     "ValvePhysics",
+    "LeakPhysics",
 ]
 
 RHO0_ANR = 1.185
@@ -363,23 +364,59 @@ class ValvePhysics:
         )
 
     def command_to_spool(self, u_v: ArrayLike) -> FloatArray:
-        """Normalised spool set point s_cmd ∈ [−1, 1] of a command (V), after clamping."""
+        """Spool set point s* (normalised, ≈ [−1, 1]) of a command (V), after clamping, before
+        the hysteresis (:meth:`play`): the command normalised about this instance's null
+        ``u_neutral + null_offset_v``, with the flow gain near neutral changed by κ
+        (:class:`~plant_adapter.sim.config.ValveConfig`)::
+
+            x = (u − u₀)/(u_max − u_neutral)  (u ≥ u₀),   (u − u₀)/(u_neutral − u_min)  (u < u₀)
+            s* = x + κ·b·tanh(x/b)
+        """
         cfg = self.config
         u = np.clip(np.asarray(u_v, dtype=np.float64), cfg.u_min_v, cfg.u_max_v)
+        u0 = cfg.u_neutral_v + cfg.null_offset_v if cfg.null_offset_v else cfg.u_neutral_v
         out: FloatArray = np.where(
-            u >= cfg.u_neutral_v,
-            (u - cfg.u_neutral_v) / (cfg.u_max_v - cfg.u_neutral_v),
-            (u - cfg.u_neutral_v) / (cfg.u_neutral_v - cfg.u_min_v),
+            u >= u0,
+            (u - u0) / (cfg.u_max_v - cfg.u_neutral_v),
+            (u - u0) / (cfg.u_neutral_v - cfg.u_min_v),
         )
+        kappa = cfg.neutral_gain_error
+        if kappa:
+            b = cfg.neutral_band_v / (cfg.u_max_v - cfg.u_neutral_v)
+            out = out + kappa * b * np.tanh(out / b)
         return out
 
     def command_to_spool_scalar(self, u_v: float) -> float:
         """:meth:`command_to_spool` for one float command (no NumPy overhead)."""
         cfg = self.config
         u = min(max(u_v, cfg.u_min_v), cfg.u_max_v)
-        if u >= cfg.u_neutral_v:
-            return (u - cfg.u_neutral_v) / (cfg.u_max_v - cfg.u_neutral_v)
-        return (u - cfg.u_neutral_v) / (cfg.u_neutral_v - cfg.u_min_v)
+        u0 = cfg.u_neutral_v + cfg.null_offset_v if cfg.null_offset_v else cfg.u_neutral_v
+        if u >= u0:
+            x = (u - u0) / (cfg.u_max_v - cfg.u_neutral_v)
+        else:
+            x = (u - u0) / (cfg.u_neutral_v - cfg.u_min_v)
+        kappa = cfg.neutral_gain_error
+        if kappa:
+            b = cfg.neutral_band_v / (cfg.u_max_v - cfg.u_neutral_v)
+            x = x + kappa * b * math.tanh(x / b)
+        return x
+
+    @property
+    def play_half_width(self) -> float:
+        """Half the hysteresis band in normalised spool units (0: no hysteresis)."""
+        cfg = self.config
+        return 0.5 * cfg.hysteresis_v / (cfg.u_max_v - cfg.u_neutral_v)
+
+    def play(self, target: X, previous: X) -> X:
+        """The spool set point after the hysteresis (a play operator): ``previous`` moved
+        only as far as needed to lie within ``play_half_width`` of ``target``."""
+        w = self.play_half_width
+        if w == 0.0:
+            return target
+        if isinstance(target, float) and isinstance(previous, float):
+            return min(max(previous, target - w), target + w)
+        out: X = np.minimum(np.maximum(previous, target - w), target + w)
+        return out
 
     def conductances(self, xp: Ops[X], s: X) -> tuple[X, X]:
         """Edge conductances ``(C_supply, C_exhaust)`` (m³/(s·Pa)) at spool position s."""
@@ -459,3 +496,111 @@ class ValvePhysics:
         )
         out: FloatArray = q_s + q_e
         return out
+
+
+@dataclass(frozen=True)
+class LeakPhysics:
+    """Run-time constants of the plant's leaks (:class:`~plant_adapter.sim.config.LeakConfig`).
+
+    Attributes
+    ----------
+    c_fit_p, c_fit_n : float, m³/(s·Pa)
+        ISO 6358 sonic conductance of each chamber's fitting leak to the atmosphere.
+    g_rod_p, g_rod_n : float, kg/(s·Pa)
+        Laminar conductance of each rod seal to the atmosphere.
+    g_piston : float, kg/(s·Pa)
+        Laminar conductance of the piston seal between the chambers.
+    b, b_lam, x_lam, k_lam : float
+        ISO 6358 constants of the fitting orifices.
+    """
+
+    c_fit_p: float
+    c_fit_n: float
+    g_rod_p: float
+    g_rod_n: float
+    g_piston: float
+    b: float
+    b_lam: float
+    x_lam: float
+    k_lam: float
+    rho0_sqrt_t0: float = RHO0_ANR * math.sqrt(T0_ANR)
+
+    @classmethod
+    def from_config(
+        cls, leaks: LeakConfig, exhaust_pressure_pa: float, wall_t: float
+    ) -> LeakPhysics:
+        """Size each leak so that it passes its stated flow at the stated condition.
+
+        A fitting passes ``q = C·ρ0·√(T0/T_w)·g(p_ref, p_atm)`` (ISO 6358, module
+        docstring), so ``C = q_ref/(ρ0·√(T0/T_w)·g)``; a laminar seal ``q = G·Δp``, so
+        ``G = q_ref/Δp_ref``.
+        """
+        b, b_lam = leaks.fitting_critical_ratio_b, 0.99
+        x_lam, k_lam = _laminar_constants(b, b_lam)
+        p_ref = leaks.reference_pressure_pa
+        if not p_ref > exhaust_pressure_pa:
+            raise ValueError("leaks.reference_pressure_pa must exceed the exhaust pressure")
+        g, _, _ = _iso_g(SCALAR, p_ref, exhaust_pressure_pa, b, b_lam, x_lam, k_lam)
+        per_c = RHO0_ANR * math.sqrt(T0_ANR / wall_t) * g  # kg/s per unit conductance
+        dp = p_ref - exhaust_pressure_pa
+        return cls(
+            c_fit_p=l_min_anr_to_kg_s(leaks.fitting_p_l_min) / per_c,
+            c_fit_n=l_min_anr_to_kg_s(leaks.fitting_n_l_min) / per_c,
+            g_rod_p=l_min_anr_to_kg_s(leaks.rod_p_l_min) / dp,
+            g_rod_n=l_min_anr_to_kg_s(leaks.rod_n_l_min) / dp,
+            g_piston=l_min_anr_to_kg_s(leaks.piston_l_min) / leaks.piston_reference_dp_pa,
+            b=b,
+            b_lam=b_lam,
+            x_lam=x_lam,
+            k_lam=k_lam,
+        )
+
+    @property
+    def any(self) -> bool:
+        """At least one leak is open."""
+        return (
+            self.c_fit_p > 0.0
+            or self.c_fit_n > 0.0
+            or self.g_rod_p > 0.0
+            or self.g_rod_n > 0.0
+            or self.g_piston > 0.0
+        )
+
+    def chamber_flows(
+        self,
+        xp: Ops[X],
+        p_c: X,
+        t_c: X,
+        p_o: X,
+        t_o: X,
+        c_fit: float,
+        g_rod: float,
+        p_atm: float,
+        t_atm: float,
+    ) -> tuple[X, X, X, X]:
+        """Leak flows into one chamber (pressure ``p_c``, temperature ``t_c``; the other
+        chamber at ``p_o``, ``t_o``): ``(Q, ∂Q/∂p_c, H, ∂H/∂p_c)``, kg/s, kg/(s·Pa),
+        K·kg/s, K·kg/(s·Pa), with ``H = Σ T_flow·q`` over the leaks.
+
+        ``T_flow`` is the upstream temperature: the chamber's for outflow, the wall's for
+        air drawn in from the atmosphere, the other chamber's across the piston seal.
+        The other chamber's pressure is held over the substep (explicit coupling).
+        """
+        zero = 0.0 * p_c
+        q, dq, hh, dh = zero, zero, zero, zero
+        if c_fit > 0.0:
+            qf, dqf, tf = edge_flow_into(
+                xp, p_atm, t_atm, p_c, t_c, c_fit + zero, self.b, self.b_lam, self.x_lam,
+                self.k_lam, self.rho0_sqrt_t0,
+            )  # fmt: skip
+            q, dq, hh, dh = q + qf, dq + dqf, hh + tf * qf, dh + tf * dqf
+        if g_rod > 0.0:
+            qr = g_rod * (p_atm - p_c)
+            tr = xp.where(qr > 0.0, t_atm + zero, t_c)
+            q, dq, hh, dh = q + qr, dq - g_rod, hh + tr * qr, dh - tr * g_rod
+        if self.g_piston > 0.0:
+            g = self.g_piston
+            qs = g * (p_o - p_c)
+            ts = xp.where(qs > 0.0, t_o, t_c)
+            q, dq, hh, dh = q + qs, dq - g, hh + ts * qs, dh - ts * g
+        return q, dq, hh, dh

@@ -23,6 +23,20 @@ o indistinguishable.
 
 With an absolute reference instead (a commissioning position, y_k known), o is known and
 one point suffices for r (:func:`calibrate_absolute`).
+
+**The full model** (``calibrate(..., priors=...)``, the service's self-calibration): each
+dead volume has its own error (δ_P, δ_N), the description's stated uncertainties are
+the priors of (r, δ_P, δ_N), and a check at an end stop fixes ``e_k + o = ∓half_stroke``:
+
+.. math:: \log\hat\rho_k = -\log(1+r) + \log(V_{P0}+\delta_P + S(e_k+o))
+                          - \log(V_{N0}+\delta_N - S(e_k+o))
+
+Only ``V_{P0} + δ_P + S o`` and ``V_{N0} + δ_N − S o`` are seen by checks inside the
+stroke: the offset and the dead-volume split are one unknown until an end stop (or an
+absolute sensor trusted at commissioning) separates them; the priors keep the fit honest
+meanwhile, and its covariance says what is known. The fit's own uncertainty goes into
+every calibrated result's budget (:meth:`Calibration.budget_terms`). The checks' apparent
+leaks on the healthy plant are the leak check's baseline.
 """
 
 from __future__ import annotations
@@ -41,6 +55,7 @@ from .params import ActuatorParams, CylinderParams
 
 __all__ = [
     "CalibrationPoint",
+    "CalibrationPriors",
     "Calibration",
     "calibrate",
     "calibrate_absolute",
@@ -52,11 +67,85 @@ __all__ = [
 
 @dataclass(frozen=True)
 class CalibrationPoint:
-    """One check: its estimate (uncalibrated, m), its 95 % half-width and the encoder value."""
+    """One check: its estimate (uncalibrated, m), its 95 % half-width and the encoder value.
+
+    For the full model: ``end_stop`` (−1 or +1 at that end stop, 0 inside the stroke);
+    ``sigma_m``, the check's own independent 1-σ (noise, the valves' amplitude-dependent
+    part, thermal; default ``u95_m/1.96``); ``volume_ratio`` the raw V̂_P/V̂_N (default
+    from ``y_hat_m``); and its apparent leaks (kg/s) for the leak baseline.
+    """
 
     y_hat_m: float
     u95_m: float
     encoder_m: float
+    end_stop: int = 0
+    sigma_m: float | None = None
+    volume_ratio: float | None = None
+    leak_p_kg_s: float | None = None
+    leak_n_kg_s: float | None = None
+    q_p_kg_s: float | None = None
+    """The check's fundamental flow amplitude of chamber P (its valve's operating point)."""
+    q_n_kg_s: float | None = None
+
+
+@dataclass(frozen=True)
+class CalibrationPriors:
+    """What is known before the fit (1 σ; 0 fixes the parameter at 0).
+
+    Parameters
+    ----------
+    sigma_ratio : float
+        Of the valve ratio error r (the description's two ``flow_uncertainty_rel`` and the
+        sensors' spans, in quadrature).
+    sigma_dead_volume_p_m3, sigma_dead_volume_n_m3 : float, m³
+        Of each dead volume (``dead_volume_uncertainty_rel``).
+    sigma_end_stop_m : float, m
+        Of an end stop's position about ``±half_stroke`` (the stroke's tolerance).
+    sigma_offset_m : float or None, m
+        Of the offset o about 0: an absolute sensor trusted at commissioning; None for an
+        incremental encoder (o unknown).
+    """
+
+    sigma_ratio: float
+    sigma_dead_volume_p_m3: float
+    sigma_dead_volume_n_m3: float
+    sigma_end_stop_m: float = 1.0e-4
+    sigma_offset_m: float | None = None
+    sigma_beta_p: float = 0.0
+    """Of valve P's near-neutral error β_P (its ``flow_uncertainty_small_rel``)."""
+    sigma_beta_n: float = 0.0
+    qc_p: float = 1.0
+    """Q_c of valve P's φ(Q) = Q_c/(Q + Q_c), kg/s (``flow_uncertainty_kg_s/…small_rel``)."""
+    qc_n: float = 1.0
+
+    @classmethod
+    def from_params(
+        cls, params: ActuatorParams, absolute: bool = False, sigma_offset_m: float = 2e-5
+    ) -> CalibrationPriors:
+        """The priors the description states (:mod:`service.core.params`)."""
+        c = params.cylinder
+        u = c.dead_volume_uncertainty_rel
+        span = params.pressure_sensors.span_uncertainty_rel
+        vp, vn = params.valve_p, params.valve_n
+
+        def qc(v: Any) -> float:
+            a, kn = v.flow_uncertainty_kg_s, v.flow_uncertainty_small_rel
+            return a / kn if a > 0.0 and kn > 0.0 else 1.0
+
+        return cls(
+            sigma_ratio=math.sqrt(
+                params.valve_p.flow_uncertainty_rel**2
+                + params.valve_n.flow_uncertainty_rel**2
+                + 2.0 * span**2
+            ),
+            sigma_dead_volume_p_m3=u * c.dead_volume_p_m3,
+            sigma_dead_volume_n_m3=u * c.dead_volume_n_m3,
+            sigma_offset_m=sigma_offset_m if absolute else None,
+            sigma_beta_p=vp.flow_uncertainty_small_rel if vp.flow_uncertainty_kg_s > 0 else 0.0,
+            sigma_beta_n=vn.flow_uncertainty_small_rel if vn.flow_uncertainty_kg_s > 0 else 0.0,
+            qc_p=qc(vp),
+            qc_n=qc(vn),
+        )
 
 
 MAX_RATIO_ERROR = 0.10
@@ -80,10 +169,37 @@ class Calibration:
     points: int
     condition: float
     residual_rms_m: float
+    dead_volume_error_p_m3: float | None = None
+    """The full model's own error of each dead volume (None: ``dead_volume_error_m3`` on
+    both)."""
+    dead_volume_error_n_m3: float | None = None
+    sigma_dead_volume_p_m3: float = 0.0
+    sigma_dead_volume_n_m3: float = 0.0
+    correlation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Correlations (r·δ_P, r·δ_N, δ_P·δ_N) of the full model's fit."""
+    end_stops: int = 0
+    """Checks of the fit at an end stop."""
+    leak_baseline_p_kg_s: float | None = None
+    """The healthy plant's apparent leak of chamber P (the leak check's baseline), kg/s."""
+    leak_baseline_n_kg_s: float | None = None
+    leak_baseline_sigma_kg_s: float | None = None
+    model: str = "legacy"
+    """``legacy`` (o, r[, common δ]) or ``full`` (o, r, β_P, β_N, δ_P, δ_N with priors)."""
+    beta_p: float = 0.0
+    """Valve P's near-neutral error: its flows of amplitude Q are off its table by
+    ``β_P·Q_c/(Q + Q_c)`` beyond the ratio error."""
+    beta_n: float = 0.0
+    qc_p: float = 1.0
+    qc_n: float = 1.0
+    covariance: tuple[float, ...] = ()
+    """Covariance of (r, β_P, β_N, δ_P, δ_N), row-major 5×5 (δ in m³); empty for legacy."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if isinstance(v, tuple):
+                if not all(isinstance(x, float) and math.isfinite(x) for x in v):
+                    raise ParameterError(f"calibration {f.name} must be finite, got {v!r}")
             if isinstance(v, float) and not math.isfinite(v) and f.name != "condition":
                 raise ParameterError(f"calibration {f.name} must be finite, got {v!r}")
         if abs(self.ratio_error) > MAX_RATIO_ERROR:
@@ -101,16 +217,38 @@ class Calibration:
         """The factor the estimator applies to M_P/M_N (``1 + r``)."""
         return 1.0 + self.ratio_error
 
+    @property
+    def delta_p_m3(self) -> float:
+        """The dead-volume correction of chamber P, m³."""
+        d = self.dead_volume_error_p_m3
+        return self.dead_volume_error_m3 if d is None else d
+
+    @property
+    def delta_n_m3(self) -> float:
+        """The dead-volume correction of chamber N, m³."""
+        d = self.dead_volume_error_n_m3
+        return self.dead_volume_error_m3 if d is None else d
+
     def apply_to(self, c: CylinderParams) -> CylinderParams:
-        """The cylinder with the identified dead-volume error removed."""
-        d = self.dead_volume_error_m3
-        return CylinderParams(
-            piston_area_m2=c.piston_area_m2,
-            half_stroke_m=c.half_stroke_m,
-            dead_volume_p_m3=c.dead_volume_p_m3 + d,
-            dead_volume_n_m3=c.dead_volume_n_m3 + d,
-            static_friction_min_n=c.static_friction_min_n,
+        """The cylinder with the identified dead-volume errors removed (each stays > 0)."""
+        return replace(
+            c,
+            dead_volume_p_m3=max(c.dead_volume_p_m3 + self.delta_p_m3, 0.05 * c.dead_volume_p_m3),
+            dead_volume_n_m3=max(c.dead_volume_n_m3 + self.delta_n_m3, 0.05 * c.dead_volume_n_m3),
         )
+
+    def budget_covariance(self) -> tuple[float, ...]:
+        """Covariance of (r, β_P, β_N, δ_P, δ_N) for the estimator's budget (row-major 5×5);
+        a legacy calibration's from its σ (the common δ fully correlated)."""
+        if len(self.covariance) == 25:
+            return self.covariance
+        sr, sd = self.sigma_ratio, self.sigma_dead_volume_m3
+        c = [0.0] * 25
+        c[0] = sr * sr
+        for i in (3, 4):
+            for j in (3, 4):
+                c[5 * i + j] = sd * sd
+        return tuple(c)
 
 
 def ratio_of(y: float | np.ndarray, c: CylinderParams, delta: float = 0.0) -> np.ndarray:
@@ -130,8 +268,12 @@ def calibrate(
     fit_dead_volume: bool | None = None,
     max_condition: float = 1e6,
     max_sigma_ratio: float = 0.02,
+    *,
+    priors: CalibrationPriors | None = None,
 ) -> Calibration:
     """Fit (o, r[, δ]) to checks at encoder-known positions.
+
+    With ``priors``, the full model (module docstring, :func:`calibrate_full`).
 
     Parameters
     ----------
@@ -149,6 +291,8 @@ def calibrate(
     ParameterError
         With too few points, or an ill-conditioned or too uncertain set.
     """
+    if priors is not None:
+        return calibrate_full(points, cylinder, priors, max_sigma_ratio=max_sigma_ratio)
     n = len(points)
     if n < 2:
         raise ParameterError("calibration needs checks at two or more positions")
@@ -210,6 +354,193 @@ def calibrate(
     )
 
 
+def point_log_ratio(p: CalibrationPoint, cylinder: CylinderParams) -> tuple[float, float]:
+    """``(log ρ̂, σ of log ρ̂)`` of a check: its raw volume ratio (or the one of its estimate)
+    and its own 1-σ through ``d log ρ/dy`` (eq. 6 of :mod:`~service.core.estimator`)."""
+    if p.volume_ratio is not None and p.volume_ratio > 0.0:
+        lr = math.log(p.volume_ratio)
+    else:
+        lr = float(np.log(ratio_of(p.y_hat_m, cylinder)))
+    sig_y = p.sigma_m if p.sigma_m is not None else p.u95_m / 1.96
+    dl = float(_dlogrho_dy(np.array(p.y_hat_m), cylinder))
+    return lr, max(sig_y, 1e-6) * dl
+
+
+def calibrate_full(
+    points: Sequence[CalibrationPoint],
+    cylinder: CylinderParams,
+    priors: CalibrationPriors,
+    max_sigma_ratio: float = 0.02,
+) -> Calibration:
+    r"""The full model: (o, r, β_P, β_N, δ_P, δ_N) by weighted least squares with priors.
+
+    Per check, with its flow amplitudes ``Q_i`` and ``φ_i(Q) = Q_ci/(Q + Q_ci)``:
+
+    .. math:: \log\hat\rho_k = \log\frac{V_{P0}+δ_P + S(e_k+o)}{V_{N0}+δ_N - S(e_k+o)}
+              - \log(1+r) - β_P φ_P(Q_{Pk}) + β_N φ_N(Q_{Nk})
+
+    Residuals: each check's ``(log ρ̂_k − model_k)/σ_k``; an end-stop check's
+    ``(e_k + o ∓ half_stroke)/σ_stop``; the priors ``r/σ_r``, ``β_i/σ_βi``, ``δ_i/σ_δi`` (a
+    zero σ fixes the parameter) and, for an absolute sensor trusted at commissioning,
+    ``o/σ_o``. The covariance is ``(JᵀJ)⁻¹``, inflated by the data's χ²/dof above 1.
+
+    Raises
+    ------
+    ParameterError
+        Fewer than two checks, or σ(r) after the fit still above ``max_sigma_ratio``.
+    """
+    n = len(points)
+    if n < 2:
+        raise ParameterError("calibration needs checks at two or more positions")
+    s = cylinder.piston_area_m2
+    h = cylinder.half_stroke_m
+    obs = [point_log_ratio(p, cylinder) for p in points]
+    lr = np.array([o[0] for o in obs])
+    sig = np.array([o[1] for o in obs])
+    enc = np.array([p.encoder_m for p in points])
+    fp = np.array([_phi(p.q_p_kg_s, priors.qc_p) for p in points])
+    fn = np.array([_phi(p.q_n_kg_s, priors.qc_n) for p in points])
+    order = ("r", "bp", "bn", "dp", "dn")
+    names = ["o"]
+    scale = [1e-3]
+    pri: dict[str, float] = {}
+    for name, sd, sc in (
+        ("r", priors.sigma_ratio, 1e-2),
+        ("bp", priors.sigma_beta_p, 1e-2),
+        ("bn", priors.sigma_beta_n, 1e-2),
+        ("dp", priors.sigma_dead_volume_p_m3, 1e-6),
+        ("dn", priors.sigma_dead_volume_n_m3, 1e-6),
+    ):
+        if sd > 0.0:
+            names.append(name)
+            scale.append(sc)
+            pri[name] = sd
+    sc_arr = np.array(scale)
+    stops = [(k, p.end_stop) for k, p in enumerate(points) if p.end_stop in (-1, 1)]
+
+    def unpack(x: np.ndarray) -> dict[str, float]:
+        v = dict.fromkeys(("o", *order), 0.0)
+        for i, name in enumerate(names):
+            v[name] = float(x[i] * sc_arr[i])
+        return v
+
+    def model(v: dict[str, float]) -> np.ndarray:
+        y = enc + v["o"]
+        vp = np.maximum(cylinder.v_p0 + v["dp"] + s * y, 1e-12)
+        vn = np.maximum(cylinder.v_n0 + v["dn"] - s * y, 1e-12)
+        return np.asarray(
+            np.log(vp / vn) - math.log1p(v["r"]) - v["bp"] * fp + v["bn"] * fn
+        )
+
+    def resid(x: np.ndarray) -> np.ndarray:
+        v = unpack(x)
+        out = list((lr - model(v)) / sig)
+        for k, side in stops:
+            out.append((enc[k] + v["o"] - side * h) / priors.sigma_end_stop_m)
+        if priors.sigma_offset_m is not None:
+            out.append(v["o"] / max(priors.sigma_offset_m, 1e-9))
+        for name, sd in pri.items():
+            out.append(v[name] / sd)
+        return np.asarray(out)
+
+    x0 = np.zeros(len(names))
+    if stops:
+        k, side = stops[0]
+        x0[0] = (side * h - enc[k]) / sc_arr[0]
+    elif priors.sigma_offset_m is None:
+        x0[0] = float(np.mean(np.array([p.y_hat_m for p in points]) - enc)) / sc_arr[0]
+    sol = least_squares(resid, x0, method="lm")
+    jac = sol.jac
+    sv = np.linalg.svd(jac, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    data_chi2 = float(np.sum(sol.fun[: n + len(stops)] ** 2))
+    dof = n + len(stops)
+    infl = max(data_chi2 / dof, 1.0)
+    try:
+        cov_x = np.linalg.inv(jac.T @ jac) * infl
+    except np.linalg.LinAlgError:
+        raise ParameterError("ill-conditioned calibration set: spread the positions") from None
+    cov = cov_x * np.outer(sc_arr, sc_arr)
+    sd_x = np.sqrt(np.abs(np.diag(cov)))
+    v = unpack(sol.x)
+    sig_of = {name: float(sd_x[i]) for i, name in enumerate(names)}
+    idx = {name: i for i, name in enumerate(names)}
+    cov5 = [0.0] * 25
+    for a_i, a in enumerate(order):
+        for b_i, b in enumerate(order):
+            if a in idx and b in idx:
+                cov5[5 * a_i + b_i] = float(cov[idx[a], idx[b]])
+
+    def rho(a: str, b: str) -> float:
+        if a not in idx or b not in idx:
+            return 0.0
+        i, j = idx[a], idx[b]
+        return float(cov[i, j] / (sd_x[i] * sd_x[j])) if sd_x[i] > 0 and sd_x[j] > 0 else 0.0
+
+    s_r = sig_of.get("r", 0.0)
+    if s_r > max_sigma_ratio:
+        raise ParameterError(
+            f"calibration too uncertain: σ(ratio error) = {s_r:.4f} > {max_sigma_ratio}; "
+            "spread the positions further apart (end stops included) or add checks"
+        )
+    y = enc + v["o"]
+    rms = float(np.sqrt(np.mean(((lr - model(v)) / _dlogrho_dy(y, cylinder)) ** 2)))
+    base = _leak_baseline(points)
+    return Calibration(
+        ratio_error=v["r"],
+        dead_volume_error_m3=0.5 * (v["dp"] + v["dn"]),
+        offset_m=v["o"],
+        sigma_ratio=s_r,
+        sigma_dead_volume_m3=0.5 * math.hypot(sig_of.get("dp", 0.0), sig_of.get("dn", 0.0)),
+        sigma_offset_m=sig_of["o"],
+        points=n,
+        condition=cond,
+        residual_rms_m=rms,
+        dead_volume_error_p_m3=v["dp"],
+        dead_volume_error_n_m3=v["dn"],
+        sigma_dead_volume_p_m3=sig_of.get("dp", 0.0),
+        sigma_dead_volume_n_m3=sig_of.get("dn", 0.0),
+        correlation=(rho("r", "dp"), rho("r", "dn"), rho("dp", "dn")),
+        end_stops=len(stops),
+        leak_baseline_p_kg_s=base[0],
+        leak_baseline_n_kg_s=base[1],
+        leak_baseline_sigma_kg_s=base[2],
+        model="full",
+        beta_p=v["bp"],
+        beta_n=v["bn"],
+        qc_p=priors.qc_p,
+        qc_n=priors.qc_n,
+        covariance=tuple(cov5),
+    )
+
+
+def _phi(q: float | None, qc: float) -> float:
+    """φ(Q) = Q_c/(Q + Q_c); 0 without a flow amplitude (a legacy record)."""
+    if q is None or qc <= 0.0:
+        return 0.0
+    return qc / (max(q, 0.0) + qc)
+
+
+def _leak_baseline(
+    points: Sequence[CalibrationPoint],
+) -> tuple[float | None, float | None, float | None]:
+    """The healthy plant's apparent leak of each chamber, and its σ: the mean over the
+    calibration's checks, σ from their spread (over both chambers, with a floor of
+    0.05 l/min) inflated by the mean's own uncertainty. None with fewer than two."""
+    lp = [p.leak_p_kg_s for p in points if p.leak_p_kg_s is not None]
+    ln = [p.leak_n_kg_s for p in points if p.leak_n_kg_s is not None]
+    if len(lp) < 2 or len(ln) < 2:
+        return None, None, None
+    mp, mn = sum(lp) / len(lp), sum(ln) / len(ln)
+    ss = sum((x - mp) ** 2 for x in lp) + sum((x - mn) ** 2 for x in ln)
+    dof = len(lp) + len(ln) - 2
+    sd = math.sqrt(ss / dof) if dof > 0 else 0.0
+    floor = 0.05 / 60.0e3 * 1.185  # 0.05 l/min (ANR) in kg/s
+    n_eff = min(len(lp), len(ln))
+    sd = max(sd, floor) * math.sqrt(1.0 + 1.0 / n_eff)
+    return mp, mn, sd
+
+
 def calibrate_absolute(point: CalibrationPoint, cylinder: CylinderParams) -> Calibration:
     """The ratio error from one check at a position known absolutely (``encoder_m`` = y)."""
     rho_hat = float(ratio_of(point.y_hat_m, cylinder))
@@ -232,22 +563,76 @@ def calibrate_absolute(point: CalibrationPoint, cylinder: CylinderParams) -> Cal
 def apply_calibration(
     params: ActuatorParams, config: CheckConfig, cal: Calibration
 ) -> tuple[ActuatorParams, CheckConfig]:
-    """The actuator description and check settings with ``cal`` applied."""
+    """The actuator description and check settings with ``cal`` applied: its dead volumes,
+    its ratio, and its own uncertainty (and leak baseline) for the estimator's budget."""
     p = replace(params, cylinder=cal.apply_to(params.cylinder))
-    c = config.with_(pycnometer=replace(config.pycnometer, calibration_ratio=cal.calibration_ratio))
+    base = (
+        (cal.leak_baseline_p_kg_s or 0.0, cal.leak_baseline_n_kg_s or 0.0)
+        if cal.leak_baseline_sigma_kg_s is not None
+        else (0.0, 0.0)
+    )
+    c = config.with_(
+        pycnometer=replace(
+            config.pycnometer,
+            calibration_ratio=cal.calibration_ratio,
+            calibrated=True,
+            calibration_beta=(cal.beta_p, cal.beta_n),
+            calibration_qc=(cal.qc_p, cal.qc_n),
+            calibration_covariance=cal.budget_covariance(),
+            leak_baseline_kg_s=base,
+            leak_baseline_sigma_kg_s=cal.leak_baseline_sigma_kg_s,
+        )
+    )
     return p, c
+
+
+_OPTIONAL = {
+    "dead_volume_error_p_m3",
+    "dead_volume_error_n_m3",
+    "sigma_dead_volume_p_m3",
+    "sigma_dead_volume_n_m3",
+    "correlation",
+    "end_stops",
+    "leak_baseline_p_kg_s",
+    "leak_baseline_n_kg_s",
+    "leak_baseline_sigma_kg_s",
+    "model",
+    "beta_p",
+    "beta_n",
+    "qc_p",
+    "qc_n",
+    "covariance",
+}
+"""Fields a record of an older version may lack (their defaults apply)."""
 
 
 def calibration_from_dict(d: Mapping[str, Any]) -> Calibration:
     """A :class:`Calibration` from its stored form (``dataclasses.asdict``)."""
-    try:
-        values = {f.name: d[f.name] for f in fields(Calibration)}
-    except KeyError as exc:
-        raise ParameterError(f"calibration record lacks {exc}") from None
+    values: dict[str, Any] = {}
+    for f in fields(Calibration):
+        if f.name in d:
+            values[f.name] = d[f.name]
+        elif f.name not in _OPTIONAL:
+            raise ParameterError(f"calibration record lacks '{f.name}'")
     for k, v in values.items():
-        if k == "points":
+        if k in ("points", "end_stops", "model"):
+            continue
+        if k in ("correlation", "covariance"):
+            size = 3 if k == "correlation" else 25
+            if not isinstance(v, (list, tuple)) or len(v) not in (size, 0):
+                raise ParameterError(f"calibration field {k} must be {size} numbers")
+            if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
+                raise ParameterError(f"calibration field {k} must be finite")
+            values[k] = tuple(float(x) for x in v)
+            continue
+        if v is None and k in _OPTIONAL:
             continue
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ParameterError(f"calibration field {k} must be a finite number")
+        values[k] = float(v)
     values["points"] = int(values["points"])
+    if "end_stops" in values:
+        values["end_stops"] = int(values["end_stops"])
+    if "model" in values:
+        values["model"] = str(values["model"])
     return Calibration(**values)

@@ -42,6 +42,10 @@ class EKFSettings:
     """Process noise on p_T (model error), Pa²/s."""
     pressure_sigma_pa: float = 300.0
     """Pressure sensor noise; F and p_T noise follow from it."""
+    measure_pressure_sigma: bool = False
+    """Take the pressure noise from the check's own baseline (the spread of each sensor's
+    readings while the chambers are held, :meth:`EKFEstimator.set_pressure_sigma`) instead
+    of ``pressure_sigma_pa``: the plant's noise is not the description's to state."""
     flow_delay_samples: int = 3
     floor_m: float = 3.0e-5
     kappa_sigma: float = 0.2
@@ -76,12 +80,7 @@ class EKFEstimator:
         self.settings = settings
         self._krt = 2.0 * model.b2 * model.v0
         self._q_hist = FlowHistory(settings.flow_delay_samples)
-        s = settings
-        sp = s.pressure_sigma_pa
-        f_var = (model.s * sp) ** 2 * 2.0
-        pt_var = sp * sp / 2.0
-        cov_fp = model.s * (sp * sp / 2.0 - sp * sp / 2.0)  # F and p_T noises are uncorrelated
-        self._r = ((f_var, cov_fp), (cov_fp, pt_var))
+        self.set_pressure_sigma(settings.pressure_sigma_pa)
         # constants of eqs. (1)-(2)
         self._s = model.s
         self._v0 = model.v0
@@ -89,6 +88,15 @@ class EKFEstimator:
         self._lo = -model.half_stroke - model.y_c
         self._hi = model.half_stroke - model.y_c
         self.reset(y0)
+
+    def set_pressure_sigma(self, sigma_pa: float) -> None:
+        """The measurement noise R from one sensor's σ (Pa): F = S(p_P − p_N) has the
+        variance 2S²σ², p_T = (p_P + p_N)/2 has σ²/2, and they are uncorrelated."""
+        sp = max(float(sigma_pa), 1.0)
+        f_var = (self.model.s * sp) ** 2 * 2.0
+        pt_var = sp * sp / 2.0
+        cov_fp = self.model.s * (sp * sp / 2.0 - sp * sp / 2.0)  # uncorrelated: 0
+        self._r = ((f_var, cov_fp), (cov_fp, pt_var))
 
     def reset(self, y0: float = 0.0) -> None:
         s = self.settings

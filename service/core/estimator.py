@@ -32,6 +32,22 @@ A differential valve gain error (P valve +ε_P, N valve +ε_N against their tabl
 ``M_P/M_N`` by ``(1+ε_P)/(1+ε_N)`` and so shifts y by about ``(V0/S)(ε_P − ε_N)/2``. No
 single check can separate that from y; :mod:`service.core.calibration` removes it with
 checks at several encoder-known positions.
+
+Beyond the noise (:meth:`PycnometerEstimator.budget`, ``docs/estimator.md``):
+
+* **Trend removal.** With ``detrend``, each signal's least-squares line over the lock-in
+  period is removed before demodulation: a valve's null flow, a leak, a cooling gas or a
+  drifting sensor makes a slow ramp whose Fourier coefficient over one period is not zero.
+* **The uncertainty budget.** The description states its own quality
+  (:class:`DescriptionQuality`); each stated uncertainty is propagated to ŷ through the
+  sensitivities of ``y(ρ̂)`` (eq. (6)), the thermal model's through ŷ recomputed with the
+  heat-transfer coefficient a factor ``thermal_htc_factor`` either way, and a calibration's
+  through its covariance.
+* **Model validity.** The spare (fourth) residual of eq. (4) and the estimated gas
+  constant ĉ/c_nom say whether the model explains the data (:meth:`validity`).
+* **A leak check.** A chamber's mass from its pressure and a first-order model of its gas
+  temperature, against the mass the valve tables delivered: their difference grows at
+  the chamber's leak rate (:meth:`leak`).
 """
 
 from __future__ import annotations
@@ -40,10 +56,22 @@ import cmath
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 from .observer import ZeroSpeedModel
+from .params import ActuatorParams
 
-__all__ = ["PycnometerSettings", "PycnometerEstimator", "student_t975"]
+__all__ = [
+    "PycnometerSettings",
+    "PycnometerEstimator",
+    "DescriptionQuality",
+    "Budget",
+    "Validity",
+    "ValidityLimits",
+    "LeakEstimate",
+    "phi",
+    "student_t975",
+]
 
 # Two-sided 95 % Student-t quantiles for 1..30 degrees of freedom.
 _T975 = (
@@ -137,10 +165,214 @@ class PycnometerSettings:
     the bore (the reference bench's proportions)."""
     lockin_every: int = 10
     """Recompute the lock-in estimate every this many samples."""
+    detrend: bool = False
+    """Remove each signal's least-squares line over the lock-in period before demodulating
+    (eq. (3'), module docstring)."""
+    thermal_htc_factor: float = 2.0
+    """The thermal model's heat-transfer coefficient is known to within this factor: the
+    budget's thermal term is the largest change of ŷ (and of the leak) with h divided or
+    multiplied by it."""
+    calibration_beta: tuple[float, float] = (0.0, 0.0)
+    """A calibration's near-neutral valve errors (β_P, β_N): the tables' flows of amplitude
+    Q are off by ``β·φ(Q)``, ``φ(Q) = Q_c/(Q + Q_c)`` (``calibration_qc``); the final ŷ is
+    corrected by ``Δln ρ = β_P φ_P(Q_P) − β_N φ_N(Q_N)``."""
+    calibration_qc: tuple[float, float] = (1.0, 1.0)
+    """The Q_c of each valve's φ (kg/s)."""
+    calibration_covariance: tuple[float, ...] = ()
+    """Covariance of the calibration's (r, β_P, β_N, δ_P, δ_N), row-major 5×5 (δ in m³):
+    the budget's calibration term is ``√(J C Jᵀ)``."""
+    calibrated: bool = False
+    """A calibration is applied: the description's valve gain and dead-volume terms are
+    replaced by the calibration's own (``calibration_covariance``) and a residual of the
+    valve model (``calibrated_valve_residual``)."""
+    calibrated_valve_residual: float = 0.25
+    """After a calibration, the fraction of each valve's near-neutral uncertainty the
+    calibration's β·φ(Q) model leaves (the real curve is not exactly φ)."""
+    calibrated_gain_residual: float = 0.002
+    """After a calibration, the relative flow uncertainty left of each valve for large flows
+    (1 σ)."""
+    leak_baseline_kg_s: tuple[float, float] = (0.0, 0.0)
+    """A calibration's apparent leak of each chamber on the healthy plant (valve null
+    flows, thermal model error), subtracted from the leak estimate, kg/s."""
+    leak_baseline_sigma_kg_s: float | None = None
+    """Its 1-σ; None: no baseline (the valves' ``flow_uncertainty_kg_s`` applies)."""
     highpass_hz: float = 0.0
     """Identical first-order high-pass on M_i and Δp_i (0 = off). It keeps the regression to
     the excitation band, where the chambers are near-adiabatic and the wall heat exchange,
     which differs between a small and a large chamber, matters least."""
+
+
+@dataclass(frozen=True)
+class DescriptionQuality:
+    """What the description says of its own quality (standard uncertainties, 1 σ).
+
+    From :class:`~service.core.params.ActuatorParams` (``docs/protocol.md``, the optional
+    quality fields, with their safe defaults) by :meth:`from_params`.
+    """
+
+    flow_rel_p: float = 0.0
+    flow_rel_n: float = 0.0
+    flow_abs_p_kg_s: float = 0.0
+    flow_abs_n_kg_s: float = 0.0
+    null_flow_p_kg_s: float = 0.0
+    null_flow_n_kg_s: float = 0.0
+    small_rel_p: float = 0.0
+    small_rel_n: float = 0.0
+    dead_volume_p_m3: float = 0.0
+    """Standard uncertainty of the P dead volume, m³."""
+    dead_volume_n_m3: float = 0.0
+    span_rel: float = 0.0
+
+    def near_neutral(self, q_p: float, q_n: float) -> tuple[float, float]:
+        """Each valve's near-neutral relative uncertainty at its flow amplitude (1 σ),
+        ``a/(Q + a/κ_n)`` (:meth:`ValveParams.near_neutral
+        <service.core.params.ValveParams.near_neutral>`)."""
+        return (
+            _near(q_p, self.flow_abs_p_kg_s, self.small_rel_p),
+            _near(q_n, self.flow_abs_n_kg_s, self.small_rel_n),
+        )
+
+    @classmethod
+    def from_params(cls, params: ActuatorParams) -> DescriptionQuality:
+        c = params.cylinder
+        u = c.dead_volume_uncertainty_rel
+        return cls(
+            flow_rel_p=params.valve_p.flow_uncertainty_rel,
+            flow_rel_n=params.valve_n.flow_uncertainty_rel,
+            flow_abs_p_kg_s=params.valve_p.flow_uncertainty_kg_s,
+            flow_abs_n_kg_s=params.valve_n.flow_uncertainty_kg_s,
+            null_flow_p_kg_s=params.valve_p.null_flow_uncertainty_kg_s,
+            null_flow_n_kg_s=params.valve_n.null_flow_uncertainty_kg_s,
+            small_rel_p=params.valve_p.flow_uncertainty_small_rel,
+            small_rel_n=params.valve_n.flow_uncertainty_small_rel,
+            dead_volume_p_m3=u * c.dead_volume_p_m3,
+            dead_volume_n_m3=u * c.dead_volume_n_m3,
+            span_rel=params.pressure_sensors.span_uncertainty_rel,
+        )
+
+
+def _near(q: float, a: float, kn: float) -> float:
+    if a <= 0.0 or kn <= 0.0:
+        return 0.0
+    return a / (max(q, 0.0) + a / kn)
+
+
+def phi(q: float, qc: float) -> float:
+    """The shape of a valve's near-neutral error: ``Q_c/(Q + Q_c)`` (1 at Q = 0)."""
+    return qc / (max(q, 0.0) + qc) if qc > 0.0 else 0.0
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The 95 % interval of ŷ and its terms (m; the σ terms are 1 σ, the others 95 %).
+
+    ``u95 = √(noise95² + (2σ_sys)² + thermal95² + floor²)`` with
+    ``σ_sys² = valves² + dead_volume² + sensors² + calibration²``.
+    """
+
+    y_hat_m: float
+    u95_m: float
+    noise95_m: float
+    valves_m: float
+    dead_volume_m: float
+    sensors_m: float
+    calibration_m: float
+    thermal95_m: float
+    floor_m: float
+    calibrated: bool
+    periods: int
+    flow_amplitude_kg_s: tuple[float, float]
+    """Fundamental flow amplitude of each chamber (the operating point of the valves)."""
+    volume_ratio_raw: float
+    """V̂_P/V̂_N as the tables alone give it (the calibration ratio divided out): what a
+    calibration fits, whatever calibration was applied."""
+    sigma_fit_m: float
+    """This check's own independent 1-σ (noise, the valves' amplitude-dependent part,
+    thermal, floor): its weight in a calibration."""
+    sensitivity_m: float
+    """∂y/∂ln ρ at ŷ (eq. 6), m."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready, for the result's ``budget``."""
+        return {
+            "volume_ratio_raw": self.volume_ratio_raw,
+            "sigma_fit_m": self.sigma_fit_m,
+            "sensitivity_m": self.sensitivity_m,
+            "noise95_m": self.noise95_m,
+            "valves_m": self.valves_m,
+            "dead_volume_m": self.dead_volume_m,
+            "sensors_m": self.sensors_m,
+            "calibration_m": self.calibration_m,
+            "thermal95_m": self.thermal95_m,
+            "floor_m": self.floor_m,
+            "u95_m": self.u95_m,
+            "periods": self.periods,
+            "flow_amplitude_p_kg_s": self.flow_amplitude_kg_s[0],
+            "flow_amplitude_n_kg_s": self.flow_amplitude_kg_s[1],
+        }
+
+
+@dataclass(frozen=True)
+class Validity:
+    """Does the model explain the data? (:meth:`PycnometerEstimator.validity`).
+
+    ``residual`` is the spare residual of eq. (4) relative to its right-hand side (the
+    median over the batch), ``c_ratio`` and ``c_phase_rad`` the estimated ĉ against the
+    description's k·r·T; ``spread_ratio`` the batch spread of ŷ against the noise the
+    pressure sensors alone explain.
+    """
+
+    valid: bool
+    reason: str
+    residual: float
+    c_ratio: float
+    c_phase_rad: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "valid": self.valid,
+            "reason": self.reason,
+            "residual": self.residual,
+            "c_ratio": self.c_ratio,
+            "c_phase_rad": self.c_phase_rad,
+        }
+
+
+@dataclass(frozen=True)
+class LeakEstimate:
+    """Each chamber's leak beyond the valves' tabled flows (kg/s, out of the chamber
+    positive) with its 95 % half-width and the terms of it."""
+
+    leak_p_kg_s: float
+    leak_n_kg_s: float
+    u95_p_kg_s: float
+    u95_n_kg_s: float
+    noise95_kg_s: tuple[float, float]
+    thermal95_kg_s: tuple[float, float]
+    valves_kg_s: tuple[float, float]
+    """1 σ: the valves' null flow (no baseline), or the calibration baseline's."""
+    pressure_pa: tuple[float, float]
+    """The mean chamber pressures the leaks were measured at."""
+    baseline: bool
+    span_s: float
+
+
+@dataclass
+class _Record:
+    """One excitation period (a batch): its estimate, its fit and its means."""
+
+    t: float
+    y: float
+    resid: float
+    c: complex
+    q_amp: tuple[float, float]
+    m_bar: tuple[float, float]
+    dp_bar: tuple[float, float]
+    temps: tuple[tuple[float, float], ...]
+    """Model gas temperature (P, N) at the period's end, for each heat-transfer variant."""
+    z: tuple[complex, complex, complex, complex]
+    """The detrended amplitudes (M_P, M_N, Δp_P, Δp_N) of the period."""
+    p_last: tuple[float, float]
 
 
 class PycnometerEstimator:
@@ -169,19 +401,32 @@ class PycnometerEstimator:
 
     (one product added and one dropped per sample: a running sum, whose round-off stays
     at the level of the window sum's own: ≤ 1e-12 relative after 60 s, see
-    ``tests/test_core_reference.py``), and solves, with a complex ``c`` (a common thermal
-    and valve lag) and the chamber thermal factors θ,
+    ``tests/test_core_reference.py``). With ``detrend`` the window's least-squares line
+    ``X ≈ a + b t`` (from the sliding sums of ``dt, t dt, t² dt, X dt, t X dt``) is
+    removed from each amplitude,
+
+    .. math:: \hat X' = \hat X - a\,E_0 - b\,E_1, \qquad
+              E_0 = \sum e^{-jωt_k} dt_k, \quad E_1 = \sum t_k e^{-jωt_k} dt_k
+              \qquad (3')
+
+    and solves, with a complex ``c`` (a common thermal and valve lag) and the chamber
+    thermal factors θ,
 
     .. math:: c\,θ_P \hat M_P = V_P \hat P_P, \qquad
               c\,θ_N \hat M_N = (V_Σ - V_P)\,\hat P_N  \qquad (4)
 
-    by real least squares in ``(Re c, Im c, V_P)``, every ``lockin_every`` samples and at
-    every period end (the batch of that period, for :meth:`interval`), with
+    by real least squares in ``(Re c, Im c, V_P)`` (four real equations, three unknowns:
+    one residual to spare), every ``lockin_every`` samples and at every period end (the
+    batch of that period, for :meth:`interval`), with
 
     .. math:: θ(V, p) = \frac{γ jωτ + 1}{γ (jωτ + 1)}, \qquad
               τ = \frac{p V}{(γ - 1)\, h\, A_{wall}(V)\, T_{gas}}  \qquad (5)
 
-    at the current volume estimate. ``y = (V_P − V_P0)/S``, clipped to the stroke.
+    at the current volume estimate. ``y = (V_P − V_P0)/S``, clipped to the stroke, and
+
+    .. math:: \frac{\partial y}{\partial \ln ρ} = \frac{V_P V_N}{S\,V_Σ}  \qquad (6)
+
+    carries any relative error of ``M_P/M_N`` or of ``Δp_P/Δp_N`` to ŷ (:meth:`budget`).
     """
 
     def __init__(
@@ -190,13 +435,22 @@ class PycnometerEstimator:
         settings: PycnometerSettings,
         y0: float = 0.0,
         temperature_k: float = 293.15,
+        *,
+        quality: DescriptionQuality | None = None,
+        wall_perimeter_m: float | None = None,
+        gas_r: float = 287.0,
     ):
         self.model = model
         self.settings = settings
         st = settings
         self._temp = temperature_k
-        bore = st.bore_m or math.sqrt(4.0 * model.s / (math.pi * (1.0 - 0.28**2)))
-        self._perimeter = math.pi * bore
+        self.quality = quality or DescriptionQuality()
+        if wall_perimeter_m is not None:
+            self._perimeter = wall_perimeter_m
+        else:
+            bore = st.bore_m or math.sqrt(4.0 * model.s / (math.pi * (1.0 - 0.28**2)))
+            self._perimeter = math.pi * bore
+        self._gas_r = gas_r
         s = model.s
         # V_P0, V_N0 from the symmetric form: V_P(y) = V0 + S(y - y_c)
         self._vp0 = model.v0 - s * model.y_c
@@ -219,6 +473,10 @@ class PycnometerEstimator:
         self._two_s = 2.0 * s
         self._g1h = (st.gamma - 1.0) * (h or 0.0)
         self._jw = 1j * st.lockin_omega_rad_s
+        self._detrend = st.detrend and self._lockin_on
+        f = max(st.thermal_htc_factor, 1.0)
+        h0 = h or 0.0
+        self._h_variants = (h0, h0 / f, h0 * f)
         self.reset(y0)
 
     def reset(self, y0: float = 0.0) -> None:
@@ -237,15 +495,26 @@ class PycnometerEstimator:
         self._c_hat = self._c_nom
         self._q_hist.clear()
         self._periods: list[float] = []
+        self._records: list[_Record] = []
+        self._all_records: list[_Record] = []
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
         # lock-in window: rows (t_k, M_P e_k, M_N e_k, Δp_P e_k, Δp_N e_k), e_k = e^{-jωt_k} dt_k
         self._hist: deque[tuple[float, complex, complex, complex, complex]] = deque()
         self._z_mp = self._z_mn = self._z_pp = self._z_pn = 0j  # their sums, eq. (3)
+        # trend sums, eq. (3'): rows (t, dt, t dt, t² dt, e, t e, X dt ×4, t X dt ×4)
+        self._thist: deque[tuple[tuple[float, ...], complex, complex, complex]] = deque()
+        self._tsum = [0.0] * 11  # dt, t dt, t² dt, X dt ×4, t X dt ×4
+        self._e0 = self._e1 = self._e2 = 0j  # Σ e dt, Σ t e dt, Σ e² dt
         self._n_upd = 0
         self._t = 0.0
         self._lock_y: float | None = None
+        self._estimating = False
         self._dp_last = (0.0, 0.0)  # (Δp_P, Δp_N) of the last sample
+        self._fit: tuple[float, complex] = (math.nan, complex(math.nan, math.nan))
+        # gas temperature model (P, N) for each heat-transfer variant, for the leak check
+        t0 = self._temp
+        self._temps = [[t0, t0] for _ in self._h_variants]
 
     # -- the estimator interface used by the check ---------------------------------
     @property
@@ -260,6 +529,11 @@ class PycnometerEstimator:
     def c_hat(self) -> float:
         """Estimated k·r·T (J/kg); a common valve gain error shows up here."""
         return self._c_hat
+
+    @property
+    def estimating(self) -> bool:
+        """ŷ comes from the data (a least-squares solution or the lock-in), not from y0."""
+        return self._estimating
 
     def supersede_previous(self) -> None:
         """The command before the newest was never applied: the one before it stayed."""
@@ -295,6 +569,8 @@ class PycnometerEstimator:
             mp, mn, dpp, dpn = self._highpass(dt, mp, mn, dpp, dpn)
         t = self._t + dt
         self._t = t
+        if self._detrend:
+            self._gas_step(dt, p_p, p_n, q_p, q_n)
         lock_y = self._lock_y
         if self._lockin_on:
             # Eq. (3): slide the one-period window by this sample. e^{-jωt} as cmath.exp of
@@ -320,13 +596,16 @@ class PycnometerEstimator:
                 z_pp -= opp
                 z_pn -= opn
             self._z_mp, self._z_mn, self._z_pp, self._z_pn = z_mp, z_mn, z_pp, z_pn
+            if self._detrend:
+                self._trend_step(t, dt, e, mp, mn, dpp, dpn, cut)
             if t >= period:  # eq. (4) every lockin_every samples, once a period is seen
                 n_upd = self._n_upd + 1
                 self._n_upd = n_upd
                 if lock_y is None or not n_upd % self._lockin_every:
-                    y = self._demodulate(z_mp, z_mn, z_pp, z_pn)
+                    y = self._demodulate(*self._amplitudes())
                     if y is not None:
                         self._lock_y = lock_y = y
+                        self._estimating = True
                 if lock_y is not None:
                     self._y = lock_y
                     return lock_y  # the running least squares is no longer read
@@ -359,11 +638,130 @@ class PycnometerEstimator:
             det = a11 * a22 - a12 * a12
             scale = a11 * a22
             if scale > 0.0 and det > 1e-9 * scale:
+                self._estimating = True
                 self._c_hat = (a22 * b1 - a12 * b2) / det * c_nom
                 self._y = self._clip(
                     ((a11 * b2 - a12 * b1) / det * self._vsum - self._vp0) / self._s
                 )
         return self._y
+
+    def _trend_step(
+        self,
+        t: float,
+        dt: float,
+        e: complex,
+        mp: float,
+        mn: float,
+        dpp: float,
+        dpn: float,
+        cut: float,
+    ) -> None:
+        """Slide the sums of eq. (3') by this sample (and drop what left the window)."""
+        tdt = t * dt
+        te = t * e
+        e2 = e * e / dt  # e^{-2jωt} dt
+        row = (
+            t,
+            dt,
+            tdt,
+            t * tdt,
+            mp * dt,
+            mn * dt,
+            dpp * dt,
+            dpn * dt,
+            mp * tdt,
+            mn * tdt,
+            dpp * tdt,
+            dpn * tdt,
+        )
+        th = self._thist
+        th.append((row, e, te, e2))
+        acc = self._tsum
+        for i in range(11):
+            acc[i] += row[i + 1]
+        e0 = self._e0 + e
+        e1 = self._e1 + te
+        ee = self._e2 + e2
+        while th[0][0][0] <= cut:
+            old, oe, ote, oe2 = th.popleft()
+            for i in range(11):
+                acc[i] -= old[i + 1]
+            e0 -= oe
+            e1 -= ote
+            ee -= oe2
+        self._e0, self._e1, self._e2 = e0, e1, ee
+
+    def _line(self, i: int) -> tuple[float, float]:
+        """The window's least-squares line ``a + b t`` of signal ``i`` (0..3), alone."""
+        s0, s1, s2 = self._tsum[0], self._tsum[1], self._tsum[2]
+        sx, stx = self._tsum[3 + i], self._tsum[7 + i]
+        det = s0 * s2 - s1 * s1
+        if s0 <= 0.0 or det <= 1e-18 * s0 * s2:
+            return (sx / s0 if s0 > 0.0 else 0.0), 0.0
+        b = (s0 * stx - s1 * sx) / det
+        return (sx - b * s1) / s0, b
+
+    def _amplitudes(self) -> tuple[complex, complex, complex, complex]:
+        """The window's amplitudes of (M_P, M_N, Δp_P, Δp_N): eq. (3), or (3') with the
+        trend removed.
+
+        Eq. (3'): each signal is fitted over the window by ``a + b t + γ_c cos ωt + γ_s sin ωt``
+        (weights dt; a line alone would take part of the sine with it, since a sine has a
+        linear component over one period), and its amplitude is that of the sinusoid,
+        ``(Σdt/2)(γ_c − jγ_s)``, on the scale of eq. (3)."""
+        z = (self._z_mp, self._z_mn, self._z_pp, self._z_pn)
+        if not self._detrend:
+            return z
+        acc = self._tsum
+        s0, s1, s2 = acc[0], acc[1], acc[2]
+        e0, e1, e2 = self._e0, self._e1, self._e2
+        sc, ss = e0.real, -e0.imag  # Σ cos dt, Σ sin dt
+        tc, ts = e1.real, -e1.imag  # Σ t cos dt, Σ t sin dt
+        cc = 0.5 * (s0 + e2.real)  # Σ cos² dt
+        sn = 0.5 * (s0 - e2.real)  # Σ sin² dt
+        cs = -0.5 * e2.imag  # Σ cos sin dt
+        normal = [
+            [s0, s1, sc, ss],
+            [s1, s2, tc, ts],
+            [sc, tc, cc, cs],
+            [ss, ts, cs, sn],
+        ]
+        rhs = [[acc[3 + i], acc[7 + i], z[i].real, -z[i].imag] for i in range(4)]
+        sol = _solve4(normal, rhs)
+        if sol is None:
+            return z
+        half = 0.5 * s0
+        out = [half * complex(x[2], -x[3]) for x in sol]
+        return out[0], out[1], out[2], out[3]
+
+    def _gas_step(self, dt: float, p_p: float, p_n: float, q_p: float, q_n: float) -> None:
+        """One step of each chamber's gas temperature (first order, the leak check's model).
+
+        At fixed volume, with inflow at the supply temperature and outflow at the gas's::
+
+            m c_v dT/dt = q (c_p T_s − c_v T)  (q > 0),   q r T  (q < 0),   + h A (T_w − T)
+
+        ``m = p V/(r T)``, V at the current estimate, for each heat-transfer variant.
+        """
+        g = self.settings.gamma
+        r = self._gas_r
+        tw = self._temp
+        vp = self._vp0 + self._s * self._y
+        vn = self._vsum - vp
+        if vp <= 0.0 or vn <= 0.0:
+            return
+        ap = self._two_s + self._perimeter * vp / self._s
+        an = self._two_s + self._perimeter * vn / self._s
+        for k, h in enumerate(self._h_variants):
+            tt = self._temps[k]
+            for i, (p, q, v, a) in enumerate(((p_p, q_p, vp, ap), (p_n, q_n, vn, an))):
+                temp = tt[i]
+                m = p * v / (r * temp)
+                if m <= 0.0:
+                    continue
+                flow = q * (g * tw - temp) if q > 0.0 else q * (g - 1.0) * temp
+                heat = (g - 1.0) * h * a * (tw - temp) / r
+                tt[i] = temp + dt * (flow + heat) / m
 
     def _highpass(
         self, dt: float, mp: float, mn: float, dpp: float, dpn: float
@@ -377,19 +775,34 @@ class PycnometerEstimator:
             prev[i] = raw[i]
         return out[0], out[1], out[2], out[3]
 
-    def _demodulate(self, mp_: complex, mn_: complex, pp_: complex, pn_: complex) -> float | None:
+    def _demodulate(
+        self,
+        mp_: complex,
+        mn_: complex,
+        pp_: complex,
+        pn_: complex,
+        htc_scale: float = 1.0,
+        y_at: float | None = None,
+        p_last: tuple[float, float] | None = None,
+    ) -> float | None:
         """ŷ from the complex amplitudes (eq. 3) of M_P, M_N, Δp_P, Δp_N: the 3-unknown least
-        squares of eq. (4), ``x = (Re c/c_nom, Im c/c_nom, V_P/V_Σ)``."""
+        squares of eq. (4), ``x = (Re c/c_nom, Im c/c_nom, V_P/V_Σ)``. Its fit (the spare
+        residual relative to the right-hand side, and ĉ) is kept in ``_fit``.
+
+        ``htc_scale`` scales the thermal model's h (the budget's variants), ``y_at`` and
+        ``p_last`` the position and pressures the thermal factors are evaluated at."""
         vs = self._vsum
         if self._thermal_on:
             # chamber-specific thermal factor (eq. 5) at the current volume estimate (one
             # fixed-point step per call; ŷ moves little between calls)
-            vp = self._vp0 + self._s * self._y
+            vp = self._vp0 + self._s * (self._y if y_at is None else y_at)
             vn = vs - vp
-            p0p, p0n = self._p0
-            dpp, dpn = self._dp_last
-            mp_ = mp_ * self._thermal(vp, p0p + dpp)
-            mn_ = mn_ * self._thermal(vn, p0n + dpn)
+            if p_last is None:
+                p0p, p0n = self._p0
+                dpp, dpn = self._dp_last
+                p_last = (p0p + dpp, p0n + dpn)
+            mp_ = mp_ * self._thermal(vp, p_last[0], htc_scale)
+            mn_ = mn_ * self._thermal(vn, p_last[1], htc_scale)
         cn = self._c_nom
         # rows (a1, a2, a3 | b) scaled by 1/(V_Σ·|P| scale):
         #   (cn Re M_P, −cn Im M_P, −V_Σ Re P_P | 0), (cn Im M_P, cn Re M_P, −V_Σ Im P_P | 0),
@@ -399,16 +812,30 @@ class PycnometerEstimator:
         q1, q2, q3 = cn * mp_.imag * sc, cn * mp_.real * sc, -vs * pp_.imag * sc
         r1, r2, r3 = cn * mn_.real * sc, -cn * mn_.imag * sc, vs * pn_.real * sc
         s1, s2, s3 = cn * mn_.imag * sc, cn * mn_.real * sc, vs * pn_.imag * sc
-        x3 = _lstsq3_last(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
-        if x3 is None:
+        if not self._detrend:
+            x3 = _lstsq3_last(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
+            if x3 is None:
+                return None
+            return self._clip((x3 * vs - self._vp0) / self._s)
+        x = _lstsq3(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
+        if x is None:
             return None
+        x1, x2, x3 = x
+        # the spare residual: eq. (4) with the fitted x, against its right-hand side
+        e1 = p1 * x1 + p2 * x2 + p3 * x3
+        e2 = q1 * x1 + q2 * x2 + q3 * x3
+        e3 = r1 * x1 + r2 * x2 + r3 * x3 - r3
+        e4 = s1 * x1 + s2 * x2 + s3 * x3 - s3
+        rhs = math.hypot(r3, s3)
+        resid = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4) / rhs if rhs > 0 else math.inf
+        self._fit = (resid, complex(x1, x2))
         return self._clip((x3 * vs - self._vp0) / self._s)
 
-    def _thermal(self, v: float, p: float) -> complex:
+    def _thermal(self, v: float, p: float, htc_scale: float = 1.0) -> complex:
         """θ of eq. (5) for a chamber of volume v at pressure p."""
         s = self._s
         area = self._two_s + self._perimeter * v / s
-        tau = p * v / (self._g1h * area * self._temp)
+        tau = p * v / (self._g1h * htc_scale * area * self._temp)
         jwt = self._jw * tau
         gamma = self.settings.gamma
         return (gamma * jwt + 1.0) / (jwt + 1.0) / gamma
@@ -416,9 +843,12 @@ class PycnometerEstimator:
     def end_period(self) -> None:
         """Close a batch (one excitation period): store its own estimate."""
         if self._lockin_on and self._hist:
-            y = self._demodulate(self._z_mp, self._z_mn, self._z_pp, self._z_pn)
+            z = self._amplitudes()
+            y = self._demodulate(*z)
             if y is not None:
                 self._periods.append(y)
+                if self._detrend:
+                    self._keep_record(y, z)
             return
         x = _solve2(self._pa, self._pb)
         if x is not None:
@@ -426,8 +856,33 @@ class PycnometerEstimator:
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
 
+    def _keep_record(self, y: float, z: tuple[complex, complex, complex, complex]) -> None:
+        s0 = self._tsum[0]
+        if s0 <= 0.0:
+            return
+        w = self.settings.lockin_omega_rad_s
+        resid, c = self._fit
+        p0p, p0n = self._p0
+        dpp, dpn = self._dp_last
+        mp_raw = self._tsum[3] / s0 / (self._ratio or 1.0)  # the tables' own (uncalibrated)
+        rec = _Record(
+            t=self._t,
+            y=y,
+            resid=resid,
+            c=c,
+            q_amp=(2.0 * w * abs(z[0]) / s0 / (self._ratio or 1.0), 2.0 * w * abs(z[1]) / s0),
+            m_bar=(mp_raw, self._tsum[4] / s0),
+            dp_bar=(self._tsum[5] / s0, self._tsum[6] / s0),
+            temps=tuple((tt[0], tt[1]) for tt in self._temps),
+            z=z,
+            p_last=(p0p + dpp, p0n + dpn),
+        )
+        self._records.append(rec)
+        self._all_records.append(rec)
+
     def discard_periods(self) -> None:
         self._periods.clear()
+        self._records.clear()
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
 
@@ -445,12 +900,326 @@ class PycnometerEstimator:
         floor = math.hypot(st.floor_m, st.scale_floor * (mean - self.model.y_c))
         return mean, math.hypot(half, floor)
 
+    # -- the budget, the validity gate, the leak check -------------------------------
+    def budget(self) -> Budget | None:
+        """The 95 % interval with every term (:class:`Budget`); None before two periods.
+
+        * noise: the batch means' Student-t half-width (:meth:`interval` without floor);
+        * valves: ``∂y/∂ln ρ·√(u_P² + u_N²)`` (eq. 6), ``u_i² = rel_i² + (a_i/(Q_i + a_i/κ_i))²``
+          at the chamber's fundamental flow amplitude ``Q_i``; calibrated, what the
+          calibration's model leaves (``calibrated_gain_residual``,
+          ``calibrated_valve_residual`` of the near-neutral part), and the final ŷ carries
+          the calibration's near-neutral correction;
+        * dead volumes: ``√(((1−f)σ_P)² + (f σ_N)²)/S`` with ``f = V_P/V_Σ`` (uncalibrated);
+        * sensors: ``∂y/∂ln ρ·√2·span`` (a span error scales Δp like a valve error scales M);
+        * calibration: ``√(J C Jᵀ)`` with ``J = ∂y/∂(r, β_P, β_N, δ_P, δ_N)`` and C the
+          calibration's covariance;
+        * thermal: the largest change of ŷ with h divided or multiplied by
+          ``thermal_htc_factor`` (a 95 % bound), plus the stated floor.
+        """
+        ys = self._periods
+        n = len(ys)
+        if n < 2:
+            return None
+        mean = sum(ys) / n
+        var = sum((v - mean) ** 2 for v in ys) / (n - 1)
+        noise = student_t975(n - 1) * math.sqrt(var / n)
+        st = self.settings
+        q = self.quality
+        s = self._s
+        vp = self._vp0 + s * mean
+        vn = self._vsum - vp
+        g = vp * vn / (s * self._vsum)  # eq. (6)
+        f = vp / self._vsum
+        recs = self._records
+        if recs:
+            qp = sum(r.q_amp[0] for r in recs) / len(recs)
+            qn = sum(r.q_amp[1] for r in recs) / len(recs)
+        else:
+            qp = qn = math.inf
+        nn_p, nn_n = q.near_neutral(qp, qn)
+        mean_fit = mean  # the batch's own estimate (the thermal variants compare with it)
+        rho_raw = vp / vn / (st.calibration_ratio or 1.0)
+        if st.calibrated:
+            # the calibration's near-neutral correction at this check's flows
+            bp, bn = st.calibration_beta
+            qcp, qcn = st.calibration_qc
+            fp, fn = phi(qp, qcp), phi(qn, qcn)
+            dlr = bp * fp - bn * fn
+            if dlr:
+                rho = vp / vn * math.exp(dlr)
+                vp = self._vsum * rho / (1.0 + rho)
+                vn = self._vsum - vp
+                mean = self._clip((vp - self._vp0) / s)
+                vp = self._vp0 + s * mean
+                vn = self._vsum - vp
+                g = vp * vn / (s * self._vsum)
+                f = vp / self._vsum
+            res = st.calibrated_valve_residual
+            gr = st.calibrated_gain_residual
+            valves = g * math.sqrt(2.0 * gr**2 + (res * nn_p) ** 2 + (res * nn_n) ** 2)
+            dead = 0.0
+            sensors = 0.0
+            # y = y(ln ρ̂ + ln(1+r) + β_P φ_P − β_N φ_N; δ_P, δ_N): J = ∂y/∂(r, β_P, β_N, δ_P, δ_N)
+            jac = (g / st.calibration_ratio, g * fp, -g * fn, -(1.0 - f) / s, f / s)
+            cov = st.calibration_covariance
+            var_c = 0.0
+            if len(cov) == 25:
+                for i in range(5):
+                    for j in range(5):
+                        var_c += jac[i] * cov[5 * i + j] * jac[j]
+            calib = math.sqrt(max(var_c, 0.0))
+        else:
+            u_p = math.hypot(q.flow_rel_p, nn_p)
+            u_n = math.hypot(q.flow_rel_n, nn_n)
+            valves = g * math.hypot(u_p, u_n)
+            dead = math.hypot((1.0 - f) * q.dead_volume_p_m3, f * q.dead_volume_n_m3) / s
+            sensors = g * math.sqrt(2.0) * q.span_rel
+            calib = 0.0
+        thermal = self._thermal_bound(mean_fit) if self._thermal_on else 0.0
+        # the scale floor (the thermal difference of a small and a large chamber, ∝ |y − y_c|)
+        # is a scale error: a calibration's dead-volume terms absorb it
+        scale = 0.0 if st.calibrated else st.scale_floor
+        floor = math.hypot(st.floor_m, scale * (mean - self.model.y_c))
+        sigma_sys = math.sqrt(valves**2 + dead**2 + sensors**2 + calib**2)
+        u95 = math.sqrt(noise**2 + (2.0 * sigma_sys) ** 2 + thermal**2 + floor**2)
+        sigma_fit = math.sqrt((noise / 2.0) ** 2 + (thermal / 2.0) ** 2 + (floor / 2.0) ** 2)
+        return Budget(
+            y_hat_m=mean,
+            u95_m=u95,
+            noise95_m=noise,
+            valves_m=valves,
+            dead_volume_m=dead,
+            sensors_m=sensors,
+            calibration_m=calib,
+            thermal95_m=thermal,
+            floor_m=floor,
+            calibrated=st.calibrated,
+            periods=n,
+            flow_amplitude_kg_s=(qp, qn),
+            volume_ratio_raw=rho_raw,
+            sigma_fit_m=sigma_fit,
+            sensitivity_m=g,
+        )
+
+    def _thermal_bound(self, mean: float) -> float:
+        """Largest |Δŷ| over the batch when h is divided or multiplied by the factor."""
+        recs = self._records
+        if not recs:
+            return 0.0
+        f = max(self.settings.thermal_htc_factor, 1.0)
+        dev = 0.0
+        for scale in (1.0 / f, f):
+            ys = []
+            for r in recs:
+                y = self._demodulate(*r.z, htc_scale=scale, y_at=r.y, p_last=r.p_last)
+                if y is not None:
+                    ys.append(y)
+            if ys:
+                dev = max(dev, abs(sum(ys) / len(ys) - mean))
+        return dev
+
+    def validity(self, limits: ValidityLimits | None = None) -> Validity | None:
+        """Does the model of eq. (4) explain the batch? None before a batch with fits.
+
+        Invalid when the spare residual (median over the batch) exceeds
+        ``limits.max_residual`` or ĉ/c_nom leaves ``limits.c_ratio`` or its phase
+        ``limits.max_c_phase_rad``: a leak, a drifting temperature or a moving piston makes
+        chamber pressures that no pair (c, V_P) explains.
+        """
+        lim = limits or ValidityLimits()
+        recs = self._records
+        if not recs:
+            return None
+        res = sorted(r.resid for r in recs)
+        resid = res[len(res) // 2]
+        cs = [r.c for r in recs]
+        c = sum(cs) / len(cs)
+        c_ratio = abs(c)
+        phase = cmath.phase(c) if c != 0 else 0.0
+        why = []
+        if not resid <= lim.max_residual:
+            why.append(
+                f"the spare residual of the lock-in fit is {resid:.2%} "
+                f"(limit {lim.max_residual:.2%})"
+            )
+        lo, hi = lim.c_ratio
+        if not lo <= c_ratio <= hi:
+            why.append(
+                f"the estimated gas constant k·r·T is {c_ratio:.2f}× the description's "
+                f"(plausible {lo:.2f}–{hi:.2f})"
+            )
+        if abs(phase) > lim.max_c_phase_rad:
+            why.append(
+                f"the common lag of ĉ is {phase:+.3f} rad (limit ±{lim.max_c_phase_rad:.3f})"
+            )
+        return Validity(not why, "; ".join(why), resid, c_ratio, phase)
+
+    def leak(self) -> LeakEstimate | None:
+        """Each chamber's leak over the excitation periods (None with fewer than three).
+
+        Per period k the chamber's gas mass from its mean pressure and the model's gas
+        temperature, ``m_k = p̄_k V̂/(r T_k)`` (:meth:`_gas_step`), against the mass the tables
+        delivered, ``M̄_k``: the least-squares slope of ``M̄_k − m_k`` over the periods is the
+        leak (out of the chamber). Its 95 % half-width combines the slope's own
+        (Student t), the spread over the heat-transfer variants, and the valves' null
+        flow (``null_flow_uncertainty_kg_s``) or, calibrated, the baseline's σ.
+        """
+        recs = [r for r in self._all_records if r.t >= self._period * 1.999]
+        if len(recs) < 3:
+            return None
+        st = self.settings
+        q = self.quality
+        r_gas = self._gas_r
+        y = self._y
+        vp = self._vp0 + self._s * y
+        vols = (vp, self._vsum - vp)
+        p0 = self._p0
+        ts = [r.t for r in recs]
+        leaks: list[list[float]] = [[], []]
+        noise: list[float] = [0.0, 0.0]
+        for k in range(len(self._h_variants)):
+            for i in range(2):
+                d = [
+                    r.m_bar[i] - (p0[i] + r.dp_bar[i]) * vols[i] / (r_gas * r.temps[k][i])
+                    for r in recs
+                ]
+                slope, se = _slope(ts, d)
+                leaks[i].append(slope)
+                if k == 0:
+                    noise[i] = student_t975(len(recs) - 2) * se
+        base = st.leak_baseline_kg_s if st.leak_baseline_sigma_kg_s is not None else (0.0, 0.0)
+        valve_sig = (
+            (st.leak_baseline_sigma_kg_s, st.leak_baseline_sigma_kg_s)
+            if st.leak_baseline_sigma_kg_s is not None
+            else (q.null_flow_p_kg_s, q.null_flow_n_kg_s)
+        )
+        est = [leaks[i][0] - base[i] for i in range(2)]
+        th = [max(abs(v - leaks[i][0]) for v in leaks[i]) for i in range(2)]
+        u = [math.sqrt(noise[i] ** 2 + th[i] ** 2 + (2.0 * valve_sig[i]) ** 2) for i in range(2)]
+        pbar = tuple(p0[i] + sum(r.dp_bar[i] for r in recs) / len(recs) for i in range(2))
+        return LeakEstimate(
+            leak_p_kg_s=est[0],
+            leak_n_kg_s=est[1],
+            u95_p_kg_s=u[0],
+            u95_n_kg_s=u[1],
+            noise95_kg_s=(noise[0], noise[1]),
+            thermal95_kg_s=(th[0], th[1]),
+            valves_kg_s=(valve_sig[0], valve_sig[1]),
+            pressure_pa=(pbar[0], pbar[1]),
+            baseline=st.leak_baseline_sigma_kg_s is not None,
+            span_s=ts[-1] - ts[0],
+        )
+
     def _clip(self, y: float) -> float:
         """y projected onto the stroke [−l/2, l/2] (as ``min(max(y, −l/2), l/2)``)."""
         hs = self._half_stroke
         lo = -hs
         y = lo if lo > y else y
         return hs if hs < y else y
+
+
+@dataclass(frozen=True)
+class ValidityLimits:
+    """Where the model stops explaining the data (:meth:`PycnometerEstimator.validity`)."""
+
+    max_residual: float = 0.02
+    """Largest spare residual of eq. (4), relative to its right-hand side."""
+    c_ratio: tuple[float, float] = (0.8, 1.6)
+    """Plausible ĉ/c_nom: γ/k = 1.17 for an adiabatic gas at the described temperature,
+    times a common valve gain and temperature error."""
+    max_c_phase_rad: float = 0.25
+    """Largest common lag of ĉ (valve dynamics, heat exchange)."""
+
+
+def _solve4(a: list[list[float]], rhs: list[list[float]]) -> list[list[float]] | None:
+    """Solve the symmetric 4×4 system ``a x = b`` for each right-hand side b (Gaussian
+    elimination with partial pivoting); None if it is singular."""
+    m = [row[:] for row in a]
+    bs = [b[:] for b in rhs]
+    n = 4
+    scale = max(abs(m[i][i]) for i in range(n)) or 1.0
+    for k in range(n):
+        piv = max(range(k, n), key=lambda i: abs(m[i][k]))
+        if abs(m[piv][k]) <= 1e-15 * scale:
+            return None
+        if piv != k:
+            m[k], m[piv] = m[piv], m[k]
+            for b in bs:
+                b[k], b[piv] = b[piv], b[k]
+        inv = 1.0 / m[k][k]
+        for i in range(k + 1, n):
+            f = m[i][k] * inv
+            if f == 0.0:
+                continue
+            row_i, row_k = m[i], m[k]
+            for j in range(k, n):
+                row_i[j] -= f * row_k[j]
+            for b in bs:
+                b[i] -= f * b[k]
+    out = []
+    for b in bs:
+        x = [0.0] * n
+        for i in range(n - 1, -1, -1):
+            acc = b[i]
+            for j in range(i + 1, n):
+                acc -= m[i][j] * x[j]
+            x[i] = acc / m[i][i]
+        out.append(x)
+    return out
+
+
+def _slope(t: list[float], d: list[float]) -> tuple[float, float]:
+    """Least-squares slope of d(t) and its standard error."""
+    n = len(t)
+    tm = sum(t) / n
+    dm = sum(d) / n
+    stt = sum((a - tm) ** 2 for a in t)
+    if stt <= 0.0:
+        return 0.0, math.inf
+    b = sum((a - tm) * (v - dm) for a, v in zip(t, d, strict=True)) / stt
+    if n <= 2:
+        return b, math.inf
+    res = sum((v - dm - b * (a - tm)) ** 2 for a, v in zip(t, d, strict=True))
+    return b, math.sqrt(res / (n - 2) / stt)
+
+
+def _lstsq3(
+    p1: float,
+    p2: float,
+    p3: float,
+    q1: float,
+    q2: float,
+    q3: float,
+    r1: float,
+    r2: float,
+    r3: float,
+    s1: float,
+    s2: float,
+    s3: float,
+) -> tuple[float, float, float] | None:
+    """x of the least squares ``A x = b`` with the rows ``(p | 0), (q | 0), (r | r3),
+    (s | s3)`` (eq. 4), by Cramer's rule on the normal equations; None if singular."""
+    n11 = p1 * p1 + q1 * q1 + r1 * r1 + s1 * s1
+    n12 = p1 * p2 + q1 * q2 + r1 * r2 + s1 * s2
+    n13 = p1 * p3 + q1 * q3 + r1 * r3 + s1 * s3
+    n22 = p2 * p2 + q2 * q2 + r2 * r2 + s2 * s2
+    n23 = p2 * p3 + q2 * q3 + r2 * r3 + s2 * s3
+    n33 = p3 * p3 + q3 * q3 + r3 * r3 + s3 * s3
+    v1 = r1 * r3 + s1 * s3
+    v2 = r2 * r3 + s2 * s3
+    v3 = r3 * r3 + s3 * s3
+    c11 = n22 * n33 - n23 * n23
+    c12 = n12 * n33 - n23 * n13
+    c13 = n12 * n23 - n22 * n13
+    det = n11 * c11 - n12 * c12 + n13 * c13
+    scale = n11 * n22 * n33
+    if scale <= 0.0 or abs(det) <= 1e-12 * scale:
+        return None
+    x1 = (v1 * c11 - n12 * (v2 * n33 - n23 * v3) + n13 * (v2 * n23 - n22 * v3)) / det
+    x2 = (n11 * (v2 * n33 - v3 * n23) - v1 * c12 + n13 * (n12 * v3 - v2 * n13)) / det
+    x3 = (n11 * (n22 * v3 - v2 * n23) - n12 * (n12 * v3 - v2 * n13) + v1 * c13) / det
+    return x1, x2, x3
 
 
 def _lstsq3_last(

@@ -32,7 +32,13 @@ __all__ = [
     "ValveTable",
     "ValveParams",
     "PositionSensorParams",
+    "PressureSensorParams",
     "ActuatorParams",
+    "DEFAULT_FLOW_UNCERTAINTY_REL",
+    "DEFAULT_FLOW_UNCERTAINTY_KG_S",
+    "DEFAULT_NULL_FLOW_UNCERTAINTY_KG_S",
+    "DEFAULT_FLOW_UNCERTAINTY_SMALL_REL",
+    "DEFAULT_DEAD_VOLUME_UNCERTAINTY_REL",
     "actuator_from_description",
     "AID_PATTERN",
 ]
@@ -44,6 +50,34 @@ MAX_DEAD_TO_SWEPT = 50.0
 """A dead volume beyond this many swept volumes makes y unobservable (eq. 41)."""
 SensorKind = Literal["incremental", "absolute"]
 FloatArray = NDArray[np.float64]
+
+# Safe defaults of the optional quality fields (docs/protocol.md): what a v1 description
+# that states nothing about its own quality is assumed to be worth. Standard
+# uncertainties (1 σ); deliberately wide, so that its intervals stay honest.
+DEFAULT_FLOW_UNCERTAINTY_REL = 0.03
+"""A catalogue valve against a table measured on another valve of its type (±3 % and
+more)."""
+DEFAULT_FLOW_UNCERTAINTY_KG_S = 5.0e-5
+"""The absolute part of a valve's flow error near neutral (null offset, lap, hysteresis)."""
+DEFAULT_FLOW_UNCERTAINTY_SMALL_REL = 0.3
+"""The relative uncertainty of a valve's smallest flows (the near-neutral part saturates)."""
+DEFAULT_NULL_FLOW_UNCERTAINTY_KG_S = 1.0e-4
+"""A valve's flow at its table's zero-flow command: ≈ 5 l/min (ANR)."""
+DEFAULT_DEAD_VOLUME_UNCERTAINTY_REL = 0.10
+"""Dead volumes from drawings (ports, tubing): 10 %."""
+DEFAULT_SPAN_UNCERTAINTY_REL = 0.005
+DEFAULT_OFFSET_UNCERTAINTY_PA = 1.0e3
+DEFAULT_DRIFT_UNCERTAINTY_PA_S = 50.0
+
+
+def _opt_nonneg(name: str, value: Any, default: float) -> float:
+    """An optional quality field: absent (None) gives ``default``; else a finite ≥ 0 number."""
+    if value is None:
+        return default
+    v = _finite(name, value)
+    if v < 0.0:
+        raise ParameterError(f"{name} must be >= 0, got {v!r}")
+    return v
 
 
 def _positive(name: str, value: Any) -> float:
@@ -84,6 +118,11 @@ class CylinderParams:
         Dead volume of each side at its end of stroke (ports and tubing included).
     static_friction_min_n : float, N
         Lower bound of the breakaway force; |ΔF_pneu| is kept below it (eq. 23).
+    dead_volume_uncertainty_rel : float
+        Optional: standard uncertainty of each dead volume, relative (default 10 %).
+    bore_m, rod_m : float or None, m
+        Optional: bore and rod diameter, for the barrel's wall area in the thermal model
+        (default: from the piston area with a rod of 28 % of the bore).
     """
 
     piston_area_m2: float
@@ -91,6 +130,9 @@ class CylinderParams:
     dead_volume_p_m3: float
     dead_volume_n_m3: float
     static_friction_min_n: float
+    dead_volume_uncertainty_rel: float = DEFAULT_DEAD_VOLUME_UNCERTAINTY_REL
+    bore_m: float | None = None
+    rod_m: float | None = None
 
     def __post_init__(self) -> None:
         _positive("cylinder.piston_area_m2", self.piston_area_m2)
@@ -98,6 +140,26 @@ class CylinderParams:
         _positive("cylinder.dead_volume_p_m3", self.dead_volume_p_m3)
         _positive("cylinder.dead_volume_n_m3", self.dead_volume_n_m3)
         _positive("cylinder.static_friction_min_n", self.static_friction_min_n)
+        u = _opt_nonneg("cylinder.dead_volume_uncertainty_rel", self.dead_volume_uncertainty_rel, 0)
+        if u > 1.0:
+            raise ParameterError(f"cylinder.dead_volume_uncertainty_rel must be <= 1, got {u}")
+        if self.bore_m is not None:
+            _positive("cylinder.bore_m", self.bore_m)
+        if self.rod_m is not None:
+            r = _opt_nonneg("cylinder.rod_m", self.rod_m, 0.0)
+            if self.bore_m is not None and not r < self.bore_m:
+                raise ParameterError("cylinder.rod_m must be smaller than cylinder.bore_m")
+
+    @property
+    def wall_perimeter_m(self) -> float:
+        """π·(bore + rod): the wetted perimeter of barrel and rod, m (the thermal model's
+        wall area per length). Without ``bore_m``, from the piston area with a rod of 28 %
+        of the bore (the reference bench's proportions)."""
+        if self.bore_m is not None:
+            rod = self.rod_m if self.rod_m is not None else 0.0
+            return math.pi * (self.bore_m + rod)
+        bore = math.sqrt(4.0 * self.piston_area_m2 / (math.pi * (1.0 - 0.28**2)))
+        return math.pi * 1.28 * bore
 
     @property
     def v_p0(self) -> float:
@@ -214,14 +276,32 @@ class ValveTable:
 
 @dataclass(frozen=True)
 class ValveParams:
-    """One servovalve: command range, closed-centre command and its flow table."""
+    """One servovalve: command range, closed-centre command, its flow table and the table's
+    quality.
+
+    ``flow_uncertainty_rel`` (optional, 1 σ) is the relative uncertainty of the valve's
+    real flow against its table for large flows; ``flow_uncertainty_kg_s`` (a) and
+    ``flow_uncertainty_small_rel`` (κ_n) that of the near-neutral part (null offset, lap,
+    hysteresis): a flow of amplitude Q is uncertain by ``√(rel² + (a/(Q + a/κ_n))²)``
+    relative, which tends to ``a/Q`` for large flows and to κ_n for the smallest.
+    ``null_flow_uncertainty_kg_s`` (optional, 1 σ) is that of the flow at the table's
+    zero-flow command (what the leak check cannot tell from a leak without a baseline).
+    """
 
     table: ValveTable
     u_neutral_v: float = 5.0
     u_min_v: float = 0.0
     u_max_v: float = 10.0
+    flow_uncertainty_rel: float = DEFAULT_FLOW_UNCERTAINTY_REL
+    flow_uncertainty_kg_s: float = DEFAULT_FLOW_UNCERTAINTY_KG_S
+    null_flow_uncertainty_kg_s: float = DEFAULT_NULL_FLOW_UNCERTAINTY_KG_S
+    flow_uncertainty_small_rel: float = DEFAULT_FLOW_UNCERTAINTY_SMALL_REL
 
     def __post_init__(self) -> None:
+        _opt_nonneg("valve.flow_uncertainty_rel", self.flow_uncertainty_rel, 0.0)
+        _opt_nonneg("valve.flow_uncertainty_kg_s", self.flow_uncertainty_kg_s, 0.0)
+        _opt_nonneg("valve.null_flow_uncertainty_kg_s", self.null_flow_uncertainty_kg_s, 0.0)
+        _opt_nonneg("valve.flow_uncertainty_small_rel", self.flow_uncertainty_small_rel, 0.0)
         lo = _finite("valve.u_min_v", self.u_min_v)
         hi = _finite("valve.u_max_v", self.u_max_v)
         mid = _finite("valve.u_neutral_v", self.u_neutral_v)
@@ -229,6 +309,14 @@ class ValveParams:
             raise ParameterError(
                 f"valve needs u_min_v < u_neutral_v < u_max_v, got {lo}, {mid}, {hi}"
             )
+
+    def near_neutral(self, q_amp_kg_s: float) -> float:
+        """The near-neutral part of the relative flow uncertainty at amplitude Q (1 σ),
+        ``a/(Q + a/κ_n)``."""
+        a, kn = self.flow_uncertainty_kg_s, self.flow_uncertainty_small_rel
+        if a <= 0.0 or kn <= 0.0:
+            return 0.0
+        return a / (max(q_amp_kg_s, 0.0) + a / kn)
 
 
 @dataclass(frozen=True)
@@ -245,6 +333,30 @@ class PositionSensorParams:
 
 
 @dataclass(frozen=True)
+class PressureSensorParams:
+    """The chamber pressure sensors' quality (optional; standard uncertainties, 1 σ).
+
+    Parameters
+    ----------
+    span_uncertainty_rel : float
+        Relative span (gain) error of each sensor.
+    offset_uncertainty_pa : float, Pa
+        Offset of each sensor (the check works on differences: it matters little).
+    drift_uncertainty_pa_s : float, Pa/s
+        Slow drift of each sensor's offset (removed with each lock-in period's trend).
+    """
+
+    span_uncertainty_rel: float = DEFAULT_SPAN_UNCERTAINTY_REL
+    offset_uncertainty_pa: float = DEFAULT_OFFSET_UNCERTAINTY_PA
+    drift_uncertainty_pa_s: float = DEFAULT_DRIFT_UNCERTAINTY_PA_S
+
+    def __post_init__(self) -> None:
+        _opt_nonneg("pressure_sensors.span_uncertainty_rel", self.span_uncertainty_rel, 0.0)
+        _opt_nonneg("pressure_sensors.offset_uncertainty_pa", self.offset_uncertainty_pa, 0.0)
+        _opt_nonneg("pressure_sensors.drift_uncertainty_pa_s", self.drift_uncertainty_pa_s, 0.0)
+
+
+@dataclass(frozen=True)
 class ActuatorParams:
     """Everything the estimator knows about one actuator (PROTOCOL.md ``info``)."""
 
@@ -258,6 +370,7 @@ class ActuatorParams:
     exhaust_pressure_pa: float = 1.013e5
     position_sensor: PositionSensorParams = field(default_factory=PositionSensorParams)
     protocol: int = 1
+    pressure_sensors: PressureSensorParams = field(default_factory=PressureSensorParams)
 
     def __post_init__(self) -> None:
         import re
@@ -306,19 +419,31 @@ class ActuatorParams:
                 "u_min_v": v.u_min_v,
                 "u_max_v": v.u_max_v,
                 "table": v.table.to_dict(),
+                "flow_uncertainty_rel": v.flow_uncertainty_rel,
+                "flow_uncertainty_kg_s": v.flow_uncertainty_kg_s,
+                "null_flow_uncertainty_kg_s": v.null_flow_uncertainty_kg_s,
+                "flow_uncertainty_small_rel": v.flow_uncertainty_small_rel,
             }
+
+        cyl: dict[str, Any] = {
+            "piston_area_m2": c.piston_area_m2,
+            "half_stroke_m": c.half_stroke_m,
+            "dead_volume_p_m3": c.dead_volume_p_m3,
+            "dead_volume_n_m3": c.dead_volume_n_m3,
+            "static_friction_min_n": c.static_friction_min_n,
+            "dead_volume_uncertainty_rel": c.dead_volume_uncertainty_rel,
+        }
+        if c.bore_m is not None:
+            cyl["bore_m"] = c.bore_m
+        if c.rod_m is not None:
+            cyl["rod_m"] = c.rod_m
+        ps = self.pressure_sensors
 
         return {
             "protocol": self.protocol,
             "aid": self.aid,
             "sample_rate_hz": self.sample_rate_hz,
-            "cylinder": {
-                "piston_area_m2": c.piston_area_m2,
-                "half_stroke_m": c.half_stroke_m,
-                "dead_volume_p_m3": c.dead_volume_p_m3,
-                "dead_volume_n_m3": c.dead_volume_n_m3,
-                "static_friction_min_n": c.static_friction_min_n,
-            },
+            "cylinder": cyl,
             "gas": {
                 "polytropic_k": g.polytropic_k,
                 "r_j_per_kg_k": g.r_j_per_kg_k,
@@ -330,6 +455,11 @@ class ActuatorParams:
             "position_sensor": {
                 "kind": self.position_sensor.kind,
                 "resolution_m": self.position_sensor.resolution_m,
+            },
+            "pressure_sensors": {
+                "span_uncertainty_rel": ps.span_uncertainty_rel,
+                "offset_uncertainty_pa": ps.offset_uncertainty_pa,
+                "drift_uncertainty_pa_s": ps.drift_uncertainty_pa_s,
             },
         }
 
@@ -346,6 +476,26 @@ def _valve_from(d: Any, where: str) -> ValveParams:
         u_neutral_v=_finite(f"{where}.u_neutral_v", d.get("u_neutral_v", 5.0)),
         u_min_v=_finite(f"{where}.u_min_v", d.get("u_min_v", 0.0)),
         u_max_v=_finite(f"{where}.u_max_v", d.get("u_max_v", 10.0)),
+        flow_uncertainty_rel=_opt_nonneg(
+            f"{where}.flow_uncertainty_rel",
+            d.get("flow_uncertainty_rel"),
+            DEFAULT_FLOW_UNCERTAINTY_REL,
+        ),
+        flow_uncertainty_kg_s=_opt_nonneg(
+            f"{where}.flow_uncertainty_kg_s",
+            d.get("flow_uncertainty_kg_s"),
+            DEFAULT_FLOW_UNCERTAINTY_KG_S,
+        ),
+        null_flow_uncertainty_kg_s=_opt_nonneg(
+            f"{where}.null_flow_uncertainty_kg_s",
+            d.get("null_flow_uncertainty_kg_s"),
+            DEFAULT_NULL_FLOW_UNCERTAINTY_KG_S,
+        ),
+        flow_uncertainty_small_rel=_opt_nonneg(
+            f"{where}.flow_uncertainty_small_rel",
+            d.get("flow_uncertainty_small_rel"),
+            DEFAULT_FLOW_UNCERTAINTY_SMALL_REL,
+        ),
     )
 
 
@@ -373,6 +523,13 @@ def actuator_from_description(d: Mapping[str, Any]) -> ActuatorParams:
         static_friction_min_n=_finite(
             "cylinder.static_friction_min_n", _get(cyl, "static_friction_min_n", "cylinder")
         ),
+        dead_volume_uncertainty_rel=_opt_nonneg(
+            "cylinder.dead_volume_uncertainty_rel",
+            cyl.get("dead_volume_uncertainty_rel"),
+            DEFAULT_DEAD_VOLUME_UNCERTAINTY_REL,
+        ),
+        bore_m=None if cyl.get("bore_m") is None else _finite("cylinder.bore_m", cyl["bore_m"]),
+        rod_m=None if cyl.get("rod_m") is None else _finite("cylinder.rod_m", cyl["rod_m"]),
     )
     gas_d = d.get("gas", {})
     if not isinstance(gas_d, Mapping):
@@ -388,6 +545,26 @@ def actuator_from_description(d: Mapping[str, Any]) -> ActuatorParams:
     sensor_d = d.get("position_sensor", {})
     if not isinstance(sensor_d, Mapping):
         raise ParameterError("description.position_sensor must be an object")
+    ps_d = d.get("pressure_sensors", {})
+    if not isinstance(ps_d, Mapping):
+        raise ParameterError("description.pressure_sensors must be an object")
+    pressure_sensors = PressureSensorParams(
+        span_uncertainty_rel=_opt_nonneg(
+            "pressure_sensors.span_uncertainty_rel",
+            ps_d.get("span_uncertainty_rel"),
+            DEFAULT_SPAN_UNCERTAINTY_REL,
+        ),
+        offset_uncertainty_pa=_opt_nonneg(
+            "pressure_sensors.offset_uncertainty_pa",
+            ps_d.get("offset_uncertainty_pa"),
+            DEFAULT_OFFSET_UNCERTAINTY_PA,
+        ),
+        drift_uncertainty_pa_s=_opt_nonneg(
+            "pressure_sensors.drift_uncertainty_pa_s",
+            ps_d.get("drift_uncertainty_pa_s"),
+            DEFAULT_DRIFT_UNCERTAINTY_PA_S,
+        ),
+    )
     protocol = d.get("protocol", 1)
     if isinstance(protocol, bool) or not isinstance(protocol, int):
         raise ParameterError(f"protocol must be an integer, got {protocol!r}")
@@ -411,4 +588,5 @@ def actuator_from_description(d: Mapping[str, Any]) -> ActuatorParams:
             ),
         ),
         protocol=protocol,
+        pressure_sensors=pressure_sensors,
     )

@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from .check import CheckConfig, GuardSettings
 from .estimator import PycnometerSettings
@@ -77,19 +78,22 @@ def project_config() -> CheckConfig:
     omega = 2.0 * math.pi * 6.0
     return base.with_(
         estimator="pycnometer",
-        pycnometer=PycnometerSettings(lockin_omega_rad_s=omega),
+        pycnometer=PycnometerSettings(lockin_omega_rad_s=omega, detrend=True, min_mass_kg=4e-6),
         excitation=ExcitationSettings(
             a0_pa=2.0e5, amplitude_pa=0.35e5, omega_rad_s=omega, ramp_rate_pa_s=6.0e5
         ),
         min_excite_s=0.0,
         settle_periods=4,
         convergence_band_m=1.0e-4,
+        baseline_hold="closed",
+        blind_speed=0.25,
     )
 
 
 def ekf_config() -> CheckConfig:
     """The EKF baseline (``ekf.py``) in the project's check (same excitation and control)."""
-    return project_config().with_(estimator="ekf")
+    base = project_config()
+    return base.with_(estimator="ekf", ekf=replace(base.ekf, measure_pressure_sigma=True))
 
 
 def preset(name: str, form: ObserverForm) -> CheckConfig:

@@ -266,8 +266,11 @@ def test_description_is_accepted_and_states_the_nominal_plant() -> None:
     assert params.position_sensor.kind == "incremental"
     assert params.position_sensor.resolution_m == 1e-6
     assert params.supply_pressure_pa == PS and params.exhaust_pressure_pa == PE
-    # gain errors never reach the table: it is the nominal valve's
-    assert d["valves"]["p"] == describe(nominal)["valves"]["p"]
+    # gain errors never reach the table: it is the nominal valve's (the exact description
+    # of the nominal plant adds only its quality fields: it states that it is exact)
+    exact = describe(nominal)["valves"]["p"]
+    assert d["valves"]["p"] == {k: exact[k] for k in d["valves"]["p"]}
+    assert exact["flow_uncertainty_rel"] == 0.0 and "flow_uncertainty_rel" not in d["valves"]["p"]
     own = describe(true.with_changes(gas__supply_temperature_k=293.15))
     assert own["valves"]["p"]["table"] == d["valves"]["p"]["table"]
     assert own["cylinder"]["dead_volume_p_m3"] == 2.2e-5

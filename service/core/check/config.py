@@ -6,7 +6,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from ..ekf import EKFSettings
-from ..estimator import PycnometerSettings
+from ..estimator import PycnometerSettings, ValidityLimits
 from ..observer import ExcitationSettings, ObserverGains
 
 __all__ = ["GuardSettings", "CheckConfig"]
@@ -80,6 +80,20 @@ class CheckConfig:
     excitation: ExcitationSettings = field(default_factory=ExcitationSettings)
     guards: GuardSettings = field(default_factory=GuardSettings)
     baseline_s: float = 0.1
+    baseline_hold: Literal["open", "closed"] = "open"
+    """How the baseline holds the chambers: ``open``, zero commanded flow through the
+    inverse valve model (the paper's preliminary state); ``closed``, the control law
+    (eqs. 48, 49) holding the force and the mean pressure at their values so far. A real
+    valve's flow at its table's zero-flow command is not zero (null offset, lap): in a
+    dead volume of a few cm³ at an end stop that fills a chamber by several bar per
+    second, so the open hold lets the force run away before the check has begun."""
+    blind_speed: float = 1.0
+    """Until the pycnometer has an estimate of its own (its first least-squares solution),
+    the trajectory runs at this fraction of its speed and the loop at the hold's gains
+    (``baseline_hold_gain``): 1 leaves the check as the paper runs it."""
+    baseline_hold_gain: float = 0.15
+    """The closed hold's gains are C1, C2 times this: at ŷ = y0 the small chamber's loop
+    gain is off by V̂/V (×15 at an end stop), which the low gains keep stable."""
     min_excite_s: float = 0.5
     max_excite_s: float = 8.0
     stop_on_convergence: bool = True
@@ -110,6 +124,15 @@ class CheckConfig:
     """Initial estimate (absolute, m); the paper starts from 0."""
     tolerance_m: float = 5e-4
     """Self-check: residual beyond uncertainty + this is a fault."""
+    validity: ValidityLimits = field(default_factory=ValidityLimits)
+    """The model-validity gate of the pycnometer (with ``pycnometer.detrend``): a check
+    whose data the model does not explain ends aborted with the reason code
+    ``model_invalid`` (never ok, never a sensor fault)."""
+    leak_check: bool = True
+    """Estimate each chamber's leak (pycnometer with ``detrend``)."""
+    leak_limit_l_min: float = 1.0
+    """Leak fault limit, l/min (ANR) at the check's mean pressure: a chamber whose leak
+    estimate exceeds this and its own 95 % uncertainty is flagged."""
 
     def with_(self, **changes: Any) -> CheckConfig:
         return replace(self, **changes)

@@ -34,10 +34,11 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import replace
 
 from ..differentiator import Differentiator, LevantDifferentiator, LinearDifferentiator
 from ..ekf import EKFEstimator
-from ..estimator import PycnometerEstimator
+from ..estimator import DescriptionQuality, LeakEstimate, PycnometerEstimator
 from ..observer import Normalisation, PaperObserver, ZeroSpeedModel, control_law
 from ..params import ActuatorParams
 from ..types import CheckKind, Outcome, Phase, PositionSample, PressureSample, ValveCommand
@@ -83,10 +84,19 @@ class StandstillCheck:
                 config.pycnometer,
                 y0=config.y0,
                 temperature_k=params.gas.supply_temperature_k,
+                quality=DescriptionQuality.from_params(params),
+                wall_perimeter_m=(
+                    params.cylinder.wall_perimeter_m if params.cylinder.bore_m else None
+                ),
+                gas_r=params.gas.r_j_per_kg_k,
             )
         else:
             self.observer = PaperObserver(self.model, config.gains, self.norm, y0=config.y0)
         self._q_prev = (0.0, 0.0)
+        g = config.gains
+        self._hold_gains = replace(
+            g, c1=g.c1 * config.baseline_hold_gain, c2=g.c2 * config.baseline_hold_gain
+        )
         self._period_index = 0
         self._batch_from = -1
         self._cmd_seqs: deque[int] = deque(maxlen=2)
@@ -118,7 +128,11 @@ class StandstillCheck:
         """The check has ended (DONE or ABORTED); the runner then releases."""
         self.outcome: Outcome | None = None
         self.reason = ""
+        self.reason_code: str | None = None
         self.refused = False
+        self.budget: dict[str, object] = {}
+        self.validity: dict[str, object] = {}
+        self.leak: dict[str, object] = {}
         self._excited = False
         self.counters = {
             "samples": 0,
@@ -137,6 +151,7 @@ class StandstillCheck:
             "dropped_position_ahead": 0,
             "dropped_position_outlier": 0,
             "suspect_position": 0,
+            "blind_samples": 0,
         }
         self.trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS}
         self._t0: float | None = None
@@ -145,6 +160,8 @@ class StandstillCheck:
         self._bad_run = 0
         self._base_f: list[float] = []
         self._base_pt: list[float] = []
+        self._base_pp: list[float] = []
+        self._base_pn: list[float] = []
         self._base_pos: list[float] = []
         self.f0 = 0.0
         self.p_t0 = 0.0
@@ -455,6 +472,12 @@ class StandstillCheck:
             speed = governor_speed(z1, margin, g)
             if speed < 1.0:
                 self.counters["governor_samples"] += 1
+        # Until the estimator has seen enough flow to place the piston, ŷ is only y0: the
+        # A-T split (eq. 24) and the loop gains may be off by V̂/V, so pressurise gently.
+        blind = not self._estimating()
+        if blind:
+            speed = min(speed, self.config.blind_speed)
+            self.counters["blind_samples"] += 1
         self._tau += speed * dt
         p_d, dp_d = self._trajectory()
         dp_d *= speed
@@ -480,7 +503,9 @@ class StandstillCheck:
             if self.finished:
                 return None
         # Control law (eqs. 48, 49) and the inverse A-T transform at ŷ (eq. 24).
-        q_a, q_t = control_law(z1, z2, dp_d, self.config.gains, self.model)
+        q_a, q_t = control_law(
+            z1, z2, dp_d, self._hold_gains if blind else self.config.gains, self.model
+        )
         if g.enforce:
             # Safety limiter: while ŷ may be wrong, pressurising leaks into the force
             # (eq. 26); throttle q̂_T as the force margin shrinks.
@@ -529,9 +554,19 @@ class StandstillCheck:
     ) -> ValveCommand | None:
         self._base_f.append(force)
         self._base_pt.append(p_t)
+        self._base_pp.append(s.p_p)
+        self._base_pn.append(s.p_n)
         if self.position is not None:
             self._base_pos.append(self.position)
-        cmd = self._command(s, 0.0, 0.0, hold=True, held=held)
+        if self.config.baseline_hold == "closed" and not held:
+            # hold F and p_T at their means so far with the control law (eqs. 48, 49)
+            nb = len(self._base_f)
+            z1 = force - sum(self._base_f) / nb
+            z2 = p_t - sum(self._base_pt) / nb
+            q_a, q_t = control_law(z1, z2, 0.0, self._hold_gains, self.model)
+            cmd = self._command(s, q_a, q_t)
+        else:
+            cmd = self._command(s, 0.0, 0.0, hold=True, held=held)
         self._record(s, force, p_t, p_t, self.y_hat, 0.0, dforce, dpt, cmd)
         if self.elapsed_s >= self.config.baseline_s:
             if not self._base_pos:
@@ -558,8 +593,13 @@ class StandstillCheck:
                     restore=False,
                 )
                 return None
-            if self.estimator is not None:
-                self.estimator.start(s.p_p, s.p_n)
+            est = self.estimator
+            if isinstance(est, EKFEstimator) and self.config.ekf.measure_pressure_sigma:
+                sig = _baseline_sigma(self._base_pp, self._base_pn)
+                if sig is not None:
+                    est.set_pressure_sigma(sig)
+            if est is not None:
+                est.start(s.p_p, s.p_n)
             ex = self.config.excitation
             self._tau = 0.0
             if ex.ramp_rate_pa_s is None:
@@ -585,6 +625,14 @@ class StandstillCheck:
                 self._restore_from, self.p_t0, self._restore_dur, tau - self._restore_tau0
             )
         return self.p_t0, 0.0
+
+    def _estimating(self) -> bool:
+        """The estimator has an estimate of its own (not only y0); always for the paper's
+        observer and the EKF, and unless ``blind_speed`` is 1."""
+        est = self.estimator
+        if self.config.blind_speed >= 1.0 or not isinstance(est, PycnometerEstimator):
+            return True
+        return est.estimating
 
     def _watch_observability(self, t: float, rate: float) -> None:
         g = self.config.guards
@@ -650,6 +698,8 @@ class StandstillCheck:
                 (cfg.stop_on_convergence and done_settle) or timed_out
             ):
                 self._finish_estimate()
+                if self._aborting or self.finished:  # the validity gate ended it
+                    return
                 if self.converged_at is None and cfg.stop_on_convergence and cfg.guards.enforce:
                     self.abort(
                         f"not converged: ŷ still moving after {cfg.max_excite_s:.1f} s "
@@ -694,6 +744,10 @@ class StandstillCheck:
     def _finish_estimate(self) -> None:
         est = self.estimator
         if isinstance(est, PycnometerEstimator):
+            if est.settings.detrend:
+                self._finish_pycnometer(est)
+                if self.y_final is not None or self.finished or self._aborting:
+                    return
             iv = est.interval()
             if iv is not None:
                 self.y_final, self.u95 = iv
@@ -702,6 +756,25 @@ class StandstillCheck:
         self.y_final = sum(vals) / len(vals)
         spread = (max(vals) - min(vals)) / 2.0 if len(vals) > 1 else 0.0
         self.u95 = math.hypot(spread, self.config.systematic_uncertainty_m)
+
+    def _finish_pycnometer(self, est: PycnometerEstimator) -> None:
+        """The final estimate with its budget, the validity gate and the leak check."""
+        b = est.budget()
+        if b is None:
+            return
+        self.budget = b.to_dict()
+        v = est.validity(self.config.validity)
+        if v is not None:
+            self.validity = v.to_dict()
+        if self.config.leak_check:
+            lk = est.leak()
+            if lk is not None:
+                self.leak = _leak_fields(lk, self.config.leak_limit_l_min)
+        if v is not None and not v.valid and self.config.guards.enforce:
+            self.reason_code = "model_invalid"
+            self.abort(f"model invalid: {v.reason}")
+            return
+        self.y_final, self.u95 = b.y_hat_m, b.u95_m
 
     def _start_restore(self, p_from: float, rate: float) -> None:
         """Ramp p_T^d from ``p_from`` back to p_T0 (the force held at F0)."""
@@ -847,4 +920,61 @@ class StandstillCheck:
             load_n=self.load_n,
             margin_n=self.margin if self.pos0 is not None else None,
             restore=restore,
+            reason_code=self.reason_code if outcome is Outcome.ABORTED else None,
+            budget=dict(self.budget),
+            validity=dict(self.validity),
+            leak=dict(self.leak),
         )
+
+
+_L_MIN_PER_KG_S = 60.0e3 / 1.185
+"""kg/s → l/min (ANR, ISO 8778: ρ0 = 1.185 kg/m³)."""
+
+
+def _leak_fields(lk: LeakEstimate, limit_l_min: float) -> dict[str, object]:
+    """The result's ``leak_*`` fields of a leak estimate (l/min ANR)."""
+    k = _L_MIN_PER_KG_S
+    out: dict[str, object] = {
+        "leak_p_l_min": lk.leak_p_kg_s * k,
+        "leak_n_l_min": lk.leak_n_kg_s * k,
+        "leak_p_u95_l_min": lk.u95_p_kg_s * k,
+        "leak_n_u95_l_min": lk.u95_n_kg_s * k,
+        "leak_pressure_p_pa": lk.pressure_pa[0],
+        "leak_pressure_n_pa": lk.pressure_pa[1],
+        "leak_limit_l_min": limit_l_min,
+        "leak_baseline": lk.baseline,
+    }
+    faults = [
+        side
+        for side, q, u in (
+            ("p", lk.leak_p_kg_s, lk.u95_p_kg_s),
+            ("n", lk.leak_n_kg_s, lk.u95_n_kg_s),
+        )
+        if q * k > limit_l_min and q > u
+    ]
+    out["leak_fault"] = bool(faults)
+    out["leak_fault_chambers"] = ",".join(faults)
+    out["leak_terms"] = {
+        "noise95_l_min": [x * k for x in lk.noise95_kg_s],
+        "thermal95_l_min": [x * k for x in lk.thermal95_kg_s],
+        "valves_sigma_l_min": [x * k for x in lk.valves_kg_s],
+        "span_s": lk.span_s,
+    }
+    return out
+
+
+def _baseline_sigma(pp: list[float], pn: list[float]) -> float | None:
+    """One pressure sensor's noise σ from the baseline's held readings (each chamber's
+    samples less their least-squares line, pooled); None with too few samples."""
+    n = len(pp)
+    if n < 10:
+        return None
+    ts = list(range(n))
+    tm = (n - 1) / 2.0
+    stt = sum((t - tm) ** 2 for t in ts)
+    ss = 0.0
+    for xs in (pp, pn):
+        xm = sum(xs) / n
+        b = sum((t - tm) * (x - xm) for t, x in zip(ts, xs, strict=True)) / stt
+        ss += sum((x - xm - b * (t - tm)) ** 2 for t, x in zip(ts, xs, strict=True))
+    return math.sqrt(ss / (2 * n - 4))

@@ -62,6 +62,16 @@ class CheckReport:
     """How the chambers were handed back: ``{"kind": "controlled" | "immediate" |
     "not_needed", "completed": bool, "duration_s": float, "p_t_error_pa": float,
     "force_error_n": float}``."""
+    reason_code: str | None = None
+    """A machine-readable reason of an abort the check itself decided: ``model_invalid``
+    (the model did not explain the data)."""
+    budget: dict[str, Any] = field(default_factory=dict)
+    """The 95 % interval's terms (:class:`~service.core.estimator.Budget`), m."""
+    validity: dict[str, Any] = field(default_factory=dict)
+    """The model-validity gate (:class:`~service.core.estimator.Validity`)."""
+    leak: dict[str, Any] = field(default_factory=dict)
+    """The leak check: ``leak_p_l_min``, ``leak_n_l_min``, their ``*_u95_l_min``,
+    ``leak_fault`` ... (l/min ANR at ``leak_pressure_*_pa``), empty when not measured."""
 
     @classmethod
     def aborted(
