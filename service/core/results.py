@@ -23,6 +23,7 @@ __all__ = [
     "HEALTH_NAMES",
     "Health",
     "CheckResult",
+    "LeakCheckResult",
     "CheckState",
     "iso_utc",
 ]
@@ -47,6 +48,29 @@ def _finite(v: Any) -> float | None:
 
 def _int(v: Any) -> int | None:
     return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _clean(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A JSON-ready copy: non-finite numbers as None, nested mappings and lists too."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out[str(k)] = _clean(v)
+        elif isinstance(v, (list, tuple)):
+            out[str(k)] = [_finite(x) if _is_number(x) else x for x in v]
+        elif isinstance(v, float):
+            out[str(k)] = _finite(v)
+        else:
+            out[str(k)] = v
+    return out
+
+
+def _mapping(v: Any) -> dict[str, Any]:
+    return _clean(v) if isinstance(v, Mapping) else {}
 
 
 @dataclass(frozen=True)
@@ -111,6 +135,16 @@ class CheckResult:
     """Homing: ``offset_m`` in encoder counts (:mod:`~service.core.drive_offset`)."""
     home_offset_counts: int | None = None
     """Homing: CiA 402 0x607C for method 37 at the position found (:mod:`.drive_offset`)."""
+    reason_code: str | None = None
+    """Why an aborted check ended, for machines: ``model_invalid`` (the model did not explain
+    the data: neither ok nor a sensor fault); None otherwise."""
+    budget: Mapping[str, Any] = field(default_factory=dict)
+    """The 95 % interval's terms, m (``noise95_m``, ``valves_m``, ``dead_volume_m``,
+    ``sensors_m``, ``calibration_m`` — the calibration's own contribution —,
+    ``thermal95_m``, ``floor_m``; docs/estimator.md)."""
+    validity: Mapping[str, Any] = field(default_factory=dict)
+    """The model-validity gate: ``valid``, ``reason``, ``residual``, ``c_ratio``,
+    ``c_phase_rad``."""
 
     @property
     def ok(self) -> bool:
@@ -170,7 +204,12 @@ class CheckResult:
             restore={k: (_finite(v) if isinstance(v, float) else v)
                      for k, v in report.restore.items()},
             counters=dict(report.counters),
+            reason_code=report.reason_code,
+            budget=_clean(report.budget),
+            validity=_clean(report.validity),
         )
+        if report.leak:
+            res = LeakCheckResult.with_leak(res, report.leak)
         return replace(res, **extensions) if extensions else res
 
     def to_json(self) -> dict[str, Any]:
@@ -202,6 +241,9 @@ class CheckResult:
             if kind not in ("homing", "self_check"):
                 raise ValueError(f"kind {kind!r}")
             cv = d.get("calibration_version")
+            if any(k in d for k in _LEAK_NUMBERS):
+                base = CheckResult.from_json({k: v for k, v in d.items() if k not in _LEAK_ALL})
+                return LeakCheckResult.with_leak(base, d)
             return cls(
                 check_id=str(d["check_id"]),
                 aid=str(d["aid"]),
@@ -241,6 +283,57 @@ class CheckResult:
                 resolution_m=_finite(d.get("resolution_m")),
                 offset_counts=_int(d.get("offset_counts")),
                 home_offset_counts=_int(d.get("home_offset_counts")),
+                reason_code=str(d["reason_code"]) if d.get("reason_code") else None,
+                budget=_mapping(d.get("budget")),
+                validity=_mapping(d.get("validity")),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"not a result object: {exc}") from None
+
+
+_LEAK_NUMBERS = (
+    "leak_p_l_min",
+    "leak_n_l_min",
+    "leak_p_u95_l_min",
+    "leak_n_u95_l_min",
+    "leak_pressure_p_pa",
+    "leak_pressure_n_pa",
+    "leak_limit_l_min",
+)
+_LEAK_ALL = (*_LEAK_NUMBERS, "leaking", "leaking_chambers", "leakage")
+
+
+@dataclass(frozen=True)
+class LeakCheckResult(CheckResult):
+    """A result with the leak check's findings (a check that measured them).
+
+    The flows are l/min (ANR, ISO 8778) out of each chamber, beyond what the valves'
+    tables account for (their centre leakage included), at the mean chamber pressures
+    ``leak_pressure_*_pa`` of the check; ``*_u95`` are 95 % half-widths. ``leaking``: a
+    chamber's leak exceeds ``leak_limit_l_min`` and its own uncertainty (which chambers:
+    ``leaking_chambers``, ``"p"``, ``"n"`` or ``"p,n"``). ``leakage``: how it was measured
+    (``baseline``: against the calibration's healthy plant; ``terms``: noise, thermal
+    model, valves). Only these results carry ``leak_*`` fields.
+    """
+
+    leak_p_l_min: float | None = None
+    leak_n_l_min: float | None = None
+    leak_p_u95_l_min: float | None = None
+    leak_n_u95_l_min: float | None = None
+    leak_pressure_p_pa: float | None = None
+    leak_pressure_n_pa: float | None = None
+    leak_limit_l_min: float | None = None
+    leaking: bool = False
+    leaking_chambers: str = ""
+    leakage: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def with_leak(cls, base: CheckResult, leak: Mapping[str, Any]) -> LeakCheckResult:
+        """``base`` with the leak fields of a report's ``leak`` (or a result object's)."""
+        values: dict[str, Any] = {f.name: getattr(base, f.name) for f in fields(CheckResult)}
+        values.update({k: _finite(leak.get(k)) for k in _LEAK_NUMBERS})
+        detail = leak.get("leakage")
+        values["leaking"] = bool(leak.get("leaking", False))
+        values["leaking_chambers"] = str(leak.get("leaking_chambers") or "")
+        values["leakage"] = _clean(detail) if isinstance(detail, Mapping) else {}
+        return cls(**values)

@@ -932,18 +932,9 @@ _L_MIN_PER_KG_S = 60.0e3 / 1.185
 
 
 def _leak_fields(lk: LeakEstimate, limit_l_min: float) -> dict[str, object]:
-    """The result's ``leak_*`` fields of a leak estimate (l/min ANR)."""
+    """The leak check's result fields (:class:`~service.core.results.LeakCheckResult`), l/min
+    ANR: a chamber leaks when its estimate exceeds the limit and its own 95 % half-width."""
     k = _L_MIN_PER_KG_S
-    out: dict[str, object] = {
-        "leak_p_l_min": lk.leak_p_kg_s * k,
-        "leak_n_l_min": lk.leak_n_kg_s * k,
-        "leak_p_u95_l_min": lk.u95_p_kg_s * k,
-        "leak_n_u95_l_min": lk.u95_n_kg_s * k,
-        "leak_pressure_p_pa": lk.pressure_pa[0],
-        "leak_pressure_n_pa": lk.pressure_pa[1],
-        "leak_limit_l_min": limit_l_min,
-        "leak_baseline": lk.baseline,
-    }
     faults = [
         side
         for side, q, u in (
@@ -952,15 +943,24 @@ def _leak_fields(lk: LeakEstimate, limit_l_min: float) -> dict[str, object]:
         )
         if q * k > limit_l_min and q > u
     ]
-    out["leak_fault"] = bool(faults)
-    out["leak_fault_chambers"] = ",".join(faults)
-    out["leak_terms"] = {
-        "noise95_l_min": [x * k for x in lk.noise95_kg_s],
-        "thermal95_l_min": [x * k for x in lk.thermal95_kg_s],
-        "valves_sigma_l_min": [x * k for x in lk.valves_kg_s],
-        "span_s": lk.span_s,
+    return {
+        "leak_p_l_min": lk.leak_p_kg_s * k,
+        "leak_n_l_min": lk.leak_n_kg_s * k,
+        "leak_p_u95_l_min": lk.u95_p_kg_s * k,
+        "leak_n_u95_l_min": lk.u95_n_kg_s * k,
+        "leak_pressure_p_pa": lk.pressure_pa[0],
+        "leak_pressure_n_pa": lk.pressure_pa[1],
+        "leak_limit_l_min": limit_l_min,
+        "leaking": bool(faults),
+        "leaking_chambers": ",".join(faults),
+        "leakage": {
+            "baseline": lk.baseline,
+            "noise95_l_min": [x * k for x in lk.noise95_kg_s],
+            "thermal95_l_min": [x * k for x in lk.thermal95_kg_s],
+            "valves_sigma_l_min": [x * k for x in lk.valves_kg_s],
+            "span_s": lk.span_s,
+        },
     }
-    return out
 
 
 def _baseline_sigma(pp: list[float], pn: list[float]) -> float | None:

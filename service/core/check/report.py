@@ -70,8 +70,8 @@ class CheckReport:
     validity: dict[str, Any] = field(default_factory=dict)
     """The model-validity gate (:class:`~service.core.estimator.Validity`)."""
     leak: dict[str, Any] = field(default_factory=dict)
-    """The leak check: ``leak_p_l_min``, ``leak_n_l_min``, their ``*_u95_l_min``,
-    ``leak_fault`` ... (l/min ANR at ``leak_pressure_*_pa``), empty when not measured."""
+    """The leak check's fields (:class:`~service.core.results.LeakCheckResult`: ``leak_p_l_min``,
+    ``leak_n_l_min``, ... l/min ANR, ``leaking``), empty when not measured."""
 
     @classmethod
     def aborted(
