@@ -25,6 +25,15 @@ Real time is judged by the plant clock, never by arrival alone:
   when the holds no longer look like stalls: one longer than ``max_hold_s``, or
   more than ``max_held_fraction`` of the recent samples held — the loop cannot
   keep real time.
+
+A pressure sensor that **freezes or saturates** repeats one reading bit for bit.
+While the check drives the chambers (pressurise, excite, restore) their pressures
+move by design, and a live sensor's noise makes two readings differ; so a chamber
+whose reading stays identical for ``frozen_s`` is a dead sensor, and the check ends
+at once, without a restore (its loop would chase the dead reading and push the true
+force out of its margin: on the reference bench a frozen P sensor moved the piston
+0.55 mm before the force guard fired, 50 ms after the freeze). During an abort's
+restore it stops the restore (a second breach).
 """
 
 from __future__ import annotations
@@ -36,7 +45,14 @@ from dataclasses import dataclass
 
 from ..core.check import CheckConfig, CheckReport, StandstillCheck
 from ..core.params import ActuatorParams
-from ..core.types import CheckKind, PositionSample, PressureSample, ValveCommand, WindowState
+from ..core.types import (
+    CheckKind,
+    Phase,
+    PositionSample,
+    PressureSample,
+    ValveCommand,
+    WindowState,
+)
 from ..link import PollingLink
 
 __all__ = [
@@ -78,6 +94,9 @@ class DriverSettings:
     """Abort (overload) when more than this fraction of the last ``held_window`` samples
     fell in holds."""
     held_window: int = 1000
+    frozen_s: float = 0.02
+    """Abort (sensor) when one chamber's reading stays bit-for-bit the same this long while
+    the check drives the chambers (at least 3 samples)."""
 
 
 @dataclass(frozen=True)
@@ -126,6 +145,7 @@ class SlotFinished:
 DriverEvent = SlotStarted | SlotDrove | LiveSample | SlotFinished
 
 _REQUESTED, _RUNNING, _ENDED = 0, 1, 2
+_DRIVING = (Phase.PRESSURISE, Phase.EXCITE, Phase.RESTORE)
 
 
 class CheckDriver:
@@ -169,6 +189,9 @@ class CheckDriver:
         self._held_window = st.held_window
         self.check = StandstillCheck(job.params, job.config, job.check_id, job.kind)
         self.period = job.params.sample_period_s
+        self._frozen_n = max(3, math.ceil(st.frozen_s / self.period - 1e-9))
+        self._same = [0, 0]  # consecutive accepted samples repeating each chamber's reading
+        self._prev_p = (math.nan, math.nan)
         self.state = _REQUESTED
         self._clock = clock
         link.open(job.check_id, job.window_duration_s)
@@ -198,6 +221,7 @@ class CheckDriver:
             "own_lag_max_us": 0,
             "overload_aborts": 0,
             "commands_too_late": 0,
+            "sensor_aborts": 0,
         }
         self.lateness: list[float] = []
         """Lateness of every processed pressure sample (s); the loop drains it."""
@@ -331,6 +355,7 @@ class CheckDriver:
                     self._held_n -= 1
                 if new is not None:
                     cmd_late = late
+                self._watch_sensors(s)
             if new is not None:
                 if cmd is not None and not cmd_held:
                     c["commands_superseded"] += 1
@@ -367,6 +392,27 @@ class CheckDriver:
         if not self._drove:
             self._drove = True
             self._emit(SlotDrove(self.check_id, self.aid))
+
+    def _watch_sensors(self, s: PressureSample) -> None:
+        """Abort when a chamber's reading has repeated bit for bit for ``frozen_s`` while
+        the check drives the chambers (module docstring)."""
+        same, prev = self._same, self._prev_p
+        same[0] = same[0] + 1 if s.p_p == prev[0] else 0
+        same[1] = same[1] + 1 if s.p_n == prev[1] else 0
+        self._prev_p = (s.p_p, s.p_n)
+        n = self._frozen_n - 1  # repeats after the first of the identical readings
+        if same[0] < n and same[1] < n:
+            return
+        check = self.check
+        if check.finished or check.phase not in _DRIVING:
+            return
+        side, value = ("P", s.p_p) if same[0] >= n else ("N", s.p_n)
+        self.counters["sensor_aborts"] += 1
+        check.abort(
+            f"sensor: the {side} chamber's pressure reading stayed at {value:.0f} Pa for "
+            f"{self._frozen_n} samples while the check drove it (frozen or saturated)",
+            restore=False,
+        )
 
     def _watch_holds(self, expiry: float) -> None:
         """Abort for overload when the holds are no stalls any more (module docstring)."""
