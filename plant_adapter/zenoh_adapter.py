@@ -818,6 +818,9 @@ class PlantAdapter:
         commands = self._commands
         with self._lock:
             touched = {s.index for s, _ in others}
+            for j in touched:  # their cores take everything, commands waiting from before first
+                for waiting in commands.pop(j, ()):
+                    self._submit(j, waiting)
             for arrival, s, v in cmds:
                 t, seq, u_p, u_n, vf = v
                 s.received["valves"] += 1
@@ -935,11 +938,10 @@ class PlantAdapter:
             if h > t_next + _EPS and tp[j] <= t_next + _EPS and compiled[j]:
                 t_j = float(plant_t[j])
                 # SimActuator.submit: arrival clamped to the plant's time, then by arrival
-                k = len(cmds)
+                if len(items) > 1:
+                    items.sort(key=lambda x: t_j if t_j > x[0] else x[0])
                 for at, dl, u_p, u_n, _ in items:
                     cmds.append((t_j if t_j > at else at, dl, u_p, u_n))
-                if len(items) > 1:
-                    cmds[k:] = sorted(cmds[k:], key=_first)
                 act.append(j)
                 start.append(len(cmds))
                 state.append((h, d, held))
@@ -957,15 +959,21 @@ class PlantAdapter:
                 np.array(cmds),
             ).tolist()
             quiet = self._quiet
-            for j, (done, applied, clamped, late, dl, last_t) in zip(act, out, strict=True):
+            later: dict[int, list[_Command]] = {}
+            for j, (done, applied, clamped, late, dl, last_t, taken) in zip(act, out, strict=True):
                 if done:
                     quiet[j] = served[j].core.commit_commands(
                         int(applied), int(clamped), int(late), dl, last_t
                     )
-                else:  # a deadline falls due, or a command arrives after the tick
+                    if taken < len(commands[j]):  # arrive after the tick: wait, in order
+                        later[j] = commands[j][int(taken) :]
+                else:  # a deadline falls due, or one comes in time for a held actuator
                     for item in commands[j]:
                         self._submit(j, item)
-        commands.clear()
+            commands.clear()
+            commands.update(later)
+        else:
+            commands.clear()
 
     def step(self, t_next: float) -> None:
         """Serve every actuator due at plant time ``t_next`` (one tick of :meth:`run`).

@@ -8,9 +8,9 @@ compiled call: it is :meth:`SimActuator.advance_to
 <plant_adapter.sim.adapter_core.SimActuator.advance_to>` for that case, with the same
 segments (a command switches the valves at its arrival), the same lateness rule, the
 same clamping and counting, so the fleet follows the same trajectory bit for bit
-(``tests/sim/test_sim_fleet.py``). An actuator whose tick has anything else (a deadline
-falling due, a command arriving after the tick) is left untouched and goes through its
-core.
+(``tests/sim/test_sim_fleet.py``). A command that arrives after the tick waits for a
+later one, as in the core's pending list; an actuator whose tick has anything else (a
+deadline falling due) is left untouched and goes through its core.
 
 While the plant's controller holds an actuator's chambers (after a missed deadline, or
 resting pressurised) its every sample runs two pressure loops in Python
@@ -105,10 +105,10 @@ def _record_one(
 @_jit
 def _commands_fit(
     t0: float, t_end: float, d: float, cmd: FloatArray, k0: int, k1: int, held: bool
-) -> bool:
-    """Dry run of SimActuator.advance_to over the commands ``k0:k1``: True if no deadline
-    falls due up to ``t_end``, every command is taken by then, and (``held``: the plant's
-    controller holds the chambers) every one arrives after its deadline."""
+) -> int:
+    """Dry run of SimActuator.advance_to over the commands ``k0:k1``: how many of them it
+    takes by ``t_end`` (the others arrive later), or −1 if a deadline falls due by then or
+    (``held``: the plant's controller holds the chambers) one arrives in time."""
     t = t0
     k = k0
     while t < t_end - 1e-12:
@@ -116,18 +116,18 @@ def _commands_fit(
         if k < k1 and cmd[k, 0] < nxt:
             nxt = cmd[k, 0] if cmd[k, 0] > t else t
         if t < d < nxt:
-            return False
+            return -1
         if nxt > t:
             t += nxt - t
         while k < k1 and cmd[k, 0] <= t + 1e-12:
             if not t > cmd[k, 1] + 1e-12:
                 if held:  # in time: the service takes the valves back (the core does that)
-                    return False
+                    return -1
                 d = cmd[k, 1]
             k += 1
         if t >= d - 1e-12:
-            return False
-    return k == k1 and d > t_end + 1e-12
+            return -1
+    return k - k0 if d > t_end + 1e-12 else -1
 
 
 @_jit
@@ -157,8 +157,8 @@ def _apply_commands(
     (``state[a] = (horizon, deadline in force, held)``, ``core_lim[i]`` the core's
     limits); or held ones whose commands all arrive too late (counted, not applied).
 
-    ``out[a] = (done, applied, clamped, late, deadline, last_t)``; an actuator whose
-    commands do not fit (:func:`_commands_fit`, or the tick reaches its horizon) is left
+    ``out[a] = (done, applied, clamped, late, deadline, last_t, taken)``; an actuator whose
+    tick does not fit (:func:`_commands_fit`, or the tick reaches its horizon) is left
     untouched with ``done = 0``.
     """
     for a in range(act.shape[0]):
@@ -167,8 +167,8 @@ def _apply_commands(
         d = state[a, 1]
         out[a, 0] = 0.0
         held = state[a, 2] != 0.0
-        fits = _commands_fit(t[i], t_end, d, cmd, k0, k1, held)
-        if not (state[a, 0] > t_end + 1e-12 and fits):
+        taken = _commands_fit(t[i], t_end, d, cmd, k0, k1, held)
+        if not (state[a, 0] > t_end + 1e-12 and taken >= 0):
             continue
         lo_p, hi_p, mid_p, lo_n, hi_n, mid_n = (
             core_lim[i, 0], core_lim[i, 1], core_lim[i, 2],
@@ -212,6 +212,7 @@ def _apply_commands(
         out[a, 3] = late
         out[a, 4] = d
         out[a, 5] = last_t
+        out[a, 6] = taken
 
 
 @_jit
@@ -350,16 +351,17 @@ def apply_commands(
 
     Returns
     -------
-    ndarray, shape (A, 6)
-        Per actuator ``(done, applied, clamped, late, deadline, last_t)``: ``done`` is 0
-        if its commands did not fit in the tick (a deadline falls due, one arrives
-        after ``t_end``, or one in time for a held actuator), and then it is
-        untouched; otherwise the commands applied, of which clamped, those that
-        arrived after their deadline (not applied), the deadline in force and the
-        plant time of the last application
-        (:meth:`~plant_adapter.sim.adapter_core.SimActuator.commit_commands`).
+    ndarray, shape (A, 7)
+        Per actuator ``(done, applied, clamped, late, deadline, last_t, taken)``:
+        ``done`` is 0 if its tick did not fit (a deadline falls due, or a command
+        comes in time for a held actuator), and then it is untouched; otherwise the
+        commands applied, of which clamped, those that arrived after their deadline
+        (not applied), the deadline in force, the plant time of the last application
+        (:meth:`~plant_adapter.sim.adapter_core.SimActuator.commit_commands`), and
+        how many of its commands the tick took: the others arrive after ``t_end``
+        and wait, in order, for a later tick (the core's pending list).
     """
-    out = np.empty((act.shape[0], 6))
+    out = np.empty((act.shape[0], 7))
     f = fleet
     _apply_commands(
         f._prm, f._st, f._zc, f._t, f._inp, f._hmax, f._seg_n, f._seg, f._u, f._lim,

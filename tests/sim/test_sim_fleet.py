@@ -172,7 +172,8 @@ def _bulk_tick(
     inbox: list[list[tuple[float, ValveCommand]]],
 ) -> tuple[int, int]:
     """One adapter tick through the compiled command path where it applies, the core's
-    elsewhere (as PlantAdapter._apply_commands does): (bulk, through the core)."""
+    elsewhere (as PlantAdapter._apply_commands does): (bulk, through the core). What
+    arrives after the tick is left in ``inbox`` for the next one."""
     act, start, state, cmds, items = [], [0], [], [], []
     through_core = 0
     for i, (core, got) in enumerate(zip(cores, inbox, strict=True)):
@@ -183,8 +184,8 @@ def _bulk_tick(
             continue
         if h > t_end + 1e-12:
             t_i = core.t
-            part = sorted(((max(at, t_i), c) for at, c in got), key=lambda x: x[0])
-            cmds += [(at, c.t + c.valid_for_s, c.u_p, c.u_n) for at, c in part]
+            got.sort(key=lambda x: max(x[0], t_i))
+            cmds += [(max(at, t_i), c.t + c.valid_for_s, c.u_p, c.u_n) for at, c in got]
             act.append(i)
             start.append(len(cmds))
             state.append((h, d, held))
@@ -193,6 +194,7 @@ def _bulk_tick(
             through_core += 1
             for at, c in got:
                 core.submit(c, at)
+            got.clear()
     bulk = 0
     if act:
         limits = np.array([c.limits for c in cores])
@@ -200,16 +202,18 @@ def _bulk_tick(
             fleet, t_end, np.array(act), np.array(start), np.array(state), limits,
             np.array(cmds),
         )  # fmt: skip
-        for i, got, (done, applied, clamped, late, d, last_t) in zip(
+        for i, got, (done, applied, clamped, late, d, last_t, taken) in zip(
             act, items, out.tolist(), strict=True
         ):
             if done:
                 bulk += 1
                 cores[i].commit_commands(int(applied), int(clamped), int(late), d, last_t)
+                del got[: int(taken)]  # the rest waits for the next tick
             else:
                 through_core += 1
                 for at, cmd in got:
                     cores[i].submit(cmd, at)
+                got.clear()
     return bulk, through_core
 
 
@@ -217,7 +221,8 @@ def test_compiled_commands_follow_the_core_bit_for_bit() -> None:
     """Commands applied in one compiled call per tick give the adapter core's samples, states
     and counters exactly: one or a burst of commands per tick (more segments than a flush
     holds), late ones, clamped ones, arrivals before the actuator's clock and after the
-    tick, and a silence that lets the deadline fall due (hold, then the core again)."""
+    tick (they wait for the next, as in the core's pending list), and a silence that lets
+    the deadline fall due (hold, then the core again)."""
     cfgs = [c for c in _configs() if c.integration_dt_s == 2e-4][:2] + [reference_bench()]
     settings = LinkSettings(
         grant_delay_s=0.0, idle_integration_dt_s=1e-3, active_integration_dt_s=2e-4
@@ -243,17 +248,18 @@ def test_compiled_commands_follow_the_core_bit_for_bit() -> None:
     assert compiled_valves(fb).all()
     rng = np.random.default_rng(17)
     pending: list[list[tuple[float, ValveCommand]]] = [[] for _ in cfgs]
-    n_bulk = n_core = 0
+    waiting: list[list[tuple[float, ValveCommand]]] = [[] for _ in cfgs]
+    n_bulk = n_core = n_waited = 0
     for tick in range(1, 1300):
         t_end = tick * 1e-3
-        inbox: list[list[tuple[float, ValveCommand]]] = [[] for _ in cfgs]
         for k in range(len(cfgs)):  # what has arrived by the end of the tick (or just after)
-            inbox[k] = [x for x in pending[k] if x[0] <= t_end + 3e-4]
+            got = [x for x in pending[k] if x[0] <= t_end + 3e-4]
             pending[k] = [x for x in pending[k] if x[0] > t_end + 3e-4]
-        for core, got in zip(ref, inbox, strict=True):
             for at, c in got:
-                core.submit(c, at)
-        b, c = _bulk_tick(bulk, fb, t_end, inbox)
+                ref[k].submit(c, at)
+            n_waited += bool(waiting[k])
+            waiting[k] += got
+        b, c = _bulk_tick(bulk, fb, t_end, waiting)
         n_bulk, n_core = n_bulk + b, n_core + c
         for k, (a, b_) in enumerate(zip(ref, bulk, strict=True)):
             a.advance_to(t_end)
@@ -268,7 +274,7 @@ def test_compiled_commands_follow_the_core_bit_for_bit() -> None:
                     du = 0.4 * math.sin(2 * math.pi * 3 * ev.t) + rng.normal(0.0, 0.05)
                     u_p = 12.0 if rng.random() < 0.02 else cfgs[k].valve_p.u_neutral_v + du
                     valid = 5e-4 if rng.random() < 0.03 else 0.02  # some arrive too late
-                    lat = rng.uniform(-2e-4, 1.6e-3)  # negative: before the plant's clock
+                    lat = rng.uniform(-2e-4, 2.6e-3)  # < 1 ms: before the clock; > 2: after
                     cmd = ValveCommand(ev.t, ev.seq, u_p, cfgs[k].valve_n.u_neutral_v - du, valid)
                     pending[k].append((ev.t + lat, cmd))
     np.testing.assert_array_equal(fa._st, fb._st)
@@ -281,6 +287,7 @@ def test_compiled_commands_follow_the_core_bit_for_bit() -> None:
         ]
         assert a.counters["holds"] >= 1 and a.counters["late"] > 0 and a.counters["clamped"] > 0
     assert n_bulk > 0.9 * 3 * 1200 and n_core >= 3  # mostly compiled; the core after the holds
+    assert n_waited > 100  # commands that arrived after their tick waited for the next
 
 
 def _held_tick(
@@ -362,6 +369,7 @@ def test_compiled_hold_loops_follow_the_core() -> None:
             inbox[1] = [(at, ValveCommand(t_end - 1e-3, tick, u0 + du, u0 + du, valid))]
         for at, c in inbox[1]:
             ref[1].submit(c, at)
+        n_late += bool(inbox[1]) and bulk[1].hold_horizon() > -math.inf
         _bulk_tick(bulk, fb, t_end, inbox)
         ea = []
         for core in ref:
@@ -369,7 +377,6 @@ def test_compiled_hold_loops_follow_the_core() -> None:
             ea.append(list(core.emit_due()))
         eb, h = _held_tick(bulk, fb, t_end)
         n_held += h
-        n_late += bool(inbox[1]) and bulk[1].hold_horizon() > -math.inf
         assert ea == eb, tick
     np.testing.assert_array_equal(fa._st, fb._st)
     np.testing.assert_array_equal(fa.u_p, fb.u_p)
