@@ -40,6 +40,8 @@ class Case:
     ``reason``."""
     reason: str = ""
     onset: float | None = None
+    seeds: tuple[int, ...] = ()
+    """Seeds run in the bounded form too (a reproduction)."""
 
 
 CASES = [
@@ -62,7 +64,8 @@ CASES = [
     Case("duplicates", "5 % of the pressure and position samples delivered twice",
          WireFaults(duplicate=0.05), "ok; duplicates dropped as out of order", True),
     Case("reordering", "5 % of the pressure samples overtaken by the next one",
-         WireFaults(reorder=0.05), "ok; the overtaken ones dropped as out of order", True),
+         WireFaults(reorder=0.05), "ok; the overtaken ones dropped as out of order (or "
+         "processed in order when both are off the trend)", True, seeds=(21,)),
     Case("plant clock jumps +20 ms", "from 0.8 s every t of the adapter reads 20 ms more",
          WireFaults(clock_jumps=[(ONSET, 0.02)]), "ok (one 21 ms step, under max_gap_s)", True),
     Case("plant clock jumps +1 s", "from 0.8 s every t of the adapter reads 1 s more",
@@ -97,8 +100,9 @@ def _judge(case: Case, run: FaultRun) -> None:
 
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_wire_fault(case: Case, reliability: Recorder) -> None:
+    seeds = SEEDS + [s for s in case.seeds if s not in SEEDS]
     runs = [run_faulty(y0=Y0, seed=s, wire=_seeded(case.wire, s), check_id=f"w{s}")
-            for s in SEEDS]
+            for s in seeds]
     worst = max(runs, key=lambda r: r.max_dev_m)
     hb = max(runs, key=lambda r: (r.handback_s(case.onset) or 0.0))
     reliability(

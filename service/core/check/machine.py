@@ -383,11 +383,17 @@ class StandstillCheck:
             self._pending = (s, held)
             self.counters["suspect_samples"] += 1
             return None
+        p = pend[0]
+        if s.t == p.t or s.seq == p.seq:
+            self.counters["dropped_out_of_order"] += 1  # the held one again: a duplicate
+            return None
         self._pending = None  # two in a row: the change is real
-        first = self._step(*pend)
+        # in plant-time order: the held one may have overtaken this one on the wire
+        older, newer = (pend, (s, held)) if p.t < s.t else ((s, held), pend)
+        first = self._step(*older)
         if self.finished:
             return None
-        second = self._step(s, held)
+        second = self._step(*newer)
         if first is not None and second is not None:
             self.command_superseded(first)  # only the newer command goes out
         return second
