@@ -157,6 +157,8 @@ class Cluster:
         Extra TOML text per section for every instance, e.g. ``{"engine": "max_active = 2"}``.
     http_instance : str, optional
         The instance that also runs its REST process (its port is :attr:`http_port`).
+    router_args : sequence of str
+        More arguments of every router (``--cfg KEY:VALUE``).
     """
 
     def __init__(
@@ -168,6 +170,7 @@ class Cluster:
         seed: int = 1,
         settings: Mapping[str, str] | None = None,
         http_instance: str | None = None,
+        router_args: Sequence[str] = (),
     ) -> None:
         if routers < 1 or instances < 1:
             raise ValueError("a cluster needs a router and an instance")
@@ -182,6 +185,7 @@ class Cluster:
             args = [py, "-m", "service.router", "-l", _ep(port), "--no-multicast-scouting"]
             if i > 0:
                 args += ["-e", _ep(self.router_ports[0])]
+            args += list(router_args)
             self.routers.append(Proc(f"r{i + 1}", args, tmp / f"r{i + 1}.log"))
         (tmp / "plant.toml").write_text(self.toml)
         self.plant = Proc(

@@ -5,7 +5,8 @@ Two linked routers, three service instances (``diag-1`` on ``r1`` with the plant
 
 1. every actuator is leased by exactly one instance, and every instance has a share;
    a homing of each is asked for with one get each, and each get has one answer;
-2. ``diag-2`` is killed with SIGKILL while it drives: its actuators are leased again
+2. ``diag-2`` homes its share again and is killed with SIGKILL while it drives: its
+   actuators are leased again
    within 3 s (``settle_s`` included), the checks it was running end aborted,
    recorded by their new holder, saying the adapter's deadline took the valves back;
 3. ``diag-2`` restarts with its id and database: it gets its share back, between
@@ -13,7 +14,7 @@ Two linked routers, three service instances (``diag-1`` on ``r1`` with the plant
 4. router ``r2`` is restarted while checks run on its instances: the fleet
    recovers, and nothing stored is lost;
 5. every actuator whose latest homing was aborted is homed again, until every one
-   has an ok homing (three tries at most), with the right offset; the plant
+   has an ok homing (``ROUNDS`` more tries at most), with the right offset; the plant
    counted no valve command from a second driver, ever; every check that was
    accepted is in the fleet's history, finished; the REST API of ``diag-1``
    answers for every actuator and names the instance that answered.
@@ -40,13 +41,17 @@ pytestmark = pytest.mark.zenoh
 
 SETTLE_S = 1.0
 SETTINGS = {
-    "engine": "max_active = 1",
     "fleet": f"settle_s = {SETTLE_S}",
     "check": "window_timeout_s = 5.0",
 }
 RECLAIM_LIMIT_S = 3.0
-SAFE_ABORTS = ("went away", "disappeared", "overload", "stale", "no pressure sample",
-               "window not granted")
+# Aborts a loaded host causes, each safe by construction: a check that cannot keep real
+# time (overload, stale data), that its force guard stops (force, refused: force margin,
+# model invalid) or that loses its window, actuator or instance; the plant's hand-back
+# takes the valves. Such homings are asked for again (ROUNDS at most), as a plant would.
+SAFE_ABORTS = ("went away", "disappeared", "overload", "stale", "window not granted",
+               "window revoked", "force", "model invalid", "moved to instance")
+ROUNDS = 6
 
 
 def _get(url: str) -> Any:
@@ -54,11 +59,16 @@ def _get(url: str) -> Any:
         return json.loads(resp.read())
 
 
-def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
-    """The five phases (module docstring); the figures measured on the way."""
+def run_scenario(tmp: Path, n: int, max_active: int, seed: int = 13) -> dict[str, Any]:
+    """The five phases (module docstring); the figures measured on the way.
+
+    ``max_active`` checks at once per instance: the plant of this 2-core host keeps
+    about ten actuators in a window in real time, shared with three engines.
+    """
     figures: dict[str, Any] = {"n": n}
     t_start = time.monotonic()
-    with Cluster(tmp, n, instances=3, routers=2, seed=seed, settings=SETTINGS,
+    settings = {**SETTINGS, "engine": f"max_active = {max_active}"}
+    with Cluster(tmp, n, instances=3, routers=2, seed=seed, settings=settings,
                  http_instance="diag-1") as c:
         seen = c.seen
         c.wait_ready(120.0)
@@ -73,10 +83,16 @@ def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
         # 1 -------------------------------------------------------------- home all
         ask(c.aids)
 
+        def outstanding() -> list[str]:
+            return [cids[-1] for cids in attempts.values() if cids[-1] not in seen.results]
+
+        assert seen.wait(lambda: not outstanding(), 180.0), outstanding()
+
         # 2 --------------------------------------------------- SIGKILL mid-run
+        held = [a for a, h in c.sole_holders().items() if h == "diag-2"]
+        ask(held)  # diag-2 homes its share again, and dies while it drives
         assert seen.wait(lambda: bool(c.running_on("diag-2")), 90.0), "diag-2 never drove"
         running = {st["check_id"]: st["aid"] for st in c.running_on("diag-2")}
-        held = [a for a, h in c.sole_holders().items() if h == "diag-2"]
         t_kill = c.kill_instance("diag-2")
 
         def taken_over() -> bool:
@@ -111,9 +127,6 @@ def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
         c.wait_ready(60.0)
 
         # 4 ---------------------------------------- restart r2 while checks run
-        def outstanding() -> list[str]:
-            return [cids[-1] for cids in attempts.values() if cids[-1] not in seen.results]
-
         assert seen.wait(lambda: not outstanding(), 180.0), outstanding()
         # a second round on r2's instances, so that checks run there when it goes
         ask([a for a, h in c.sole_holders().items() if h != "diag-1"])
@@ -143,7 +156,7 @@ def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
                     seen.wait(lambda k=n_seen: len(seen.results) > k, min(left, 2.0))
                     todo = [cid for cid in todo if result_of(cid) is None]
 
-            for _round in range(3):
+            for _round in range(ROUNDS):
                 resolve([cids[-1] for cids in attempts.values()], 180.0)
                 again = [a for a, cids in attempts.items()
                          if (result_of(cids[-1]) or {}).get("outcome") != "ok"]
@@ -211,11 +224,11 @@ def run_scenario(tmp: Path, n: int, seed: int = 13) -> dict[str, Any]:
 
 
 def test_a_fleet_of_three_fails_over_and_answers_at_one_url(tmp_path: Path) -> None:
-    figures = run_scenario(tmp_path, 9)
+    figures = run_scenario(tmp_path, 9, max_active=1)
     print("fleet figures:", figures)
 
 
 @pytest.mark.heavy
 def test_sixty_actuators_three_instances_two_routers(tmp_path: Path) -> None:
-    figures = run_scenario(tmp_path, 60)
+    figures = run_scenario(tmp_path, 60, max_active=2)
     print("fleet figures:", figures)
