@@ -380,6 +380,13 @@ class FleetPort:
             return None
         return [PlannedCheck(**p) for b in plans for p in b]
 
+    def call(self, op: str, args: Mapping[str, Any] | None = None, cached: bool = False) -> Any:
+        """One API operation (:meth:`RemotePort.call`): of the instance that answers for
+        ``args["aid"]`` when there is one, else of the local instance."""
+        aid = (args or {}).get("aid")
+        target = self._owner_port(aid) if isinstance(aid, str) else self.local
+        return target.call(op, args, cached=cached)
+
     def subscribe_events(self, on_event: Callable[[PortEvent], None]) -> Unsubscribe:
         """``diag/*/health``, ``/state`` and ``/result``: the whole fleet publishes there."""
         return self.local.subscribe_events(on_event)

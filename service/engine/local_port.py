@@ -170,6 +170,10 @@ class LocalPort:
             reasons.append("the service is not started")
         h = self._history()
         details: dict[str, Any] = {"instance": self.instance}
+        own = self.svc.ownership
+        if own is not None:  # its fleet: who is there, how many actuators it drives
+            details["members"] = own.members()
+            details["leases"] = len(own.leases())
         if h is not None:
             reasons += h.problems()
             details["unrecorded"] = h.counts()[1]

@@ -295,6 +295,8 @@ class Ownership:
         A lease is used only after this long with no other holder.
     api_timeout_s : float
         Timeout of the queries to other instances' APIs.
+    health_policy : HealthPolicy, optional
+        The health after a failover record (the lifecycle's policy).
     clock : callable
         Monotonic clock.
     """
@@ -343,7 +345,7 @@ class Ownership:
         self._closing = False
         self._unsub: list[Callable[[], None]] = []
         self.failovers: list[CheckResult] = []
-        """Checks of vanished instances this one recorded as aborted."""
+        """Checks of vanished instances this one recorded as aborted (the latest 256)."""
         self.adopted: list[str] = []
         """Queued checks of vanished instances taken over here (their ids)."""
         self.adopted_out: list[str] = []
@@ -824,6 +826,7 @@ class Ownership:
             )
             return
         self.adopted_out.append(rec.check_id)
+        del self.adopted_out[:-256]
         log.info("queued check %s on %s handed over to %s", rec.check_id, rec.aid, winner)
 
     def _took_over(self, aid: str) -> None:
@@ -839,6 +842,7 @@ class Ownership:
             try:
                 self.lifecycle.request(aid, el.kind, source="failover", check_id=el.check_id)
                 self.adopted.append(el.check_id)
+                del self.adopted[:-256]
                 log.warning("instance %s went away; its queued check %s on %s runs here",
                             el.instance, el.check_id, aid)
             except CheckRefused as exc:
@@ -866,6 +870,7 @@ class Ownership:
             restore={"kind": "adapter_deadline", "completed": True, "recorded_by": self.instance},
         )
         self.failovers.append(result)
+        del self.failovers[:-256]
         log.warning("check %s on %s was running on vanished instance %s: recorded as aborted",
                     el.check_id, aid, el.instance)
         self.bus.publish(CheckFinished(result, {}))
