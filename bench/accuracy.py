@@ -1,392 +1,757 @@
-"""Monte-Carlo accuracy study on the simulated plant.
+"""Monte-Carlo study on plants the service has never seen: intervals, decisions, leaks.
 
-Two studies, on seeded random draws:
+Every plant is drawn by :func:`plant_adapter.sim.mismatch.draw_plant` from a cylinder
+family and described as an integrator would (tables from other valve instances, dead
+volumes off by up to 10 %, sensors, temperatures and heat exchange unknown). Families
+``reference`` (100/28/50 mm) and ``c63`` (63/20/80 mm) are the ones the settings were
+chosen on; ``c80`` (80/25/100 mm) is held out of every tuning.
 
-* **nominal:** positions uniform over ±22 mm at nominal conditions (fresh noise per
-  check). The paper's eq. 50 and eq. 58 (tuned settings), an EKF baseline
-  (``service.core.ekf``, same control and excitation as the project's) and the project's
-  pycnometer each run on the same plant draw: same position, same seed.
-* **sweep:** the error sources of SCENARIO.md drawn at random per check, for the project's
-  estimator:
-  - pressure noise ×0.3–×3;
-  - static sensor offsets ±500 Pa;
-  - valve gain ±3 % per valve;
-  - dead-volume error ±2 cm³ per side;
-  - supply and wall temperature 283–313 K;
-  - sample rate 500 Hz–2 kHz;
-  - 0–5 % lost samples.
+Studies, on seeded draws (``--seed``):
 
-For every check it reports:
+* **conditions** — uncalibrated checks at positions uniform over ±95 % of the stroke, one
+  row per condition (all error sources; each source alone; 500 Hz, 2 kHz, 5 % lost
+  samples; a 2 l/min leak; the exact description, the named case): error, 95 % interval,
+  coverage, and the worst ``|error|/u95`` of an ok check;
+* **self-calibration** — per plant, the service's commissioning plan
+  (:mod:`service.core.commissioning`: four checks, the end stops for an encoder), the
+  service's own fit, then checks elsewhere: calibrated errors and coverage;
+* **decisions** — on each self-calibrated plant with an absolute sensor: healthy sensors
+  (false FAULT) and sensors biased by 0.5, 1 and 2 mm (missed FAULT); leaks of 1, 2 and
+  5 l/min (at the check's 2 bar) in one chamber (detected) and none (false alarm);
+  the same decisions uncalibrated, for comparison;
+* **validity** — plants the model does not describe (a 20 l/min leak, a gas 40 K off the
+  wall, a piston creeping at 1 mm/s with the motion guard off): ok, fault or model invalid.
 
-- the time from the first valve command until ŷ stays within ±0.25 mm of the plant's
-  true position;
-- the final error;
-- max |F − F0|;
-- the piston's true displacement;
-- whether the reported 95 % interval covers the truth.
+It prints the tables, writes ``bench/out/accuracy.json`` and PNG figures, and says for
+each requirement of issue 12 whether it was met, with the measured figure.
 
-It prints a table, writes ``bench/out/accuracy.json`` and PNG plots of the error against
-the position and against each error source.
-
-    python -m bench.accuracy [--nominal 140] [--sweep 200] [--calibrated 50] [--workers 2]
+    python -m bench.accuracy --quick      # ≈ 1–2 min on 2 cores
+    python -m bench.accuracy              # the full study (≥ 500 checks), a few minutes
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-BAND = 0.25e-3
-TARGETS = {"time_s": 0.8, "p95_m": 0.10e-3, "force_n": 50.0, "disp_m": 5e-6, "coverage": 0.93}
+FAMILIES = ("reference", "c63", "c80")
+HELD_OUT = "c80"
+BIASES_M = (0.5e-3, 1.0e-3, 2.0e-3)
+LEAKS_L_MIN = (1.0, 2.0, 5.0)
+CONDITIONS = (
+    "all sources",
+    "valves only",
+    "dead volumes only",
+    "sensors only",
+    "thermal only",
+    "500 Hz",
+    "2 kHz",
+    "5 % lost samples",
+    "leak 2 l/min",
+    "exact description",
+)
+MUSTS = {
+    "coverage_uncalibrated": 0.95,
+    "coverage_calibrated": 0.95,
+    "p95_calibrated_m": 0.10e-3,
+    "false_fault": 0.01,
+    "missed_1mm": 0.05,
+    "leak2_detected": 0.95,
+    "leak_false_alarm": 0.01,
+    "worst_ok_ratio": 2.0,
+}
 
 
-def _one(job: dict[str, Any]) -> dict[str, Any]:
-    from plant_adapter.sim.characterise import describe
-    from plant_adapter.sim.config import reference_bench
+# --------------------------------------------------------------------------- plants
+def _mismatch(condition: str) -> tuple[Any, dict[str, Any]]:
+    """The Mismatch and plant changes of a condition."""
+    from plant_adapter.sim.mismatch import DEFAULT_MISMATCH, Mismatch, ValveType
+
+    m = DEFAULT_MISMATCH
+    quiet = Mismatch(
+        dead_volume_tolerance_rel=0.0,
+        sensor_offset_pa=0.0,
+        sensor_span_rel=0.0,
+        sensor_drift_pa_s=0.0,
+        noise_pa=(300.0, 300.0),
+        supply_temperature_k=(293.15, 293.15),
+        wall_temperature_k=(293.15, 293.15),
+        gas_start_k=0.0,
+        heat_transfer_w_m2k=(20.0, 20.0),
+    )
+    valves_off = ValveType(
+        gain_spread=0.0,
+        edge_spread=0.0,
+        null_offset_spread_v=0.0,
+        hysteresis_max_v=0.0,
+        neutral_gain_spread=0.0,
+        leakage_spread=0.0,
+    )
+    changes: dict[str, Any] = {}
+    if condition == "valves only":
+        return dataclasses.replace(quiet), {"valve_type": ValveType()}
+    if condition == "dead volumes only":
+        return dataclasses.replace(quiet, dead_volume_tolerance_rel=0.10), {
+            "valve_type": valves_off
+        }
+    if condition == "sensors only":
+        return dataclasses.replace(
+            quiet,
+            sensor_offset_pa=m.sensor_offset_pa,
+            sensor_span_rel=m.sensor_span_rel,
+            sensor_drift_pa_s=m.sensor_drift_pa_s,
+            noise_pa=m.noise_pa,
+        ), {"valve_type": valves_off}
+    if condition == "thermal only":
+        return dataclasses.replace(
+            quiet,
+            supply_temperature_k=m.supply_temperature_k,
+            wall_temperature_k=m.wall_temperature_k,
+            gas_start_k=m.gas_start_k,
+            heat_transfer_w_m2k=m.heat_transfer_w_m2k,
+        ), {"valve_type": valves_off}
+    if condition == "500 Hz":
+        changes["sample_rate_hz"] = 500.0
+    elif condition == "2 kHz":
+        changes["sample_rate_hz"] = 2000.0
+    return m, changes
+
+
+def _draw(family: str, seed: int, condition: str = "all sources", **changes: Any) -> Any:
+    """A mismatched plant (``MismatchedPlant``) of ``family`` under ``condition``."""
+    from plant_adapter.sim.config import LeakConfig
+    from plant_adapter.sim.mismatch import FAMILIES as FAM
+    from plant_adapter.sim.mismatch import draw_plant
+
+    mm, extra = _mismatch(condition)
+    fam = FAM[family]
+    vt = extra.pop("valve_type", None)
+    if vt is not None:
+        fam = dataclasses.replace(fam, valve_type=vt)
+    leaks = changes.pop("leaks", None)
+    return draw_plant(fam, seed, mm, leaks=leaks or LeakConfig(), **extra, **changes)
+
+
+def _link(mp: Any, y0: float, seed: int, lost: float = 0.0) -> Any:
     from plant_adapter.sim.inprocess import LinkSettings, SimLink
-    from service.core.presets import preset
+
+    return SimLink(
+        mp.config,
+        y0=y0,
+        seed=seed,
+        description=mp.description,
+        settings=LinkSettings(
+            lost_sample_fraction=lost, active_integration_dt_s=2e-4, idle_integration_dt_s=1e-3
+        ),
+    )
+
+
+def _run(
+    mp: Any,
+    y0: float,
+    seed: int,
+    config: Any,
+    params: Any = None,
+    lost: float = 0.0,
+    disturbance: Callable[[Any], None] | None = None,
+) -> dict[str, Any]:
+    """One check; its result object, the truth and the wall time."""
+    from datetime import UTC, datetime
+
+    from service.core.results import CheckResult
     from service.runner import run_check
 
-    nominal = reference_bench(sample_rate_hz=job.get("sample_rate_hz", 1000.0))
-    cfg = nominal.with_changes(**job["plant"]) if job["plant"] else nominal
-    link = SimLink(
-        cfg,
-        y0=job["y0"],
-        seed=job["seed"],
-        settings=LinkSettings(
-            lost_sample_fraction=job.get("lost", 0.0),
-            active_integration_dt_s=job.get("substep_s"),
-            idle_integration_dt_s=1e-3 if job.get("substep_s") else None,
-        ),
-        description=describe(cfg, nominal=nominal),
-    )
-    config = preset(job["preset"], job["form"])
-    params = None
+    link = _link(mp, y0, seed, lost)
+    if disturbance is not None:
+        link._disturbance = disturbance  # noqa: SLF001 - the bench pushes the piston
+    kind = "homing" if mp.config.sensors.position_kind == "incremental" else "self_check"
     t0 = time.perf_counter()
-    cal_info: dict[str, Any] = {}
-    if job.get("calibrate"):
-        from service.core.calibration import CalibrationPoint, apply_calibration, calibrate
-        from service.core.params import actuator_from_description
-
-        enc_cfg = cfg.with_changes(
-            sensors__position_kind="incremental", sensors__incremental_offset_m=0.0031
-        )
-        pts = []
-        for k, yc in enumerate((-0.019, 0.001, 0.019)):
-            cl = SimLink(
-                enc_cfg,
-                y0=yc,
-                seed=job["seed"] + 17 + k,
-                description=describe(enc_cfg, nominal=nominal),
-            )
-            r = run_check(cl, config, "homing", "cal")
-            if r.y_hat_m is None or r.uncertainty_m is None or r.sensor_value_m is None:
-                continue
-            pts.append(CalibrationPoint(r.y_hat_m, r.uncertainty_m, r.sensor_value_m))
-        base_params = actuator_from_description(describe(cfg, nominal=nominal))
-        cal = calibrate(pts, base_params.cylinder)
-        params, config = apply_calibration(base_params, config, cal)
-        cal_info = {
-            "cal_ratio_error": cal.ratio_error,
-            "cal_sigma_ratio": cal.sigma_ratio,
-            "cal_dead_volume_m3": cal.dead_volume_error_m3,
-        }
-    truth: list[float] = []
-    rep = run_check(
-        link,
-        config,
-        "self_check",
-        "mc",
-        params=params,
-        on_step=lambda c: truth.append(link.true_y),
-    )
-    wall = time.perf_counter() - t0
-    tr = rep.trace
-    keep = np.asarray(tr["phase"]) <= 2  # baseline, pressurise, excite: until ŷ is final
-    t = np.asarray(tr["t"])[keep]
-    y_hat = np.asarray(tr["y_hat"])[keep]
-    y = np.asarray(truth[: len(tr["t"])])[keep]
-    first_cmd = t[0] + 0.1  # the baseline holds for 0.1 s, then the first flow command
-    err_t = np.abs(y_hat - y)
-    out = np.nonzero(err_t > BAND)[0]
-    if rep.y_hat_m is None:
-        conv = None
-    elif out.size == 0:
-        conv = 0.0
-    elif out[-1] == len(t) - 1:
-        conv = None
-    else:
-        conv = float(t[out[-1] + 1] - first_cmd)
-    err = (
-        None if rep.y_hat_m is None or rep.outcome.value == "aborted" else rep.y_hat_m - link.true_y
-    )
-    covered = None
-    if err is not None and rep.uncertainty_m is not None:
-        covered = abs(err) <= rep.uncertainty_m
+    rep = run_check(link, config, kind, f"b{seed}", params=params)
+    now = datetime.now(UTC)
+    res = CheckResult.from_report(
+        rep, now, now, calibrated=bool(config.estimator == "pycnometer"
+                                       and config.pycnometer.calibrated),
+    ).to_json()  # fmt: skip
+    err = None if res["y_hat_m"] is None else res["y_hat_m"] - link.true_y
     return {
-        **{k: v for k, v in job.items() if k != "plant"},
-        **{f"p_{k}": v for k, v in job["plant"].items()},
-        "outcome": rep.outcome.value,
-        "reason": rep.reason,
-        "error_m": err,
-        "u95_m": rep.uncertainty_m,
-        "covered": covered,
-        "time_s": conv,
-        "max_abs_force_n": rep.max_abs_force_n,
-        "displacement_m": float(np.max(np.abs(y - job["y0"]))) if y.size else 0.0,
-        "wall_s": wall,
-        **cal_info,
+        "result": res,
+        "true_y": link.true_y,
+        "y0": y0,
+        "error_m": err if res["outcome"] != "aborted" else None,
+        "wall_s": time.perf_counter() - t0,
         "sim_s": rep.duration_s,
+        "max_abs_force_n": rep.max_abs_force_n,
     }
 
 
-def _jobs(n_nom: int, n_sweep: int, seed: int, n_cal: int = 0) -> list[dict[str, Any]]:
-    rng = np.random.default_rng(seed)
-    jobs: list[dict[str, Any]] = []
-    for _i in range(n_nom):
-        y0 = float(rng.uniform(-0.022, 0.022))
-        s = int(rng.integers(1 << 30))
-        for name, form in (
-            ("tuned", "eq50"),
-            ("tuned", "eq58"),
-            ("ekf", "eq58"),
-            ("project", "eq58"),
-        ):
-            est = name if name in ("project", "ekf") else form
-            jobs.append(
-                {
-                    "study": "nominal",
-                    "estimator": est,
-                    "preset": name,
-                    "form": form,
-                    "y0": y0,
-                    "seed": s,
-                    "plant": {},
-                }
+def _row(r: dict[str, Any], **tags: Any) -> dict[str, Any]:
+    res = r["result"]
+    u = res.get("uncertainty_m")
+    err = r["error_m"]
+    b = res.get("budget") or {}
+    return {
+        **tags,
+        "y0_m": r["y0"],
+        "outcome": res["outcome"],
+        "reason": res.get("reason", ""),
+        "reason_code": res.get("reason_code"),
+        "error_m": err,
+        "u95_m": u,
+        "covered": None if err is None or u is None else abs(err) <= u,
+        "ratio": None if err is None or not u else abs(err) / u,
+        "residual_m": res.get("residual_m"),
+        "leak_p_l_min": res.get("leak_p_l_min"),
+        "leak_n_l_min": res.get("leak_n_l_min"),
+        "leak_p_u95_l_min": res.get("leak_p_u95_l_min"),
+        "leak_n_u95_l_min": res.get("leak_n_u95_l_min"),
+        "leaking": res.get("leaking", False),
+        "leaking_chambers": res.get("leaking_chambers", ""),
+        "calibrated": res.get("calibrated", False),
+        "budget": {k: v for k, v in b.items() if k.endswith("_m")},
+        "validity": res.get("validity") or {},
+        "wall_s": r["wall_s"],
+        "sim_s": r["sim_s"],
+        "max_abs_force_n": r["max_abs_force_n"],
+    }
+
+
+# --------------------------------------------------------------------------- jobs
+def _condition_job(job: dict[str, Any]) -> list[dict[str, Any]]:
+    """Uncalibrated checks on one plant under one condition."""
+    from plant_adapter.sim.config import LeakConfig
+    from service.core.presets import project_config
+
+    cond = job["condition"]
+    rng = np.random.default_rng(job["seed"])
+    changes: dict[str, Any] = {"sensors__position_kind": "absolute"}
+    if cond == "leak 2 l/min":
+        side = "p" if rng.random() < 0.5 else "n"
+        changes["leaks"] = LeakConfig(**{f"fitting_{side}_l_min": 2.0})
+    mp = _draw(job["family"], int(rng.integers(1 << 30)), cond, **changes)
+    if cond == "exact description":  # the named case: the description is the truth
+        from plant_adapter.sim.characterise import describe
+
+        cfg = mp.config.nominal()  # valves that are their type, whose tables are exact
+        mp = dataclasses.replace(mp, config=cfg, description=describe(cfg))
+    lost = 0.05 if cond == "5 % lost samples" else 0.0
+    h = mp.config.cylinder.half_stroke_m
+    rows = []
+    for k in range(job["checks"]):
+        y0 = float(rng.uniform(-0.95 * h, 0.95 * h))
+        r = _run(mp, y0, int(rng.integers(1 << 30)), project_config(), lost=lost)
+        rows.append(_row(r, study="conditions", family=job["family"], condition=cond, check=k))
+    return rows
+
+
+def _commission(
+    mp: Any, rng: np.random.Generator, params: Any, config: Any
+) -> tuple[Any, list[dict[str, Any]], str]:
+    """The service's commissioning on this plant: its plan's four points (a check that
+    aborts is run again a little further in), its fit and its acceptance."""
+    from service.core.commissioning import acceptable, fit, point_from_result, targets
+
+    h = mp.config.cylinder.half_stroke_m
+    kind = mp.config.sensors.position_kind
+    rows: list[dict[str, Any]] = []
+    points = []
+    for t in targets(kind):
+        for attempt in range(3):
+            if t.end_stop:
+                y0 = t.end_stop * h
+            else:
+                lo, hi = t.lo, t.hi
+                shrink = 0.15 * attempt * (hi - lo)
+                y0 = float(rng.uniform(lo + shrink, hi - shrink)) * h if hi > lo else lo * h
+            r = _run(mp, y0, int(rng.integers(1 << 30)), config, params=params)
+            rows.append(_row(r, study="commissioning", target=t.name, attempt=attempt))
+            p = point_from_result(r["result"], end_stop=t.end_stop)
+            if p is not None:
+                points.append(p)
+                break
+    if len(points) < 2:
+        return None, rows, "too few usable checks"
+    try:
+        cal = fit(params, points)
+    except Exception as exc:  # noqa: BLE001 - a refusal is a result here
+        return None, rows, f"fit refused: {exc}"
+    ok, why = acceptable(cal, params, points)
+    return (cal if ok else None), rows, why
+
+
+def _plant_job(job: dict[str, Any]) -> list[dict[str, Any]]:
+    """Commission one plant, then test it: calibrated accuracy, decisions, leaks."""
+    from plant_adapter.sim.config import LeakConfig
+    from service.core.calibration import apply_calibration
+    from service.core.params import actuator_from_description
+    from service.core.presets import project_config
+
+    rng = np.random.default_rng(job["seed"])
+    kind = job["sensor"]
+    plant_seed = int(rng.integers(1 << 30))
+    offset = float(rng.uniform(-0.02, 0.02)) if kind == "incremental" else 0.0
+    base = {"sensors__position_kind": kind, "sensors__incremental_offset_m": offset}
+    mp = _draw(job["family"], plant_seed, **base)
+    params = actuator_from_description(mp.description)
+    config = project_config()
+    cal, rows, why = _commission(mp, rng, params, config)
+    tags = {"family": job["family"], "plant": job["seed"], "sensor": kind}
+    for r in rows:
+        r.update(tags)
+    rows.append({"study": "calibration", **tags, "accepted": cal is not None, "why": why,
+                 **({"ratio_error": cal.ratio_error, "sigma_ratio": cal.sigma_ratio,
+                     "end_stops": cal.end_stops} if cal is not None else {})})  # fmt: skip
+    h = mp.config.cylinder.half_stroke_m
+    cases: list[tuple[str, float, dict[str, Any]]] = [("healthy", 0.0, {})] * job["healthy"]
+    if kind == "absolute":
+        for b in BIASES_M:
+            cases.append((f"bias {b * 1e3:g} mm", b, {}))
+        for q in LEAKS_L_MIN:
+            side = "p" if rng.random() < 0.5 else "n"
+            cases.append((f"leak {q:g} l/min", 0.0, {"leak": (side, q)}))
+    for name, bias, extra in cases:
+        y0 = float(rng.uniform(-0.95 * h, 0.95 * h))
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        changes = dict(base)
+        changes["sensors__absolute_bias_m"] = sign * bias
+        leak = extra.get("leak")
+        if leak is not None:
+            changes["leaks"] = LeakConfig(**{f"fitting_{leak[0]}_l_min": leak[1]})
+        tp = _draw(job["family"], plant_seed, **changes)  # the same plant, changed
+        tp = dataclasses.replace(tp, description=mp.description)
+        seed = int(rng.integers(1 << 30))
+        for calibrated in (False, True):
+            if calibrated and cal is None:
+                continue
+            p, c = apply_calibration(params, config, cal) if calibrated else (params, config)
+            r = _run(tp, y0, seed, c, params=p)
+            rows.append(
+                _row(
+                    r,
+                    study="decisions",
+                    case=name,
+                    bias_m=sign * bias,
+                    leak_side=leak[0] if leak else None,
+                    leak_l_min=leak[1] if leak else 0.0,
+                    **tags,
+                )
             )
-    for _i in range(n_sweep):
-        y0 = float(rng.uniform(-0.022, 0.022))
-        temp = float(rng.uniform(283.0, 313.0))
-        plant = {
-            "sensors__pressure_noise_sigma_pa": 300.0
-            * float(np.exp(rng.uniform(np.log(0.3), np.log(3.0)))),
-            "sensors__offset_p_pa": float(rng.uniform(-500, 500)),
-            "sensors__offset_n_pa": float(rng.uniform(-500, 500)),
-            "valve_p__gain_error": float(rng.uniform(-0.03, 0.03)),
-            "valve_n__gain_error": float(rng.uniform(-0.03, 0.03)),
-            "cylinder__dead_volume_p_m3": 2e-5 + float(rng.uniform(-2e-6, 2e-6)),
-            "cylinder__dead_volume_n_m3": 2e-5 + float(rng.uniform(-2e-6, 2e-6)),
-            "gas__supply_temperature_k": temp,
-            "gas__wall_temperature_k": temp,
-        }
-        jobs.append(
-            {
-                "study": "sweep",
-                "estimator": "project",
-                "preset": "project",
-                "form": "eq58",
-                "y0": y0,
-                "seed": int(rng.integers(1 << 30)),
-                "plant": plant,
-                "sample_rate_hz": float(rng.choice([500.0, 1000.0, 2000.0])),
-                "lost": float(rng.uniform(0.0, 0.05)),
-            }
+    return rows
+
+
+def _validity_job(job: dict[str, Any]) -> list[dict[str, Any]]:
+    """Plants outside the model: does the check say so?"""
+    from plant_adapter.sim.config import LeakConfig
+    from service.core.presets import project_config
+
+    rng = np.random.default_rng(job["seed"])
+    case = job["case"]
+    changes: dict[str, Any] = {"sensors__position_kind": "absolute"}
+    if case == "leak 20 l/min":
+        changes["leaks"] = LeakConfig(fitting_p_l_min=20.0)
+    mp = _draw(job["family"], int(rng.integers(1 << 30)), **changes)
+    config = project_config()
+    disturbance = None
+    if case == "gas 40 K off the wall":
+        mp = dataclasses.replace(
+            mp,
+            config=mp.config.with_changes(
+                gas__initial_temperature_k=mp.config.gas.wall_temperature_k + 40.0
+            ),
         )
-    for _i in range(n_cal):
-        y0 = float(rng.uniform(-0.022, 0.022))
-        sgn = float(rng.choice([-1.0, 1.0]))
-        plant = {"valve_p__gain_error": 0.03 * sgn, "valve_n__gain_error": -0.03 * sgn}
-        s = int(rng.integers(1 << 30))
-        for calib in (False, True):
-            jobs.append(
-                {
-                    "study": "valve ±3 %",
-                    "estimator": "project",
-                    "preset": "project",
-                    "form": "eq58",
-                    "y0": y0,
-                    "seed": s,
-                    "plant": plant,
-                    "calibrate": calib,
-                }
-            )
+    if case == "piston creeping":
+        config = config.with_(guards=dataclasses.replace(config.guards, motion_threshold_m=1.0))
+
+        def disturbance(link: Any) -> None:
+            # the true piston creeps at 1 mm/s; the chambers' gas compressed or expanded
+            # with it (p·V^γ kept over each step)
+            plant = link.plant
+            st, k = plant._ss, plant._k  # noqa: SLF001 - the bench moves the true piston
+            dy = 1e-3 / link.config.sample_rate_hz
+            vp, vn = k.v_p0 + k.area * st.y, k.v_n0 - k.area * st.y
+            st.y = min(max(st.y + dy, -k.half_stroke), k.half_stroke)
+            vp1, vn1 = k.v_p0 + k.area * st.y, k.v_n0 - k.area * st.y
+            st.p_p *= (vp / vp1) ** k.gamma
+            st.p_n *= (vn / vn1) ** k.gamma
+
+    h = mp.config.cylinder.half_stroke_m
+    y0 = float(rng.uniform(-0.7 * h, 0.7 * h))
+    r = _run(mp, y0, int(rng.integers(1 << 30)), config, disturbance=disturbance)
+    return [_row(r, study="validity", case=case, family=job["family"])]
+
+
+def _dispatch(job: dict[str, Any]) -> list[dict[str, Any]]:
+    kind = job["job"]
+    if kind == "condition":
+        return _condition_job(job)
+    if kind == "plant":
+        return _plant_job(job)
+    return _validity_job(job)
+
+
+def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
+    rng = np.random.default_rng(args.seed)
+    jobs: list[dict[str, Any]] = []
+    q = args.quick
+    per_plant = 1 if q else 2
+    for fam in FAMILIES:
+        for cond in CONDITIONS:
+            n_plants = (3 if q else 8) if cond != "all sources" else (12 if q else 30)
+            for _ in range(n_plants):
+                jobs.append({"job": "condition", "family": fam, "condition": cond,
+                             "seed": int(rng.integers(1 << 30)), "checks": per_plant})  # fmt: skip
+        for _ in range(3 if q else 12):
+            jobs.append({"job": "plant", "family": fam, "sensor": "absolute",
+                         "seed": int(rng.integers(1 << 30)), "healthy": 2 if q else 4})  # fmt: skip
+        for _ in range(1 if q else 3):
+            jobs.append({"job": "plant", "family": fam, "sensor": "incremental",
+                         "seed": int(rng.integers(1 << 30)), "healthy": 3 if q else 5})  # fmt: skip
+        for case in ("leak 20 l/min", "gas 40 K off the wall", "piston creeping"):
+            for _ in range(1 if q else 3):
+                jobs.append({"job": "validity", "family": fam, "case": case,
+                             "seed": int(rng.integers(1 << 30))})  # fmt: skip
     return jobs
 
 
 def _cost(job: dict[str, Any]) -> float:
-    """Relative wall time of a job, for scheduling."""
-    if job.get("calibrate"):
-        return 4.0
-    return 1.6 if job["preset"] == "tuned" else 1.0
+    if job["job"] == "plant":
+        return 8.0 + job["healthy"] + (12 if job["sensor"] == "absolute" else 0)
+    if job["job"] == "condition":
+        return float(job["checks"])
+    return 1.0
 
 
-def _stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    ok = [r for r in rows if r["error_m"] is not None]
-    e = np.abs(np.array([r["error_m"] for r in ok])) if ok else np.array([np.nan])
-    times = [r["time_s"] for r in ok]
-    tt = np.array([x if x is not None else np.inf for x in times]) if times else np.array([np.inf])
-    cov = [r["covered"] for r in ok if r["covered"] is not None]
+# --------------------------------------------------------------------------- statistics
+def _pct(x: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(x), q)) if len(x) else math.nan
+
+
+def _acc(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Accuracy and interval figures of a group of checks."""
+    done = [r for r in rows if r["error_m"] is not None and r["u95_m"] is not None]
+    e = [abs(r["error_m"]) for r in done]
+    cov = [bool(r["covered"]) for r in done]
+    ok = [r for r in done if r["outcome"] == "ok"]
     return {
         "n": len(rows),
-        "completed": len(ok),
+        "completed": len(done),
         "aborted": sum(r["outcome"] == "aborted" for r in rows),
-        "time_median_s": float(np.median(tt)),
-        "time_p95_s": float(np.percentile(tt, 95)),
-        "err_median_m": float(np.median(e)),
-        "err_p95_m": float(np.percentile(e, 95)),
-        "err_max_m": float(np.max(e)),
-        "max_force_n": float(max(r["max_abs_force_n"] for r in rows)),
-        "max_disp_m": float(max(r["displacement_m"] for r in rows)),
+        "model_invalid": sum(r.get("reason_code") == "model_invalid" for r in rows),
+        "err_median_m": _pct(e, 50),
+        "err_p95_m": _pct(e, 95),
+        "err_max_m": max(e) if e else math.nan,
+        "u95_median_m": _pct([r["u95_m"] for r in done], 50),
         "coverage": float(np.mean(cov)) if cov else math.nan,
+        "worst_ok_ratio": max((r["ratio"] for r in ok), default=math.nan),
     }
 
 
-def _plots(rows: list[dict[str, Any]], out: Path) -> None:
+def _rate(flags: list[bool]) -> tuple[float, int]:
+    return (float(np.mean(flags)) if flags else math.nan), len(flags)
+
+
+def _decisions(rows: list[dict[str, Any]], calibrated: bool) -> dict[str, Any]:
+    rs = [r for r in rows if r["study"] == "decisions" and r["calibrated"] == calibrated]
+    judged = [r for r in rs if r["outcome"] in ("ok", "fault")]
+    out: dict[str, Any] = {"n": len(rs), "aborted": len(rs) - len(judged)}
+    healthy = [r["outcome"] == "fault" for r in judged if r["bias_m"] == 0.0]
+    out["false_fault"] = _rate(healthy)
+    for b in BIASES_M:
+        missed = [r["outcome"] != "fault" for r in judged if abs(abs(r["bias_m"]) - b) < 1e-9]
+        out[f"missed_{b * 1e3:g}mm"] = _rate(missed)
+    leak_rows = [r for r in rs if r["outcome"] != "aborted" and r["leak_p_l_min"] is not None]
+    no_leak = [bool(r["leaking"]) for r in leak_rows if r["leak_l_min"] == 0.0]
+    out["leak_false_alarm"] = _rate(no_leak)
+    for q in LEAKS_L_MIN:
+        hits = [
+            bool(r["leaking"]) and r["leak_side"] in r["leaking_chambers"]
+            for r in leak_rows
+            if r["leak_l_min"] == q
+        ]
+        out[f"leak_{q:g}_detected"] = _rate(hits)
+        errs = [
+            (r[f"leak_{r['leak_side']}_l_min"] - q, r[f"leak_{r['leak_side']}_u95_l_min"])
+            for r in leak_rows
+            if r["leak_l_min"] == q
+        ]
+        out[f"leak_{q:g}_error_median_l_min"] = _pct([abs(a) for a, _ in errs], 50)
+        out[f"leak_{q:g}_covered"] = _rate([abs(a) <= u for a, u in errs])[0]
+    base = [
+        (r["leak_p_l_min"], r["leak_p_u95_l_min"]) for r in leak_rows if r["leak_l_min"] == 0.0
+    ]
+    out["leak_none_median_abs_l_min"] = _pct([abs(a) for a, _ in base], 50)
+    out["leak_u95_median_l_min"] = _pct([u for _, u in base], 50)
+    return out
+
+
+# --------------------------------------------------------------------------- output
+def _fmt(v: Any, scale: float = 1.0, nd: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    return f"{v * scale:.{nd}f}"
+
+
+def _print_acc_table(title: str, groups: dict[str, dict[str, Any]]) -> None:
+    print(f"\n{title}")
+    hdr = (
+        f"{'group':<34} {'n':>4} {'abort':>5} {'inval':>5} {'|e| med':>8} {'|e| p95':>8} "
+        f"{'|e| max':>8} {'u95 med':>8} {'cover':>6} {'max e/u':>7}"
+    )
+    print(hdr)
+    print("-" * len(hdr))
+    for k, s in groups.items():
+        print(
+            f"{k:<34} {s['n']:>4} {s['aborted']:>5} {s['model_invalid']:>5} "
+            f"{_fmt(s['err_median_m'], 1e3):>8} {_fmt(s['err_p95_m'], 1e3):>8} "
+            f"{_fmt(s['err_max_m'], 1e3):>8} {_fmt(s['u95_median_m'], 1e3):>8} "
+            f"{_fmt(s['coverage'], 1, 3):>6} {_fmt(s['worst_ok_ratio'], 1, 2):>7}"
+        )
+    print("(mm; cover: fraction of completed checks whose 95 % interval holds the truth;"
+          " max e/u: worst |error|/u95 of an ok check)")  # fmt: skip
+
+
+def _plots(rows: list[dict[str, Any]], stats: dict[str, Any], out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5))
-    for est, mk in (("eq50", "x"), ("eq58", "+"), ("ekf", "s"), ("project", "o")):
+    fig, axs = plt.subplots(1, 2, figsize=(13, 5))
+    for ax, cal in zip(axs, (False, True), strict=True):
         rs = [
             r
             for r in rows
-            if r["study"] == "nominal" and r["estimator"] == est and r["error_m"] is not None
-        ]
-        ax.scatter(
-            [r["y0"] * 1e3 for r in rs],
-            [r["error_m"] * 1e3 for r in rs],
-            marker=mk,
-            label=est,
-            s=18,
-        )
-    ax.axhline(0.25, color="r", lw=0.7)
-    ax.axhline(-0.25, color="r", lw=0.7)
-    ax.set_xlabel("true position (mm)")
-    ax.set_ylabel("final error ŷ − y (mm)")
-    ax.set_title("nominal conditions: error vs position")
-    ax.legend()
-    ax.grid(alpha=0.3)
+            if r["study"] == "decisions" and r["calibrated"] == cal and r["error_m"] is not None
+            and r["bias_m"] == 0.0 and r["leak_l_min"] == 0.0
+        ]  # fmt: skip
+        for fam, mk in zip(FAMILIES, ("o", "s", "^"), strict=True):
+            fr = [r for r in rs if r["family"] == fam]
+            ax.errorbar(
+                [r["y0_m"] * 1e3 for r in fr],
+                [r["error_m"] * 1e3 for r in fr],
+                yerr=[r["u95_m"] * 1e3 for r in fr],
+                fmt=mk, ms=4, lw=0.6, capsize=2, label=fam + (" (held out)" if fam == HELD_OUT
+                                                             else ""),
+            )  # fmt: skip
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xlabel("true position (mm)")
+        ax.set_ylabel("ŷ − y (mm), bars: 95 % interval")
+        ax.set_title("self-calibrated" if cal else "uncalibrated (datasheet description)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "accuracy_error_vs_position.png", dpi=80)
     plt.close(fig)
-    sweep = [r for r in rows if r["study"] == "sweep" and r["error_m"] is not None]
-    if not sweep:
-        return
-    keys = [
-        ("p_sensors__pressure_noise_sigma_pa", "pressure noise σ (Pa)"),
-        ("p_sensors__offset_p_pa", "offset p_P (Pa)"),
-        ("p_valve_p__gain_error", "valve P gain error"),
-        ("p_valve_n__gain_error", "valve N gain error"),
-        ("p_cylinder__dead_volume_p_m3", "dead volume P (m³)"),
-        ("p_gas__supply_temperature_k", "supply temperature (K)"),
-        ("sample_rate_hz", "sample rate (Hz)"),
-        ("lost", "lost sample fraction"),
-        ("y0", "position (m)"),
-    ]
-    fig, axs = plt.subplots(3, 3, figsize=(13, 10))
-    for a, (k, label) in zip(axs.ravel(), keys, strict=True):
-        a.scatter([r[k] for r in sweep], [r["error_m"] * 1e3 for r in sweep], s=10)
-        a.set_xlabel(label)
-        a.set_ylabel("error (mm)")
-        a.grid(alpha=0.3)
-    fig.suptitle("project estimator, error sources swept (uncalibrated)")
+
+    cs = stats["conditions"]
+    names = list(cs)
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    ax.bar(range(len(names)), [cs[k]["coverage"] for k in names], color="#2b83ba")
+    ax.axhline(0.95, color="r", lw=1, label="95 %")
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
+    ax.set_ylim(0.5, 1.02)
+    ax.set_ylabel("interval coverage")
+    ax.set_title("uncalibrated 95 % interval coverage per condition and family")
+    ax.legend()
     fig.tight_layout()
-    fig.savefig(out / "accuracy_error_vs_sources.png", dpi=80)
+    fig.savefig(out / "accuracy_coverage.png", dpi=80)
+    plt.close(fig)
+
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, cal in zip(axs, (False, True), strict=True):
+        rs = [
+            r
+            for r in rows
+            if r["study"] == "decisions" and r["calibrated"] == cal and r["leak_p_l_min"] is not None
+            and r["outcome"] != "aborted"
+        ]  # fmt: skip
+        for r in rs:
+            side = r["leak_side"] or "p"
+            q = r["leak_l_min"]
+            est, u = r[f"leak_{side}_l_min"], r[f"leak_{side}_u95_l_min"]
+            ax.errorbar(q + np.random.default_rng(len(ax.lines)).uniform(-0.15, 0.15), est,
+                        yerr=u, fmt="o", ms=3, lw=0.5,
+                        color="#d7191c" if r["leaking"] else "#1a9641")  # fmt: skip
+        ax.plot([0, 5.5], [0, 5.5], "k--", lw=0.7)
+        ax.set_xlabel("true leak (l/min ANR at 2 bar)")
+        ax.set_ylabel("estimated leak ± 95 % (red: flagged)")
+        ax.set_title("leak check, " + ("self-calibrated baseline" if cal else "uncalibrated"))
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "accuracy_leaks.png", dpi=80)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for cal in (False, True):
+        ratios = [
+            r["ratio"] for r in rows
+            if r.get("ratio") is not None and r["study"] in ("conditions", "decisions")
+            and r["calibrated"] == cal and r.get("bias_m", 0.0) == 0.0
+        ]  # fmt: skip
+        ax.hist(ratios, bins=40, range=(0, 2), alpha=0.6,
+                label=("calibrated" if cal else "uncalibrated") + f" (n={len(ratios)})")
+    ax.axvline(1.0, color="r", lw=1)
+    ax.set_xlabel("|ŷ − y| / u95")
+    ax.set_ylabel("checks")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "accuracy_error_over_interval.png", dpi=80)
     plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--nominal", type=int, default=140, help="plant draws at nominal conditions")
-    ap.add_argument("--sweep", type=int, default=200, help="plant draws with error sources")
-    ap.add_argument(
-        "--calibrated",
-        type=int,
-        default=50,
-        help="plant draws with ±3 %% differential valve error, uncal. and calibrated",
-    )
+    ap.add_argument("--quick", action="store_true", help="a smaller study (≈ 1–2 min)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument(
-        "--substep",
-        type=float,
-        default=2e-4,
-        help="plant integration step during a check, s (0: the plant's own 0.1 ms); 0.2 ms "
-        "gives the same estimates to 1 µm (docs/adapter.md) at 60 %% of the cost",
-    )
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=12)
     ap.add_argument("--out", default="bench/out")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = _jobs(args.nominal, args.sweep, args.seed, args.calibrated)
-    for j in jobs:
-        j["substep_s"] = args.substep if args.substep > 0 else None
-    t0 = time.perf_counter()
-    # longest jobs first (calibrated draws run four checks), one at a time: no idle tail
+    jobs = _jobs(args)
     order = sorted(range(len(jobs)), key=lambda i: -_cost(jobs[i]))
+    t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as ex:
-        done = list(ex.map(_one, [jobs[i] for i in order], chunksize=1))
-    rows = [done[order.index(i)] for i in range(len(jobs))]
+        done = list(ex.map(_dispatch, [jobs[i] for i in order], chunksize=1))
     wall = time.perf_counter() - t0
-    groups = {
-        "nominal eq50 (tuned)": [
-            r for r in rows if r["study"] == "nominal" and r["estimator"] == "eq50"
-        ],
-        "nominal eq58 (tuned)": [
-            r for r in rows if r["study"] == "nominal" and r["estimator"] == "eq58"
-        ],
-        "nominal EKF baseline": [
-            r for r in rows if r["study"] == "nominal" and r["estimator"] == "ekf"
-        ],
-        "nominal project": [
-            r for r in rows if r["study"] == "nominal" and r["estimator"] == "project"
-        ],
-        "sweep project (uncal.)": [r for r in rows if r["study"] == "sweep"],
-        "±3 % valves, uncal.": [
-            r for r in rows if r["study"] == "valve ±3 %" and not r.get("calibrate")
-        ],
-        "±3 % valves, 3-pt cal.": [
-            r for r in rows if r["study"] == "valve ±3 %" and r.get("calibrate")
-        ],
+    rows = [r for part in done for r in part]
+    checks = [r for r in rows if "outcome" in r]
+
+    stats: dict[str, Any] = {"conditions": {}, "calibrated": {}, "validity": {}}
+    for cond in CONDITIONS:
+        for fam in FAMILIES:
+            g = [r for r in rows if r["study"] == "conditions" and r["condition"] == cond
+                 and r["family"] == fam]  # fmt: skip
+            if g:
+                label = f"{cond}, {fam}" + (" (held out)" if fam == HELD_OUT else "")
+                stats["conditions"][label] = _acc(g)
+    unc_all = [r for r in rows if r["study"] == "conditions" and r["condition"] != "exact description"]
+    for fam in FAMILIES:
+        for cal in (False, True):
+            g = [r for r in rows if r["study"] == "decisions" and r["family"] == fam
+                 and r["calibrated"] == cal and r["bias_m"] == 0.0 and r["leak_l_min"] == 0.0]  # fmt: skip
+            if g:
+                label = f"{fam}{' (held out)' if fam == HELD_OUT else ''}, " + (
+                    "self-calibrated" if cal else "uncalibrated"
+                )
+                stats["calibrated"][label] = _acc(g)
+        for sensor in ("absolute", "incremental"):
+            g = [r for r in rows if r["study"] == "decisions" and r["family"] == fam
+                 and r["calibrated"] and r["sensor"] == sensor and r["bias_m"] == 0.0
+                 and r["leak_l_min"] == 0.0]  # fmt: skip
+            if g:
+                stats["calibrated"][f"{fam}, {sensor} sensor, self-calibrated"] = _acc(g)
+    cal_rows = [r for r in rows if r["study"] == "calibration"]
+    stats["calibrations"] = {
+        "plants": len(cal_rows),
+        "accepted": sum(r["accepted"] for r in cal_rows),
+        "refused": [r["why"] for r in cal_rows if not r["accepted"]],
+        "commissioning_checks": sum(1 for r in rows if r["study"] == "commissioning"),
     }
-    stats = {k: _stats(v) for k, v in groups.items() if v}
-    hdr = (
-        f"{'group':<24} {'n':>4} {'abort':>5} {'t med (s)':>9} {'t p95 (s)':>9} "
-        f"{'err med (mm)':>12} {'err p95 (mm)':>12} {'err max (mm)':>12} {'max|F| (N)':>10} "
-        f"{'disp (µm)':>9} {'coverage':>8}"
-    )
-    print(hdr)
-    print("-" * len(hdr))
-    for k, s in stats.items():
-        print(
-            f"{k:<24} {s['n']:>4} {s['aborted']:>5} {s['time_median_s']:>9.2f} "
-            f"{s['time_p95_s']:>9.2f} {s['err_median_m'] * 1e3:>12.3f} "
-            f"{s['err_p95_m'] * 1e3:>12.3f} {s['err_max_m'] * 1e3:>12.3f} "
-            f"{s['max_force_n']:>10.1f} {s['max_disp_m'] * 1e6:>9.2f} {s['coverage']:>8.2f}"
-        )
-    sim_s = sum(r["sim_s"] for r in rows)
-    n_cal = 3 * sum(1 for j in jobs if j.get("calibrate"))
-    print(
-        f"{len(rows)} checks (+{n_cal} calibration checks), {sim_s:.0f} s simulated, "
-        f"wall {wall:.1f} s on {args.workers} workers"
-    )
-    _plots(rows, out)
+    stats["decisions_uncalibrated"] = _decisions(rows, False)
+    stats["decisions_calibrated"] = _decisions(rows, True)
+    train = [r for r in rows if r["study"] == "decisions" and r["calibrated"]
+             and r["family"] != HELD_OUT and r["bias_m"] == 0.0 and r["leak_l_min"] == 0.0]  # fmt: skip
+    held = [r for r in rows if r["study"] == "decisions" and r["calibrated"]
+            and r["family"] == HELD_OUT and r["bias_m"] == 0.0 and r["leak_l_min"] == 0.0]  # fmt: skip
+    for case in ("leak 20 l/min", "gas 40 K off the wall", "piston creeping"):
+        g = [r for r in rows if r["study"] == "validity" and r["case"] == case]
+        stats["validity"][case] = {
+            "n": len(g),
+            "model_invalid": sum(r.get("reason_code") == "model_invalid" for r in g),
+            "ok": sum(r["outcome"] == "ok" for r in g),
+            "fault": sum(r["outcome"] == "fault" for r in g),
+            "other_aborts": sum(
+                r["outcome"] == "aborted" and r.get("reason_code") != "model_invalid" for r in g
+            ),
+            "ok_covered": sum(bool(r["covered"]) for r in g if r["outcome"] == "ok"),
+        }
+
+    _print_acc_table("Uncalibrated checks, one row per condition (absolute sensors)",
+                     stats["conditions"])  # fmt: skip
+    _print_acc_table("Healthy checks after the service's self-calibration (4 checks)",
+                     stats["calibrated"])  # fmt: skip
+    c = stats["calibrations"]
+    print(f"\nself-calibration: {c['accepted']}/{c['plants']} plants accepted from "
+          f"{c['commissioning_checks']} commissioning checks; refused: {c['refused']}")  # fmt: skip
+    for cal in (False, True):
+        d = stats["decisions_calibrated" if cal else "decisions_uncalibrated"]
+        print(f"\nDecisions, absolute sensors, {'self-calibrated' if cal else 'uncalibrated'} "
+              f"({d['n']} checks, {d['aborted']} aborted)")  # fmt: skip
+        print(f"  false FAULT (healthy):        {_fmt(d['false_fault'][0], 100, 1)} % "
+              f"of {d['false_fault'][1]}")  # fmt: skip
+        for b in BIASES_M:
+            v, n = d[f"missed_{b * 1e3:g}mm"]
+            print(f"  missed FAULT, {b * 1e3:g} mm bias:    {_fmt(v, 100, 1)} % of {n}")
+        v, n = d["leak_false_alarm"]
+        print(f"  leak false alarm (no leak):   {_fmt(v, 100, 1)} % of {n}; |estimate| median "
+              f"{_fmt(d['leak_none_median_abs_l_min'], 1, 2)} l/min, u95 median "
+              f"{_fmt(d['leak_u95_median_l_min'], 1, 2)} l/min")  # fmt: skip
+        for q in LEAKS_L_MIN:
+            v, n = d[f"leak_{q:g}_detected"]
+            print(f"  leak {q:g} l/min detected:       {_fmt(v, 100, 1)} % of {n}; |error| median "
+                  f"{_fmt(d[f'leak_{q:g}_error_median_l_min'], 1, 2)} l/min, covered "
+                  f"{_fmt(d[f'leak_{q:g}_covered'], 100, 0)} %")  # fmt: skip
+    print("\nModel validity (plants outside the model)")
+    for case, v in stats["validity"].items():
+        print(f"  {case:<24} n={v['n']}: model invalid {v['model_invalid']}, ok {v['ok']} "
+              f"({v['ok_covered']} covered), fault {v['fault']}, other aborts {v['other_aborts']}")
+
+    unc = _acc(unc_all)
+    cal_acc = _acc(train + held)
+    d = stats["decisions_calibrated"]
+    measured = {
+        "coverage_uncalibrated": unc["coverage"],
+        "coverage_calibrated": cal_acc["coverage"],
+        "p95_calibrated_m": cal_acc["err_p95_m"],
+        "false_fault": d["false_fault"][0],
+        "missed_1mm": d["missed_1mm"][0],
+        "leak2_detected": d["leak_2_detected"][0],
+        "leak_false_alarm": d["leak_false_alarm"][0],
+        "worst_ok_ratio": max(unc["worst_ok_ratio"], cal_acc["worst_ok_ratio"]),
+        "coverage_held_out_uncalibrated": _acc(
+            [r for r in unc_all if r["family"] == HELD_OUT]
+        )["coverage"],
+        "coverage_held_out_calibrated": _acc(held)["coverage"],
+        "p95_held_out_calibrated_m": _acc(held)["err_p95_m"],
+    }
+    print("\nIssue 12's requirements")
+    lower = {"coverage_uncalibrated", "coverage_calibrated", "leak2_detected"}
+    verdict = {}
+    for k, target in MUSTS.items():
+        v = measured[k]
+        met = (v >= target) if k in lower else (v <= target)
+        verdict[k] = bool(met) if math.isfinite(v) else False
+        scale, unit = (1e3, " mm") if k.endswith("_m") else (1.0, "")
+        print(f"  {k:<24} required {'≥' if k in lower else '≤'} {target * scale:g}{unit}: "
+              f"measured {v * scale:.4g}{unit}  {'met' if verdict[k] else 'NOT MET'}")
+    print(f"  aim: held-out family ({HELD_OUT}) coverage uncalibrated "
+          f"{measured['coverage_held_out_uncalibrated']:.3f}, calibrated "
+          f"{measured['coverage_held_out_calibrated']:.3f}; calibrated p95 "
+          f"{measured['p95_held_out_calibrated_m'] * 1e3:.3f} mm")  # fmt: skip
+    sim = sum(r["sim_s"] for r in checks)
+    print(f"\n{len(checks)} checks, {sim:.0f} s simulated, wall {wall:.1f} s on {args.workers} "
+          "workers")  # fmt: skip
+    _plots(rows, stats, out)
     (out / "accuracy.json").write_text(
         json.dumps(
             {
-                "targets": TARGETS,
+                "quick": args.quick,
+                "seed": args.seed,
                 "wall_s": wall,
-                "checks": len(rows),
-                "calibration_checks": n_cal,
+                "checks": len(checks),
+                "musts": MUSTS,
+                "measured": measured,
+                "met": verdict,
                 "stats": stats,
                 "rows": rows,
             },

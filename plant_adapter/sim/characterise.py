@@ -171,6 +171,7 @@ def describe(
     polytropic_k: float = 1.2,
     u_grid: Sequence[float] | FloatArray | None = None,
     p_grid: Sequence[float] | FloatArray | None = None,
+    own_valves: bool = False,
 ) -> dict[str, Any]:
     """The PROTOCOL.md actuator description (``plant/<aid>/info``) of a simulated plant.
 
@@ -189,6 +190,9 @@ def describe(
         The observer's polytropic index (seed eq. 1), not the plant's γ.
     u_grid, p_grid : optional
         Table axes (see :func:`characterise_valve`).
+    own_valves : bool
+        Characterise the plant's own valves, deviations included (a flow bench run on
+        each of them), instead of their type.
 
     Returns
     -------
@@ -200,8 +204,10 @@ def describe(
     -----
     Without ``nominal`` this is the **exact** description, the named case of a plant
     described by its own truth (the reference bench of SCENARIO.md): it says so in the
-    optional quality fields of ``docs/protocol.md`` (no valve, dead-volume or sensor
-    uncertainty beyond the sensors' own stated errors) and states the bore and rod.
+    optional quality fields of ``docs/protocol.md`` (no dead-volume uncertainty, the
+    sensors' own errors) and states the bore and rod; it claims exact tables only when
+    they are (``own_valves``, or valves that are their type), and otherwise leaves the
+    valves' quality to the service's safe defaults.
     With a separate ``nominal`` it states nothing about its quality (the service's safe
     defaults apply). A plant described as an integrator would describe it is
     :func:`plant_adapter.sim.mismatch.datasheet_description`.
@@ -211,10 +217,11 @@ def describe(
     cyl, gas = nom.cylinder, nom.gas
 
     def valve(v: ValveConfig) -> dict[str, Any]:
+        measured = v if own_valves else v.nominal()
         if u_grid is None and p_grid is None:  # the default grids: measured once per valve
             table = copy.deepcopy(
                 _default_table(
-                    v.nominal(),
+                    measured,
                     nom.supply_pressure_pa,
                     nom.exhaust_pressure_pa,
                     gas.supply_temperature_k,
@@ -222,7 +229,7 @@ def describe(
             )
         else:
             table = characterise_valve(
-                v.nominal(),
+                measured,
                 nom.supply_pressure_pa,
                 nom.exhaust_pressure_pa,
                 gas.supply_temperature_k,
@@ -235,7 +242,7 @@ def describe(
             "u_max_v": v.u_max_v,
             "table": table,
         }
-        if exact:
+        if exact and measured == v:
             out["flow_uncertainty_rel"] = 0.0
             out["flow_uncertainty_kg_s"] = 0.0
             out["null_flow_uncertainty_kg_s"] = 0.0

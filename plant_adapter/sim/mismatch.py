@@ -116,11 +116,11 @@ class ValveType:
             * (1.0 + float(u(-self.leakage_spread, self.leakage_spread))),
         )
 
-    declared_flow_uncertainty_rel: float = 0.022
+    declared_flow_uncertainty_rel: float = 0.025
     """What a description of this type states (``flow_uncertainty_rel``, 1 σ): an
     instance's flow gain against another instance's table, the large-signal part.
     :func:`measure_flow_quality` measures it (``tests/sim``)."""
-    declared_flow_uncertainty_kg_s: float = 3.5e-5
+    declared_flow_uncertainty_kg_s: float = 4.0e-5
     """The near-neutral part (``flow_uncertainty_kg_s``, a): with
     ``flow_uncertainty_small_rel`` (κ_n) a flow of amplitude Q is uncertain by
     ``√(rel² + (a/(Q + a/κ_n))²)`` relative (null offset, lap, hysteresis)."""

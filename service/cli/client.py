@@ -408,6 +408,95 @@ def _show_sample(bar: Progress, task: Any, s: Mapping[str, Any]) -> None:
         bar.update(task, detail=detail)
 
 
+# ------------------------------------------------------------ commissioning
+_AT_OF_STOP = {-1: "end_stop_minus", 0: "inside", 1: "end_stop_plus"}
+
+
+def _show_plan(console: Console, st: Mapping[str, Any]) -> None:
+    """The commissioning plan as a table, and the calibration in force."""
+    t = Table(title=f"{st['aid']}: commissioning" + (" (session)" if st.get("session") else ""))
+    for col in ("step", "where", "check", "position"):
+        t.add_column(col)
+    for s in st["plan"]["steps"]:
+        lo, hi = s["range"]
+        where = ("− end stop" if s["end_stop"] < 0 else "+ end stop") if s["end_stop"] else (
+            f"{lo:+.0%} … {hi:+.0%} of the half-stroke"
+        )
+        t.add_row(
+            ("✓ " if s["done"] else "  ") + s["name"],
+            where,
+            s["check_id"] or "—",
+            mm(s["position_m"]) if s["position_m"] is not None else "—",
+        )
+    console.print(t)
+    cal = st.get("calibration")
+    if cal:
+        console.print(
+            f"calibration v{cal['version']} in force: valve ratio {cal['ratio_error']:+.2%} "
+            f"± {cal['sigma_ratio']:.2%}, {cal['points']} points, {cal.get('end_stops', 0)} "
+            "at end stops"
+        )
+    if st.get("drift"):
+        console.print(f"[bold red]drift: {st['drift']}[/]")
+    if st.get("note"):
+        console.print(st["note"])
+
+
+def _wait_check(api: Api, c: httpx.Client, cid: str, timeout_s: float = 120.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        chk = api.request(c, "GET", f"/api/v1/checks/{cid}")
+        if chk.get("state") == "finished" and chk.get("result") is not None:
+            return dict(chk["result"])
+        time.sleep(0.5)
+    raise ClientError(f"{cid} had not ended after {timeout_s:.0f} s", EXIT_TIMEOUT)
+
+
+def cmd_commission(args: argparse.Namespace, api: Api) -> int:
+    """Guide a person through an actuator's commissioning (module docstring, REST
+    ``/api/v1/actuators/{aid}/commissioning``)."""
+    console = _console(args)
+    base = f"/api/v1/actuators/{args.aid}/commissioning"
+    with api.client() as c:
+        st = api.request(c, "GET", base)
+        if args.status:
+            print(json.dumps(st, indent=2)) if args.json else _show_plan(console, st)
+            return EXIT_OK
+        if args.finish:
+            st = api.request(c, "POST", f"{base}/finish")
+            print(json.dumps(st, indent=2)) if args.json else _show_plan(console, st)
+            return EXIT_OK
+        if args.at is not None:  # one point, not interactive
+            st = api.request(c, "POST", f"{base}/points", json={"at": args.at})
+            res = _wait_check(api, c, st["check_id"])
+            console.print(f"{st['check_id']}: {summary(res)}")
+            st = api.request(c, "GET", base)
+            print(json.dumps(st, indent=2)) if args.json else _show_plan(console, st)
+            return EXIT_OK if res.get("outcome") == "ok" else EXIT_ABORTED
+        if args.restart or not st.get("session"):
+            st = api.request(c, "POST", base)
+        while not st["plan"]["complete"]:
+            _show_plan(console, st)
+            todo = next(s for s in st["plan"]["steps"] if not s["done"])
+            console.print(f"\n[bold]next:[/] {st['plan']['next']}")
+            try:
+                answer = input("press Enter when the piston is there (q to stop): ").strip()
+            except EOFError:
+                answer = "q"
+            if answer.lower().startswith("q"):
+                console.print("stopped; run `standstill commission` again to go on")
+                return EXIT_INTERRUPTED
+            st = api.request(
+                c, "POST", f"{base}/points", json={"at": _AT_OF_STOP[int(todo["end_stop"])]}
+            )
+            console.print(f"{st['check_id']} running …")
+            res = _wait_check(api, c, st["check_id"])
+            console.print(f"{st['check_id']}: {summary(res)}")
+            st = api.request(c, "GET", base)
+        _show_plan(console, st)
+        return EXIT_OK if st.get("calibration") else EXIT_ABORTED
+
+
 # ------------------------------------------------------------------- parsers
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -432,7 +521,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def add_client_parsers(sub: Any) -> None:
-    """Register ``status``, ``run`` and ``history``."""
+    """Register ``status``, ``run``, ``history`` and ``commission``."""
     fmt = argparse.RawDescriptionHelpFormatter
     p = sub.add_parser(
         "status",
@@ -478,6 +567,27 @@ def add_client_parsers(sub: Any) -> None:
     p.add_argument("--outcome", choices=("ok", "fault", "aborted", "running"))
     _common(p)
     p.set_defaults(func=_entry(cmd_history))
+
+    p = sub.add_parser(
+        "commission",
+        help="guide the commissioning of an actuator's self-calibration (REST client)",
+        description="Collect the checks the service's self-calibration needs: it says where "
+        "to move the piston (the end stops included for an encoder), runs the check there, "
+        "and fits, versions and applies the calibration when the plan is complete.",
+        epilog=_EPILOG,
+        formatter_class=fmt,
+    )
+    p.add_argument("aid", help="actuator id")
+    p.add_argument("--status", action="store_true", help="only show where it stands")
+    p.add_argument("--restart", action="store_true", help="start a new session")
+    p.add_argument(
+        "--at",
+        choices=("inside", "end_stop_minus", "end_stop_plus"),
+        help="run one point where the piston is now, without prompting",
+    )
+    p.add_argument("--finish", action="store_true", help="fit from the points so far")
+    _common(p)
+    p.set_defaults(func=_entry(cmd_commission))
 
 
 def _entry(fn: Any) -> Any:

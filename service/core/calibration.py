@@ -183,6 +183,8 @@ class Calibration:
     """The healthy plant's apparent leak of chamber P (the leak check's baseline), kg/s."""
     leak_baseline_n_kg_s: float | None = None
     leak_baseline_sigma_kg_s: float | None = None
+    leak_baseline_slope_kg_s_m3: float = 0.0
+    """The baseline's growth with the chamber's volume, kg/s per m³ (``a_i + b·V_i``)."""
     model: str = "legacy"
     """``legacy`` (o, r[, common δ]) or ``full`` (o, r, β_P, β_N, δ_P, δ_N with priors)."""
     beta_p: float = 0.0
@@ -485,7 +487,7 @@ def calibrate_full(
         )
     y = enc + v["o"]
     rms = float(np.sqrt(np.mean(((lr - model(v)) / _dlogrho_dy(y, cylinder)) ** 2)))
-    base = _leak_baseline(points)
+    base = _leak_baseline(points, cylinder)
     return Calibration(
         ratio_error=v["r"],
         dead_volume_error_m3=0.5 * (v["dp"] + v["dn"]),
@@ -505,6 +507,7 @@ def calibrate_full(
         leak_baseline_p_kg_s=base[0],
         leak_baseline_n_kg_s=base[1],
         leak_baseline_sigma_kg_s=base[2],
+        leak_baseline_slope_kg_s_m3=base[3],
         model="full",
         beta_p=v["bp"],
         beta_n=v["bn"],
@@ -522,23 +525,36 @@ def _phi(q: float | None, qc: float) -> float:
 
 
 def _leak_baseline(
-    points: Sequence[CalibrationPoint],
-) -> tuple[float | None, float | None, float | None]:
-    """The healthy plant's apparent leak of each chamber, and its σ: the mean over the
-    calibration's checks, σ from their spread (over both chambers, with a floor of
-    0.05 l/min) inflated by the mean's own uncertainty. None with fewer than two."""
-    lp = [p.leak_p_kg_s for p in points if p.leak_p_kg_s is not None]
-    ln = [p.leak_n_kg_s for p in points if p.leak_n_kg_s is not None]
-    if len(lp) < 2 or len(ln) < 2:
-        return None, None, None
-    mp, mn = sum(lp) / len(lp), sum(ln) / len(ln)
-    ss = sum((x - mp) ** 2 for x in lp) + sum((x - mn) ** 2 for x in ln)
-    dof = len(lp) + len(ln) - 2
-    sd = math.sqrt(ss / dof) if dof > 0 else 0.0
+    points: Sequence[CalibrationPoint], cylinder: CylinderParams
+) -> tuple[float | None, float | None, float | None, float]:
+    """The healthy plant's apparent leak of each chamber: ``a_i + b·V_i`` fitted to the
+    calibration's checks (the thermal model's and the tables' own mass-balance error grows
+    with the chamber's volume; b is common to both chambers), and the σ of a prediction
+    (the residual spread, with a floor of 0.05 l/min, inflated by the fit's own
+    uncertainty). (None, None, None, 0) with fewer than two checks."""
+    rows: list[tuple[int, float, float]] = []
+    s = cylinder.piston_area_m2
+    for p in points:
+        if p.leak_p_kg_s is None or p.leak_n_kg_s is None:
+            continue
+        vp, vn = cylinder.v_p0 + s * p.y_hat_m, cylinder.v_n0 - s * p.y_hat_m
+        rows += [(0, vp, p.leak_p_kg_s), (1, vn, p.leak_n_kg_s)]
+    n = len(rows)
+    if n < 4:
+        return None, None, None, 0.0
+    a = np.zeros((n, 3))
+    yv = np.zeros(n)
+    for k, (side, v, q) in enumerate(rows):
+        a[k, side] = 1.0
+        a[k, 2] = v
+        yv[k] = q
+    sol, *_ = np.linalg.lstsq(a, yv, rcond=None)
+    dof = n - 3
+    res = yv - a @ sol
+    sd = math.sqrt(float(res @ res) / dof) if dof > 0 else 0.0
     floor = 0.05 / 60.0e3 * 1.185  # 0.05 l/min (ANR) in kg/s
-    n_eff = min(len(lp), len(ln))
-    sd = max(sd, floor) * math.sqrt(1.0 + 1.0 / n_eff)
-    return mp, mn, sd
+    sd = max(sd, floor) * math.sqrt(1.0 + 3.0 / n)
+    return float(sol[0]), float(sol[1]), sd, float(sol[2])
 
 
 def calibrate_absolute(point: CalibrationPoint, cylinder: CylinderParams) -> Calibration:
@@ -580,6 +596,7 @@ def apply_calibration(
             calibration_qc=(cal.qc_p, cal.qc_n),
             calibration_covariance=cal.budget_covariance(),
             leak_baseline_kg_s=base,
+            leak_baseline_slope_kg_s_m3=cal.leak_baseline_slope_kg_s_m3,
             leak_baseline_sigma_kg_s=cal.leak_baseline_sigma_kg_s,
         )
     )
@@ -596,6 +613,7 @@ _OPTIONAL = {
     "leak_baseline_p_kg_s",
     "leak_baseline_n_kg_s",
     "leak_baseline_sigma_kg_s",
+    "leak_baseline_slope_kg_s_m3",
     "model",
     "beta_p",
     "beta_n",

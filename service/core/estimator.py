@@ -185,7 +185,7 @@ class PycnometerSettings:
     """A calibration is applied: the description's valve gain and dead-volume terms are
     replaced by the calibration's own (``calibration_covariance``) and a residual of the
     valve model (``calibrated_valve_residual``)."""
-    calibrated_valve_residual: float = 0.25
+    calibrated_valve_residual: float = 0.12
     """After a calibration, the fraction of each valve's near-neutral uncertainty the
     calibration's β·φ(Q) model leaves (the real curve is not exactly φ)."""
     calibrated_gain_residual: float = 0.002
@@ -193,9 +193,15 @@ class PycnometerSettings:
     (1 σ)."""
     leak_baseline_kg_s: tuple[float, float] = (0.0, 0.0)
     """A calibration's apparent leak of each chamber on the healthy plant (valve null
-    flows, thermal model error), subtracted from the leak estimate, kg/s."""
+    flows, thermal model error): ``a_i + b·V_i`` is subtracted from the leak estimate,
+    kg/s (these are the a_i)."""
+    leak_baseline_slope_kg_s_m3: float = 0.0
+    """The baseline's b, kg/s per m³ of chamber volume."""
     leak_baseline_sigma_kg_s: float | None = None
-    """Its 1-σ; None: no baseline (the valves' ``flow_uncertainty_kg_s`` applies)."""
+    """Its 1-σ; None: no baseline (the valves' ``null_flow_uncertainty_kg_s`` applies)."""
+    leak_thermal_residual: float = 0.3
+    """Against a baseline, the fraction of the thermal model's leak uncertainty that stays
+    (the baseline absorbs its bias at the plant's own heat exchange)."""
     highpass_hz: float = 0.0
     """Identical first-order high-pass on M_i and Δp_i (0 = off). It keeps the regression to
     the excitation band, where the chambers are near-adiabatic and the wall heat exchange,
@@ -327,6 +333,10 @@ class Validity:
     residual: float
     c_ratio: float
     c_phase_rad: float
+    drift_m: float = 0.0
+    """How far ŷ moved across the batch (its least-squares line over the periods), m."""
+    drift_sigma_m: float = 0.0
+    """The 1-σ of that drift from the periods' own noise (their second differences), m."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -335,6 +345,8 @@ class Validity:
             "residual": self.residual,
             "c_ratio": self.c_ratio,
             "c_phase_rad": self.c_phase_rad,
+            "drift_m": self.drift_m,
+            "drift_sigma_m": self.drift_sigma_m,
         }
 
 
@@ -939,6 +951,7 @@ class PycnometerEstimator:
             qp = qn = math.inf
         nn_p, nn_n = q.near_neutral(qp, qn)
         mean_fit = mean  # the batch's own estimate (the thermal variants compare with it)
+        g_fit = g
         rho_raw = vp / vn / (st.calibration_ratio or 1.0)
         if st.calibrated:
             # the calibration's near-neutral correction at this check's flows
@@ -983,7 +996,11 @@ class PycnometerEstimator:
         floor = math.hypot(st.floor_m, scale * (mean - self.model.y_c))
         sigma_sys = math.sqrt(valves**2 + dead**2 + sensors**2 + calib**2)
         u95 = math.sqrt(noise**2 + (2.0 * sigma_sys) ** 2 + thermal**2 + floor**2)
-        sigma_fit = math.sqrt((noise / 2.0) ** 2 + (thermal / 2.0) ** 2 + (floor / 2.0) ** 2)
+        # what the calibration's valve model cannot follow counts as this check's own noise
+        unmodelled = st.calibrated_valve_residual * g_fit * math.hypot(nn_p, nn_n)
+        sigma_fit = math.sqrt(
+            (noise / 2.0) ** 2 + (thermal / 2.0) ** 2 + (floor / 2.0) ** 2 + unmodelled**2
+        )
         return Budget(
             y_hat_m=mean,
             u95_m=u95,
@@ -1053,7 +1070,13 @@ class PycnometerEstimator:
             why.append(
                 f"the common lag of ĉ is {phase:+.3f} rad (limit ±{lim.max_c_phase_rad:.3f})"
             )
-        return Validity(not why, "; ".join(why), resid, c_ratio, phase)
+        drift, sd = _drift(recs)
+        if drift > max(lim.max_drift_sigma * sd, lim.min_drift_m):
+            why.append(
+                f"ŷ moved by {drift * 1e3:.3f} mm across the batch (its noise explains "
+                f"{sd * 1e3:.3f} mm): the piston moves or the gas is not settled"
+            )
+        return Validity(not why, "; ".join(why), resid, c_ratio, phase, drift, sd)
 
     def leak(self) -> LeakEstimate | None:
         """Each chamber's leak over the excitation periods (None with fewer than three).
@@ -1088,7 +1111,14 @@ class PycnometerEstimator:
                 leaks[i].append(slope)
                 if k == 0:
                     noise[i] = student_t975(len(recs) - 2) * se
-        base = st.leak_baseline_kg_s if st.leak_baseline_sigma_kg_s is not None else (0.0, 0.0)
+        base = (
+            (
+                st.leak_baseline_kg_s[0] + st.leak_baseline_slope_kg_s_m3 * vols[0],
+                st.leak_baseline_kg_s[1] + st.leak_baseline_slope_kg_s_m3 * vols[1],
+            )
+            if st.leak_baseline_sigma_kg_s is not None
+            else (0.0, 0.0)
+        )
         valve_sig = (
             (st.leak_baseline_sigma_kg_s, st.leak_baseline_sigma_kg_s)
             if st.leak_baseline_sigma_kg_s is not None
@@ -1096,6 +1126,10 @@ class PycnometerEstimator:
         )
         est = [leaks[i][0] - base[i] for i in range(2)]
         th = [max(abs(v - leaks[i][0]) for v in leaks[i]) for i in range(2)]
+        if st.leak_baseline_sigma_kg_s is not None:
+            # against a baseline the thermal model's bias is common to both: what is left
+            # is its change with the conditions (the baseline's spread carries the rest)
+            th = [st.leak_thermal_residual * x for x in th]
         u = [math.sqrt(noise[i] ** 2 + th[i] ** 2 + (2.0 * valve_sig[i]) ** 2) for i in range(2)]
         pbar = tuple(p0[i] + sum(r.dp_bar[i] for r in recs) / len(recs) for i in range(2))
         return LeakEstimate(
@@ -1130,6 +1164,10 @@ class ValidityLimits:
     times a common valve gain and temperature error."""
     max_c_phase_rad: float = 0.25
     """Largest common lag of ĉ (valve dynamics, heat exchange)."""
+    max_drift_sigma: float = 6.0
+    """ŷ may move across the batch by at most this many of its own standard deviations ..."""
+    min_drift_m: float = 1.0e-4
+    """... and at least this far before the gate calls it motion."""
 
 
 def _solve4(a: list[list[float]], rhs: list[list[float]]) -> list[list[float]] | None:
@@ -1167,6 +1205,22 @@ def _solve4(a: list[list[float]], rhs: list[list[float]]) -> list[list[float]] |
             x[i] = acc / m[i][i]
         out.append(x)
     return out
+
+
+def _drift(recs: list[_Record]) -> tuple[float, float]:
+    """(|slope|·span of the periods' ŷ over time, its 1-σ from their second differences)."""
+    n = len(recs)
+    if n < 3:
+        return 0.0, math.inf
+    ts = [r.t for r in recs]
+    ys = [r.y for r in recs]
+    b, _ = _slope(ts, ys)
+    span = ts[-1] - ts[0]
+    d2 = [ys[k + 1] - 2.0 * ys[k] + ys[k - 1] for k in range(1, n - 1)]
+    sig_p = math.sqrt(sum(x * x for x in d2) / len(d2) / 6.0)
+    tm = sum(ts) / n
+    stt = sum((t - tm) ** 2 for t in ts)
+    return abs(b) * span, sig_p * span / math.sqrt(stt) if stt > 0 else math.inf
 
 
 def _slope(t: list[float], d: list[float]) -> tuple[float, float]:

@@ -29,6 +29,7 @@ __all__ = [
     "CheckFinished",
     "HealthChanged",
     "ActuatorChanged",
+    "CalibrationChanged",
     "Event",
     "EventBus",
     "HOOK_NAMES",
@@ -114,6 +115,28 @@ class ActuatorChanged:
     described: bool
 
 
+@dataclass(frozen=True)
+class CalibrationChanged:
+    """A calibration was put in force for an actuator (None: removed), by a fit, a revert or
+    the self-calibration (``origin``); ``drift`` says why the plant is judged to have
+    changed ('' if not)."""
+
+    aid: str
+    version: int | None
+    calibration: Mapping[str, Any] | None
+    origin: str
+    drift: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "aid": self.aid,
+            "version": self.version,
+            "calibration": dict(self.calibration) if self.calibration is not None else None,
+            "origin": self.origin,
+            "drift": self.drift,
+        }
+
+
 Event = (
     CheckQueued
     | CheckStarted
@@ -122,6 +145,7 @@ Event = (
     | CheckFinished
     | HealthChanged
     | ActuatorChanged
+    | CalibrationChanged
 )
 
 HOOK_NAMES: dict[type, str] = {
@@ -132,6 +156,7 @@ HOOK_NAMES: dict[type, str] = {
     CheckFinished: "check_finished",
     HealthChanged: "health",
     ActuatorChanged: "actuator",
+    CalibrationChanged: "calibration",
 }
 
 

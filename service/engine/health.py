@@ -9,7 +9,10 @@
 ``MAINTENANCE_REQUIRED``  the check cannot be run on this actuator: its description is
                           invalid, or ``maintenance_after_aborts`` checks in a row
                           aborted after driving the valves (force bound, motion,
-                          no convergence ...: the stated parameters need attention)
+                          no convergence, model invalid ...: the stated parameters
+                          need attention); or the last check found a chamber
+                          leaking (the leak check); or the self-calibration found
+                          the plant drifted (:mod:`service.engine.selfcal`)
 ``OFF_SPEC``              not used by this service
 ========================  ==========================================================
 
@@ -78,6 +81,8 @@ def after_check(
         Thresholds.
     """
     cid = result.check_id
+    if result.outcome is Outcome.OK and getattr(result, "leaking", False):
+        return Health("MAINTENANCE_REQUIRED", f"leak: {_leak_text(result)}", cid), 0
     if result.outcome is Outcome.OK:
         if result.offset_m is not None:
             u = result.uncertainty_m or 0.0
@@ -103,6 +108,28 @@ def after_check(
             )
     base = before.reason.split(_ABORT_TAG)[0]
     return Health(before.status, f"{base}{_ABORT_TAG} {result.reason}", before.check_id), n
+
+
+def _leak_text(result: CheckResult) -> str:
+    """``chamber P 2.31 ± 0.62 l/min (limit 1 l/min) at 2.0 bar`` for each leaking chamber."""
+    parts = []
+    for side in str(getattr(result, "leaking_chambers", "") or "").split(","):
+        if side not in ("p", "n"):
+            continue
+        q = getattr(result, f"leak_{side}_l_min", None)
+        u = getattr(result, f"leak_{side}_u95_l_min", None)
+        p = getattr(result, f"leak_pressure_{side}_pa", None)
+        text = f"chamber {side.upper()} {q:.2f}" if isinstance(q, float) else f"chamber {side}"
+        if isinstance(u, float):
+            text += f" ± {u:.2f}"
+        text += " l/min"
+        lim = getattr(result, "leak_limit_l_min", None)
+        if isinstance(lim, float):
+            text += f" (limit {lim:g})"
+        if isinstance(p, float):
+            text += f" at {p / 1e5:.1f} bar"
+        parts.append(text)
+    return "; ".join(parts) or "a chamber leaks"
 
 
 def after_description(current: Health, error: str | None, transient: bool) -> Health | None:

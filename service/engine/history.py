@@ -20,7 +20,7 @@ import queue
 import threading
 import time
 from collections import Counter, OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,6 +31,8 @@ from ..core.calibration import (
     calibrate_absolute,
     calibration_from_dict,
 )
+from ..core.commissioning import acceptable, point_from_result
+from ..core.commissioning import fit as commissioning_fit
 from ..core.errors import CheckRefused, ParameterError, UnknownActuator, UnknownCheck
 from ..settings import Settings
 from .events import CheckFinished, CheckStarted
@@ -449,8 +451,18 @@ class History:
         check_ids: Sequence[str],
         reference_m: float | None = None,
         fit_dead_volume: bool | None = None,
+        *,
+        full: bool = False,
+        end_stops: Mapping[str, int] | None = None,
+        origin: str = "rest",
     ) -> CalibrationRecord:
         """Fit a calibration from stored uncalibrated ok checks of ``aid`` and put it in force.
+
+        With ``full`` (the self-calibration, :mod:`service.engine.selfcal`): the full model
+        with the description's priors (:func:`service.core.commissioning.fit`), from ok
+        checks calibrated or not (each carries its raw volume ratio), ``end_stops`` saying
+        which checks were at an end stop (−1, +1), and only if the fit is good enough
+        (:func:`~service.core.commissioning.acceptable`).
 
         Raises
         ------
@@ -459,6 +471,8 @@ class History:
         CalibrationRefused
             A check is not usable, or the fit is ill-conditioned.
         """
+        if full:
+            return self._fit_full(aid, check_ids, end_stops or {}, origin)
         svc, store = self._require()
         points = []
         for cid in check_ids:
@@ -498,6 +512,43 @@ class History:
         except ParameterError as exc:
             raise CalibrationRefused(str(exc)) from None
         data = {"calibration": asdict(cal), "source_check_ids": list(check_ids)}
+        added = store.add_calibration(
+            aid, CALIBRATION_KIND, data, source_check_id=check_ids[0] if check_ids else None
+        )
+        svc.set_calibration(aid, added.version, cal)
+        return added
+
+    def _fit_full(
+        self, aid: str, check_ids: Sequence[str], end_stops: Mapping[str, int], origin: str
+    ) -> CalibrationRecord:
+        svc, store = self._require()
+        params = svc.actuator_params(aid)
+        if params is None:
+            raise UnknownActuator(f"no description of {aid} yet", code="actuator_not_described")
+        points = []
+        for cid in check_ids:
+            rec = store.get(cid)
+            if rec is None or rec.aid != aid:
+                raise UnknownCheck(f"no check {cid} of {aid}")
+            p = point_from_result(rec.result or {}, end_stop=int(end_stops.get(cid, 0)))
+            if p is None:
+                raise CalibrationRefused(
+                    f"check {cid} did not end ok with a raw volume ratio", code="check_not_usable"
+                )
+            points.append(p)
+        try:
+            cal = commissioning_fit(params, points)
+        except ParameterError as exc:
+            raise CalibrationRefused(str(exc)) from None
+        ok, why = acceptable(cal, params, points)
+        if not ok:
+            raise CalibrationRefused(why)
+        data = {
+            "calibration": asdict(cal),
+            "source_check_ids": list(check_ids),
+            "end_stops": {k: int(v) for k, v in end_stops.items() if v},
+            "origin": origin,
+        }
         added = store.add_calibration(
             aid, CALIBRATION_KIND, data, source_check_id=check_ids[0] if check_ids else None
         )

@@ -139,6 +139,36 @@
     return "—";
   }
 
+  // The leak check (issue 12): l/min (ANR) out of each chamber at the check's mean
+  // pressure, beyond the valves' tabled leakage, with its 95 % half-width.
+  function hasLeak(r) {
+    return !!r && r.leak_p_l_min !== null && r.leak_p_l_min !== undefined;
+  }
+
+  function leakText(r) {
+    if (!hasLeak(r)) return "—";
+    const one = (side) => {
+      const q = r[`leak_${side}_l_min`], u = r[`leak_${side}_u95_l_min`];
+      if (q === null || q === undefined) return `${side.toUpperCase()} —`;
+      return `${side.toUpperCase()} ${q.toFixed(2)}` + (u === null || u === undefined
+        ? "" : ` ± ${u.toFixed(2)}`);
+    };
+    const bar = r.leak_pressure_p_pa ? ` at ${(r.leak_pressure_p_pa / 1e5).toFixed(1)} bar` : "";
+    const base = r.leakage && r.leakage.baseline ? "" : " (no baseline: uncalibrated)";
+    return `${one("p")} · ${one("n")} l/min${bar}` + (r.leaking
+      ? ` — LEAK in ${r.leaking_chambers.toUpperCase()} (limit ${r.leak_limit_l_min} l/min)`
+      : "") + base;
+  }
+
+  function calibText(r) {
+    if (!r) return "—";
+    const b = r.budget || {};
+    const c = (b.calibration_m === null || b.calibration_m === undefined) ? ""
+      : `, its share ± ${(b.calibration_m * 1e3).toFixed(3)} mm (1 σ)`;
+    if (r.calibrated) return `calibrated v${r.calibration_version ?? "?"}${c}`;
+    return "uncalibrated (the description's own uncertainty)";
+  }
+
   function badge(health) {
     const n = health.ne107;
     const dark = n.letter === "S" || n.letter === "C";
@@ -199,7 +229,10 @@
       const last = a.last_result;
       const lastCell = el("td", {}, last ? [outcomeTag(last.outcome), " ",
         el("a", { href: "#", text: estimate(last), "data-action": "show",
-          "data-check": last.check_id })] : [el("span", { className: "muted", text: "—" })]);
+          "data-check": last.check_id }),
+        ...(last.leaking ? [" ", el("span", { className: "tag leak", text: "leak",
+          title: leakText(last) })] : [])]
+        : [el("span", { className: "muted", text: "—" })]);
       tbody.append(el("tr", { "data-aid": a.aid }, [
         el("td", {}, [el("a", { href: "#", text: a.aid, "data-action": "filter",
           "data-aid": a.aid })]),
@@ -381,6 +414,9 @@
     $("#check-reason").textContent = chk.reason || (r && r.reason) || "—";
     $("#check-estimate").textContent = estimate(r);
     $("#check-comparison").textContent = comparison(r);
+    $("#check-calibration").textContent = calibText(r);
+    $("#check-leak").textContent = leakText(r);
+    $("#check-leak").classList.toggle("leaking", !!(r && r.leaking));
     $("#check-force").textContent = r && r.max_abs_force_n !== null && r.max_abs_force_n !== undefined
       ? r.max_abs_force_n.toFixed(1) + " N" : "—";
     $("#check-duration").textContent = r && r.duration_s !== null && r.duration_s !== undefined

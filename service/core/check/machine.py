@@ -699,6 +699,10 @@ class StandstillCheck:
             if self._settle_end is not None and t <= self._settle_end:
                 self._settle_vals.append(y_hat)
             done_settle = self._settle_end is not None and t > self._settle_end
+            if isinstance(est, PycnometerEstimator) and self._batch_from >= 0:
+                # the batch is whole periods of the trajectory: count them (the governor
+                # may stretch a period in plant time)
+                done_settle = self._period_index >= self._batch_from + cfg.settle_periods
             timed_out = excite_t >= cfg.max_excite_s
             if self._exit_at_tau is None and (
                 (cfg.stop_on_convergence and done_settle) or timed_out
