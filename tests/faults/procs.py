@@ -257,9 +257,9 @@ class Stack:
     def _on_result(self, smp: zenoh.Sample) -> None:
         try:
             r = json.loads(smp.payload.to_bytes())
-        except ValueError:
-            return
-        if not isinstance(r, dict):
+        except (ValueError, RecursionError):
+            return  # a forged one (the fuzz puts on diag/**)
+        if not isinstance(r, dict) or not isinstance(r.get("check_id"), str):
             return
         with self.seen.cond:
             cid = str(r.get("check_id"))
@@ -270,7 +270,7 @@ class Stack:
     def _on_release(self, smp: zenoh.Sample) -> None:
         try:
             r = json.loads(smp.payload.to_bytes())
-        except ValueError:
+        except (ValueError, RecursionError):
             return
         with self.seen.cond:
             self.seen.releases.append((time.monotonic(), str(smp.key_expr), r))
@@ -305,12 +305,12 @@ class Stack:
                 raw = r.ok.payload.to_bytes()
                 try:
                     out.append(("ok", json.loads(raw)))
-                except ValueError:
+                except (ValueError, RecursionError):
                     out.append(("ok", raw))
             elif r.err is not None:
                 try:
                     out.append(("err", json.loads(r.err.payload.to_bytes())))
-                except ValueError:
+                except (ValueError, RecursionError):
                     out.append(("err", r.err.payload.to_string()))
         return out
 

@@ -30,21 +30,30 @@ pytestmark = pytest.mark.slow
 
 PER_KIND = 10 if LONG else 2
 
-Forge = Callable[[Event], Event | None]
+Forge = Callable[[Event], Event]
+
+
+def _p(f: Callable[[PressureSample], PressureSample]) -> Forge:
+    return lambda e: f(e) if isinstance(e, PressureSample) else e
+
+
+def _x(f: Callable[[PositionSample], PositionSample]) -> Forge:
+    return lambda e: f(e) if isinstance(e, PositionSample) else e
+
 
 KINDS: dict[str, tuple[str, type, Forge]] = {
     "pressure from the future": ("t + 0.999 s", PressureSample,
-                                 lambda e: replace(e, t=e.t + 0.999)),
+                                 _p(lambda e: replace(e, t=e.t + 0.999))),
     "pressure spike": ("p_P + 1.5 bar", PressureSample,
-                       lambda e: replace(e, p_p=e.p_p + 1.5e5)),  # type: ignore[union-attr]
+                       _p(lambda e: replace(e, p_p=e.p_p + 1.5e5))),
     "stale pressure": ("t − 5 s, seq 0", PressureSample,
-                       lambda e: replace(e, t=e.t - 5.0, seq=0)),
+                       _p(lambda e: replace(e, t=e.t - 5.0, seq=0))),
     "stale position": ("t − 23 s, value + 23 mm", PositionSample,
-                       lambda e: replace(e, t=e.t - 23.0, value=e.value + 0.023)),  # type: ignore[union-attr]
+                       _x(lambda e: replace(e, t=e.t - 23.0, value=e.value + 0.023))),
     "position from the future": ("t + 0.999 s", PositionSample,
-                                 lambda e: replace(e, t=e.t + 0.999)),
+                                 _x(lambda e: replace(e, t=e.t + 0.999))),
     "position jump": ("value + 2 mm", PositionSample,
-                      lambda e: replace(e, value=e.value + 0.002)),  # type: ignore[union-attr]
+                      _x(lambda e: replace(e, value=e.value + 0.002))),
 }
 
 
@@ -68,7 +77,8 @@ class ForgeOnce(FaultLink):
 def test_a_single_forged_sample_never_aborts(name: str, reliability: Recorder) -> None:
     how, kind, forge = KINDS[name]
     rng = np.random.default_rng(zlib.crc32(name.encode()))
-    aborted, runs = 0, []
+    aborted = 0
+    runs: list[tuple[float, FaultRun, ForgeOnce]] = []
     for i in range(PER_KIND):
         at = float(rng.uniform(0.05, 1.55))  # anywhere in the check
         y0 = float(rng.uniform(-0.015, 0.015))
@@ -82,7 +92,7 @@ def test_a_single_forged_sample_never_aborts(name: str, reliability: Recorder) -
             after = max(after, abs(link.true_y - y_rel))
         run = FaultRun(rep, link, y0, link.core.accounts.get(f"f{i}"), link.max_dev_m,
                        link.max_dev_m, after)
-        runs.append((at, run))
+        runs.append((at, run, link))
         aborted += rep.outcome is not Outcome.OK
     reliability(
         group="forged",
@@ -93,13 +103,13 @@ def test_a_single_forged_sample_never_aborts(name: str, reliability: Recorder) -
         outcome=f"{PER_KIND - aborted} ok, {aborted} aborted; the forged one dropped and "
         "counted each time",
         expected="ok; the lone sample dropped and counted, never an abort",
-        handback="; ".join(sorted({f"{r.handback_s() or 0:.3f} s" for _, r in runs})[:1])
-        + " from the release to rest (the normal ending)",
-        motion_um=max(r.max_dev_m for _, r in runs) * 1e6,
+        handback=f"≤ {max(r.handback_s() or 0.0 for _, r, _ in runs):.3f} s from the release "
+        "to rest (the normal ending)",
+        motion_um=max(r.max_dev_m for _, r, _ in runs) * 1e6,
         lost=None,
     )
-    for at, run in runs:
-        assert run.link.done == 1
+    for at, run, forged in runs:
+        assert forged.done == 1
         assert run.report.outcome is Outcome.OK, (at, run.report.reason)
         assert_safe(run)
     assert aborted == 0

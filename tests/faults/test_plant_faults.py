@@ -11,7 +11,6 @@ a second, judged against the plant's truth (``common.assert_safe``).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -172,6 +171,9 @@ def test_plant_fault(case: Case, reliability: Recorder) -> None:
         _record(case, runs, reliability, motion)
 
 
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="no guard sees a sensor drift "
+                   "that the check's own loop compensates: the true force leaves the margin and "
+                   "the piston breaks away before the motion guard aborts (estimator work)")
 def test_a_drifting_sensor_the_check_cannot_see(reliability: Recorder) -> None:
     """A P sensor drifting at 20 kPa/s: the check holds the *measured* force at F0, so the
     true force leaves its margin at ≈ 144 N/s and the piston breaks away; the motion guard
@@ -187,11 +189,7 @@ def test_a_drifting_sensor_the_check_cannot_see(reliability: Recorder) -> None:
     rep = run.report
     assert rep.outcome is Outcome.ABORTED and rep.offset_m is None  # never an offset
     _record(case, [run], reliability, [run.max_dev_m])
-    _xfail_unless(
-        run.max_dev_m <= 5e-6,
-        f"the piston moved {run.max_dev_m * 1e6:.0f} µm before the motion guard aborted "
-        f"({rep.reason[:60]})",
-    )
+    assert run.max_dev_m <= 5e-6, f"the piston moved {run.max_dev_m * 1e6:.0f} µm"
 
 
 SHARED: list[tuple[str, str, SensorFault]] = [
@@ -204,6 +202,9 @@ SHARED: list[tuple[str, str, SensorFault]] = [
 ]
 
 
+@pytest.mark.xfail(strict=True, raises=(AssertionError, ValueError), reason="the simulated "
+                   "adapter's controller hands back on the dead sensor: frozen, its loops drive "
+                   "the piston into its end stop; NaN, it raises (plant_adapter/sim/controller.py)")
 @pytest.mark.parametrize(("name", "injected", "fault"), SHARED, ids=[s[0] for s in SHARED])
 def test_a_sensor_the_plant_controller_shares(
     name: str, injected: str, fault: SensorFault, reliability: Recorder
@@ -223,20 +224,9 @@ def test_a_sensor_the_plant_controller_shares(
                     outcome=f"the simulated adapter raised: {exc}", expected=case.expected,
                     handback="the simulated plant stopped", motion_um=None, lost=None,
                     notes="a bug of the simulated adapter's controller, not of the service")
-        pytest.xfail(f"the simulated adapter's controller raises on a NaN reading: {exc}")
+        raise
     rep = run.report
     assert rep.outcome is Outcome.ABORTED and rep.reason.startswith(case.reasons), rep.reason
     assert run.max_dev_check_m <= 5e-6  # the service's part: no motion until its release
     _record(case, [run], reliability, [run.max_dev_m])
-    _xfail_unless(
-        run.max_dev_m <= 5e-6,
-        f"the simulated controller's hand-back moved the piston {run.max_dev_m * 1e3:.1f} mm "
-        "on the dead sensor",
-    )
-
-
-def _xfail_unless(ok: bool, why: str, xfail: Callable[[str], Any] = pytest.xfail) -> None:
-    """A known defect: xfail with ``why`` while it lasts; once fixed the test passes and
-    says so (strict: remove the xfail)."""
-    if not ok:
-        xfail(why)
+    assert run.max_dev_m <= 5e-6, f"the hand-back moved the piston {run.max_dev_m * 1e3:.1f} mm"
