@@ -9,9 +9,10 @@ Used by ``tests/e2e/test_fleet.py`` and ``python -m bench.scaleout``::
         ...
 
 Topology: router ``r1`` listens; router ``r2`` listens and connects to ``r1``
-(more routers link to ``r1`` the same way). The simulated plant and ``diag-1``
-are clients of ``r1``; the other instances spread over the other routers. The
-observer session of this process is a client of ``r1`` and sees everything:
+(more routers link to ``r1`` the same way). The simulated plant (one adapter
+process, or several that share its actuators out) and ``diag-1`` are clients
+of ``r1``; the other instances spread over the other routers. The observer
+session of this process is a client of ``r1`` and sees everything:
 instance tokens, leases (``diag/lease/*/*``, with the time each came and went),
 check states and results; the plant's ``stats`` queryable says how many valve
 commands each actuator got from a second driver (``received.second_source``).
@@ -159,6 +160,9 @@ class Cluster:
         The instance that also runs its REST process (its port is :attr:`http_port`).
     router_args : sequence of str
         More arguments of every router (``--cfg KEY:VALUE``).
+    plants : int
+        Adapter processes the plant's actuators are dealt to (one plant of
+        ``n_actuators``, several gateways: each simulation loop its own core share).
     """
 
     def __init__(
@@ -171,6 +175,7 @@ class Cluster:
         settings: Mapping[str, str] | None = None,
         http_instance: str | None = None,
         router_args: Sequence[str] = (),
+        plants: int = 1,
     ) -> None:
         if routers < 1 or instances < 1:
             raise ValueError("a cluster needs a router and an instance")
@@ -187,14 +192,20 @@ class Cluster:
                 args += ["-e", _ep(self.router_ports[0])]
             args += list(router_args)
             self.routers.append(Proc(f"r{i + 1}", args, tmp / f"r{i + 1}.log"))
-        (tmp / "plant.toml").write_text(self.toml)
-        self.plant = Proc(
-            "plant",
-            [py, "-m", "plant_adapter.cli", "--plant", str(tmp / "plant.toml"), "-m", "client",
-             "-e", _ep(self.router_ports[0]), "--no-multicast-scouting",
-             "--report-interval-s", "5"],
-            tmp / "plant.log",
-        )  # fmt: skip
+        head, *blocks = self.toml.split("[[actuator]]")
+        self.plants: list[Proc] = []
+        for j in range(plants):  # actuators dealt round-robin to the adapter processes
+            name = "plant" if plants == 1 else f"plant-{j + 1}"
+            body = head + "".join("[[actuator]]" + b for b in blocks[j::plants])
+            (tmp / f"{name}.toml").write_text(body)
+            self.plants.append(Proc(
+                name,
+                [py, "-m", "plant_adapter.cli", "--plant", str(tmp / f"{name}.toml"),
+                 "-m", "client", "-e", _ep(self.router_ports[0]), "--no-multicast-scouting",
+                 "--report-interval-s", "5"],
+                tmp / f"{name}.log",
+            ))  # fmt: skip
+        self.plant = self.plants[0]
         self.instances: dict[str, Proc] = {}
         self.router_of: dict[str, int] = {}
         extra = dict(settings or {})
@@ -244,7 +255,8 @@ class Cluster:
             s.declare_subscriber("diag/*/state", self._on_state),
         ]
         del o
-        self.plant.start()
+        for pl in self.plants:
+            pl.start()
         for p in self.instances.values():
             p.start()
 
@@ -252,7 +264,8 @@ class Cluster:
         """Stop everything (instances first, with SIGINT), close the observer."""
         for p in self.instances.values():
             p.stop()
-        self.plant.stop()
+        for pl in self.plants:
+            pl.stop()
         for d in self._decls:
             try:
                 d.undeclare()

@@ -20,7 +20,9 @@ Two linked routers, three service instances (``diag-1`` on ``r1`` with the plant
    answers for every actuator and names the instance that answered.
 
 The bounded variant (9 actuators) runs in the default suite; the 60-actuator one is
-``heavy`` (``STANDSTILL_HEAVY=1``).
+``heavy`` (``STANDSTILL_HEAVY=1``), its plant on two adapter processes. Both are
+real-time runs on a shared 2-core host: aborts a loaded host causes are safe ones
+(``SAFE_ABORTS``) and are retried; rerun alone before concluding from a failure.
 """
 
 from __future__ import annotations
@@ -59,7 +61,9 @@ def _get(url: str) -> Any:
         return json.loads(resp.read())
 
 
-def run_scenario(tmp: Path, n: int, max_active: int, seed: int = 13) -> dict[str, Any]:
+def run_scenario(
+    tmp: Path, n: int, max_active: int, plants: int = 1, seed: int = 13
+) -> dict[str, Any]:
     """The five phases (module docstring); the figures measured on the way.
 
     ``max_active`` checks at once per instance: the plant of this 2-core host keeps
@@ -69,7 +73,7 @@ def run_scenario(tmp: Path, n: int, max_active: int, seed: int = 13) -> dict[str
     t_start = time.monotonic()
     settings = {**SETTINGS, "engine": f"max_active = {max_active}"}
     with Cluster(tmp, n, instances=3, routers=2, seed=seed, settings=settings,
-                 http_instance="diag-1") as c:
+                 http_instance="diag-1", plants=plants) as c:
         seen = c.seen
         c.wait_ready(120.0)
         first = c.sole_holders()
@@ -230,5 +234,7 @@ def test_a_fleet_of_three_fails_over_and_answers_at_one_url(tmp_path: Path) -> N
 
 @pytest.mark.heavy
 def test_sixty_actuators_three_instances_two_routers(tmp_path: Path) -> None:
-    figures = run_scenario(tmp_path, 60, max_active=2)
+    # the plant's 60 actuators on two adapter processes (a gateway each): one simulation
+    # loop of 60 does not keep real time beside three engines on two cores
+    figures = run_scenario(tmp_path, 60, max_active=1, plants=2)
     print("fleet figures:", figures)
