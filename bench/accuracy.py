@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -173,7 +173,9 @@ def _run(
     link = _link(mp, y0, seed, lost)
     if disturbance is not None:
         link._disturbance = disturbance  # noqa: SLF001 - the bench pushes the piston
-    kind = "homing" if mp.config.sensors.position_kind == "incremental" else "self_check"
+    kind: Literal["homing", "self_check"] = (
+        "homing" if mp.config.sensors.position_kind == "incremental" else "self_check"
+    )
     t0 = time.perf_counter()
     rep = run_check(link, config, kind, f"b{seed}", params=params)
     now = datetime.now(UTC)
@@ -423,7 +425,7 @@ def _jobs(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 def _cost(job: dict[str, Any]) -> float:
     if job["job"] == "plant":
-        return 8.0 + job["healthy"] + (12 if job["sensor"] == "absolute" else 0)
+        return 8.0 + float(job["healthy"]) + (12.0 if job["sensor"] == "absolute" else 0.0)
     if job["job"] == "condition":
         return float(job["checks"])
     return 1.0
@@ -571,8 +573,8 @@ def _plots(rows: list[dict[str, Any]], stats: dict[str, Any], out: Path) -> None
         rs = [
             r
             for r in rows
-            if r["study"] == "decisions" and r["calibrated"] == cal and r["leak_p_l_min"] is not None
-            and r["outcome"] != "aborted"
+            if r["study"] == "decisions" and r["calibrated"] == cal
+            and r["leak_p_l_min"] is not None and r["outcome"] != "aborted"
         ]  # fmt: skip
         for r in rs:
             side = r["leak_side"] or "p"
@@ -634,11 +636,14 @@ def main(argv: list[str] | None = None) -> int:
             if g:
                 label = f"{cond}, {fam}" + (" (held out)" if fam == HELD_OUT else "")
                 stats["conditions"][label] = _acc(g)
-    unc_all = [r for r in rows if r["study"] == "conditions" and r["condition"] != "exact description"]
+    unc_all = [
+        r for r in rows if r["study"] == "conditions" and r["condition"] != "exact description"
+    ]
     for fam in FAMILIES:
         for cal in (False, True):
             g = [r for r in rows if r["study"] == "decisions" and r["family"] == fam
-                 and r["calibrated"] == cal and r["bias_m"] == 0.0 and r["leak_l_min"] == 0.0]  # fmt: skip
+                 and r["calibrated"] == cal and r["bias_m"] == 0.0
+                 and r["leak_l_min"] == 0.0]  # fmt: skip
             if g:
                 label = f"{fam}{' (held out)' if fam == HELD_OUT else ''}, " + (
                     "self-calibrated" if cal else "uncalibrated"
@@ -660,9 +665,11 @@ def main(argv: list[str] | None = None) -> int:
     stats["decisions_uncalibrated"] = _decisions(rows, False)
     stats["decisions_calibrated"] = _decisions(rows, True)
     train = [r for r in rows if r["study"] == "decisions" and r["calibrated"]
-             and r["family"] != HELD_OUT and r["bias_m"] == 0.0 and r["leak_l_min"] == 0.0]  # fmt: skip
+             and r["family"] != HELD_OUT and r["bias_m"] == 0.0
+             and r["leak_l_min"] == 0.0]  # fmt: skip
     held = [r for r in rows if r["study"] == "decisions" and r["calibrated"]
-            and r["family"] == HELD_OUT and r["bias_m"] == 0.0 and r["leak_l_min"] == 0.0]  # fmt: skip
+            and r["family"] == HELD_OUT and r["bias_m"] == 0.0
+            and r["leak_l_min"] == 0.0]  # fmt: skip
     for case in ("leak 20 l/min", "gas 40 K off the wall", "piston creeping"):
         g = [r for r in rows if r["study"] == "validity" and r["case"] == case]
         stats["validity"][case] = {

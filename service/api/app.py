@@ -32,7 +32,7 @@ from .auth import Scope, TokenRegistry
 from .deps import BEARER_SCHEME, AppContext, access_of
 from .errors import install_error_handlers
 from .guard import HttpGuard
-from .routes import actuators, calibrations, checks, fleet, system
+from .routes import actuators, calibrations, checks, commissioning, fleet, system
 from .views import API_PREFIX
 
 __all__ = ["DASHBOARD_CSP", "DOCS_CSP", "create_app", "web_directory"]
@@ -61,6 +61,7 @@ ROUTERS = (
     actuators.router,
     checks.router,
     calibrations.router,
+    commissioning.router,
     system.schedule_router,
     fleet.router,
     system.probes,

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
@@ -90,7 +91,7 @@ class EngineApi:
             "history": self._history,
             "record": lambda a: self._stored(self._store().get(_str(a, "check_id"))),
             "latest": lambda a: self._stored(
-                self._store().latest(_str(a, "aid"), a.get("kind"))
+                self._store().latest(_str(a, "aid"), _opt_str(a, "kind"))
             ),
             "latest_offset": lambda a: self._stored(self._store().latest_offset(_str(a, "aid"))),
             "store_actuators": lambda a: self._store().actuators(),
@@ -134,6 +135,17 @@ class EngineApi:
             except StandstillError as exc:
                 self.node.reply_err(
                     q, {"error": "refused", "reason": str(exc)[:300], "instance": me}
+                )
+                return
+            except (RecursionError, ArithmeticError) as exc:  # nested too deep, inf → int
+                self.node.reply_err(
+                    q, {"error": "bad_request", "reason": type(exc).__name__, "instance": me}
+                )
+                return
+            except Exception:  # every get is answered; the defect is logged once
+                log.exception("API operation %s failed", op)
+                self.node.reply_err(
+                    q, {"error": "internal", "reason": "the operation failed", "instance": me}
                 )
                 return
             q.reply(key, encode({"ok": body}), encoding=_JSON)
@@ -198,12 +210,12 @@ class EngineApi:
     def _history(self, a: dict[str, Any]) -> Any:
         page = self._store().history(
             a.get("aid"),
-            kind=a.get("kind"),
-            outcome=a.get("outcome"),
+            kind=_opt_str(a, "kind"),
+            outcome=_opt_str(a, "outcome"),
             since=_opt_float(a.get("since")),
             until=_opt_float(a.get("until")),
-            limit=int(a.get("limit", 50)),
-            offset=int(a.get("offset", 0)),
+            limit=_int(a, "limit", 50, 1, 2**31),
+            offset=_int(a, "offset", 0, 0, 2**62),
         )
         return {
             "items": [asdict(r) for r in page.items],
@@ -237,7 +249,7 @@ class EngineApi:
         except CheckRefused as exc:
             self.node.reply_err(q, exc.to_json())
             return
-        except (ValueError, TypeError) as exc:
+        except (ValueError, TypeError, ArithmeticError) as exc:
             self.node.reply_err(q, {"error": "bad_request", "reason": str(exc)[:300]})
             return
         if blob is None:
@@ -256,7 +268,10 @@ def _args(q: zenoh.Query) -> dict[str, Any]:
         return {}
     if len(raw) > MAX_PAYLOAD:
         raise ValueError(f"payload of {len(raw)} bytes is too large")
-    obj = json.loads(raw)
+    try:
+        obj = json.loads(raw)
+    except RecursionError:
+        raise ValueError("the payload is nested too deep") from None
     if not isinstance(obj, dict):
         raise ValueError("the payload must be a JSON object")
     return obj
@@ -269,9 +284,26 @@ def _str(a: dict[str, Any], key: str) -> str:
     return v
 
 
+def _opt_str(a: dict[str, Any], key: str) -> str | None:
+    v = a.get(key)
+    if v is None:
+        return None
+    return _str(a, key)
+
+
+def _int(a: dict[str, Any], key: str, default: int, lo: int, hi: int) -> int:
+    v = a.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ValueError(f"{key!r} must be an integer in [{lo}, {hi}]")
+    return v
+
+
 def _opt_float(v: Any) -> float | None:
     if v is None:
         return None
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError("expected a number")
-    return float(v)
+    f = float(v)
+    if not math.isfinite(f):
+        raise ValueError("expected a finite number")
+    return f

@@ -208,6 +208,9 @@ class History:
         ]
         self._writer = threading.Thread(target=self._write_loop, name="history", daemon=True)
         self._writer.start()
+        node = getattr(svc, "node", None)
+        if node is not None:  # results are published once stored (or spooled)
+            node.when_durable = self.when_recorded
 
     def _try_open(self) -> bool:
         try:
@@ -495,7 +498,16 @@ class History:
                 raise CalibrationRefused(
                     f"check {cid} lacks an estimate", code="check_not_usable"
                 )
-            points.append(CalibrationPoint(float(y), float(u), float(e)))  # type: ignore[arg-type]
+            b = r.get("budget")
+            sd = b.get("sigma_fit_m") if isinstance(b, dict) else None
+            points.append(
+                CalibrationPoint(
+                    float(y),  # type: ignore[arg-type]
+                    float(u),  # type: ignore[arg-type]
+                    float(e),  # type: ignore[arg-type]
+                    sigma_m=float(sd) if isinstance(sd, (int, float)) and sd > 0 else None,
+                )
+            )
         params = svc.actuator_params(aid)
         if params is None:
             raise UnknownActuator(f"no description of {aid} yet", code="actuator_not_described")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime
 from typing import Any
 
@@ -235,6 +235,24 @@ class LocalPort:
     def schedule_plan(self) -> list[PlannedCheck] | None:
         d = self._driver()
         return d.plan() if d is not None else None
+
+    def call(self, op: str, args: Mapping[str, Any] | None = None) -> Any:
+        """An operation an extension of the service answers (its ``api_ops``, e.g. the
+        self-calibration's ``commissioning``), as :meth:`RemotePort.call
+        <service.engine.remote_port.RemotePort.call>` asks it over Zenoh.
+
+        Raises
+        ------
+        ServiceUnavailable
+            No extension answers ``op``.
+        """
+        for ext in self.svc.extensions:
+            fn = getattr(ext, "api_ops", {}).get(op)
+            if fn is not None:
+                return fn(dict(args or {}))
+        from ..core.errors import ServiceUnavailable
+
+        raise ServiceUnavailable(f"this service does not answer {op!r}", code="not_available")
 
     def subscribe_events(self, on_event: Callable[[PortEvent], None]) -> Unsubscribe:
         bus = self.svc.bus

@@ -167,6 +167,10 @@ class ZenohNode:
         self._unsubscribe: list[Callable[[], None]] = []
         self.api_handlers: dict[str, Callable[[zenoh.Query], None]] = {}
         """Extra queryables ``diag/service/<instance>/api/<op>`` (the service's own API)."""
+        self.when_durable: Callable[[str, Callable[[], None]], None] = lambda cid, fn: fn()
+        """Calls its function once the result of a check is stored durably (the history's
+        :meth:`~service.engine.history.History.when_recorded`): a result is published
+        only then, so a crash never leaves a published result the store has not."""
         self.answers: Callable[[str], bool] = lambda aid: True
         """Whether this instance speaks for an actuator (its check and latest-result
         queries, its health); in a fleet, :meth:`~service.engine.ownership.Ownership.answers`:
@@ -306,6 +310,9 @@ class ZenohNode:
         )
 
     def _on_finished(self, ev: CheckFinished) -> None:
+        self.when_durable(ev.result.check_id, lambda: self._publish_finished(ev))
+
+    def _publish_finished(self, ev: CheckFinished) -> None:
         r = ev.result
         self.publish(self.dkeys.result(r.aid), r.to_json())
         if r.kind == "homing" and r.outcome is Outcome.OK and r.offset_m is not None:
@@ -468,6 +475,12 @@ class ZenohNode:
     def _answer_latest(self, q: zenoh.Query) -> None:
         key = str(q.key_expr)
         aid = self.dkeys.aid_of(key, "result/latest")
+        if aid is None and not any(c in key for c in "*$"):
+            if self.answers(key):  # one key, but not an actuator id: refused as a check is
+                self.reply_err(
+                    q, {"error": "bad_aid", "reason": f"{key}: not an actuator id"}
+                )
+            return
         statuses = self.registry.statuses()
         if aid is not None:
             if not self.answers(aid):

@@ -342,6 +342,9 @@ def build_service(
         from .history import History
 
         svc.extensions.append(History(settings))
+        from .selfcal import SelfCalibration
+
+        svc.extensions.append(SelfCalibration(settings))  # after History: it uses its store
         from .schedule import ScheduleDriver
 
         driver = ScheduleDriver.from_settings(settings)

@@ -389,7 +389,7 @@ def test_openapi_security_is_what_is_enforced(
                 r = c.request(method.upper(), url, json={"kind": "homing"})
                 # what the service must enforce: writes always, reads unless anonymous
                 is_read = method == "get" and (path.startswith("/api/v1/") or path == "/metrics")
-                must = method == "post" or (is_read and not anonymous)
+                must = method in ("post", "put", "patch", "delete") or (is_read and not anonymous)
                 assert ("security" in op) is must, (method, path)
                 if must:
                     assert op["security"] == [{"HTTPBearer": []}], (path, method)

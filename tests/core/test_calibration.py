@@ -43,7 +43,10 @@ def test_three_point_calibration_removes_a_differential_valve_error() -> None:
     points = []
     for k, y0 in enumerate((-0.019, 0.001, 0.019)):
         rep, _ = _check(cfg, y0, seed=100 + k)
-        points.append(CalibrationPoint(rep.y_hat_m, rep.uncertainty_m, rep.sensor_value_m))
+        sd = rep.budget["sigma_fit_m"]  # the check's own σ (its interval holds the bias too)
+        points.append(
+            CalibrationPoint(rep.y_hat_m, rep.uncertainty_m, rep.sensor_value_m, sigma_m=sd)
+        )
     params = actuator_from_description(describe(cfg))
     cal = calibrate(points, params.cylinder)
     true_r = 1.03 / 0.97 - 1.0

@@ -26,7 +26,6 @@ an answer (the unanswered ones are counted and listed).
 from __future__ import annotations
 
 import json
-import math
 import re
 import string
 import threading
@@ -93,7 +92,17 @@ def fuzz(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzz]:
 
 
 def _home(s: Stack) -> dict[str, Any]:
-    cid = s.start_check(AID)
+    for _ in range(5):  # a fuzzed get (check, commissioning point) may have started one
+        replies = s.gets(f"diag/{AID}/check?kind=homing")
+        assert len(replies) == 1, replies
+        what, body = replies[0]
+        if what == "ok":
+            break
+        assert body.get("error") == "busy", replies
+        s.wait_result(str(body["check_id"]), 60.0)
+    else:
+        raise AssertionError("the actuator stayed busy")
+    cid = str(body["check_id"])
     r = s.wait_result(cid, 60.0)
     assert r["outcome"] == "ok", r["reason"]
     assert abs(r["offset_m"] - OFFSET) <= max(r["uncertainty_m"], 0.3e-3), r
@@ -407,32 +416,7 @@ def test_fuzz_the_service_api(fuzz: Fuzz, reliability: Recorder) -> None:
                    "gets on every operation of the service's API (and unknown ones) with "
                    "hostile JSON bodies")
     assert g.sent >= N * 0.9
-    # the unanswered ones are the two known defects (the xfail tests below), nothing else
-    other = [u for u in g.unanswered if not _known_api_defect(u)]
-    assert not other, other[:5]
-
-
-def _known_api_defect(u: tuple[str, str, bytes]) -> bool:
-    """Deep nesting (RecursionError), or a number where the API takes an integer that is
-    not finite or beyond SQLite's 64 bits (OverflowError): the API's handler catches
-    neither (the xfail tests at the end)."""
-    try:
-        body = json.loads(u[2])
-    except RecursionError:
-        return True
-    except ValueError:
-        return False
-    if not isinstance(body, dict):
-        return False
-    for k in ("limit", "offset", "since", "until"):
-        v = body.get(k)
-        if isinstance(v, bool):
-            continue
-        if isinstance(v, int) and abs(v) >= 2**63:
-            return True
-        if isinstance(v, float) and (not math.isfinite(v) or abs(v) >= 2**63):
-            return True
-    return False
+    assert not g.unanswered, [_show(u) for u in g.unanswered[:5]]
 
 
 def _show(u: tuple[str, str, bytes]) -> str:
@@ -493,26 +477,22 @@ def _one(s: Stack, selector: str, payload: bytes | None) -> list[tuple[str, Any]
     return s.gets(selector, payload, timeout_s=3.0)
 
 
-@pytest.mark.xfail(strict=True, reason="service/engine/api_server.py: a body nested deeper "
-                   "than json's recursion limit raises RecursionError, which the API handler "
-                   "does not catch: the get has no answer (the node logs a traceback)")
-def test_a_deeply_nested_api_body_is_answered(fuzz: Fuzz) -> None:
+def test_a_deeply_nested_api_body_is_refused(fuzz: Fuzz) -> None:
     body = b"[" * 5000 + b"]" * 5000
-    assert _one(fuzz.stack, f"diag/service/{fuzz.stack.instance}/api/history", body)
+    r = _one(fuzz.stack, f"diag/service/{fuzz.stack.instance}/api/history", body)
+    assert [(w, b["error"]) for w, b in r] == [("err", "bad_request")]
 
 
-@pytest.mark.xfail(strict=True, reason="service/engine/api_server.py: history's limit and "
-                   "offset go through int() unchecked: Infinity or 1e400 raise OverflowError, "
-                   "not caught: the get has no answer")
-def test_an_infinite_history_limit_is_answered(fuzz: Fuzz) -> None:
-    body = b'{"limit": Infinity}'
-    assert _one(fuzz.stack, f"diag/service/{fuzz.stack.instance}/api/history", body)
+@pytest.mark.parametrize("body", [b'{"limit": Infinity}', b'{"limit": 1e400}',
+                                  b'{"offset": 9223372036854775808}', b'{"kind": 3}',
+                                  b'{"since": NaN}'])  # fmt: skip
+def test_an_unusable_history_argument_is_refused(fuzz: Fuzz, body: bytes) -> None:
+    r = _one(fuzz.stack, f"diag/service/{fuzz.stack.instance}/api/history", body)
+    assert [(w, b["error"]) for w, b in r] == [("err", "bad_request")], r
 
 
-@pytest.mark.xfail(strict=True, reason="service/engine/node.py: a get on "
-                   "diag/<not an actuator id>/result/latest has no answer, while the same on "
-                   "diag/<not an actuator id>/check is refused bad_aid")
-def test_an_invalid_id_gets_no_latest_answer(fuzz: Fuzz) -> None:
+def test_an_invalid_id_is_refused_on_check_and_latest(fuzz: Fuzz) -> None:
     long_id = "x" * 65
     assert _one(fuzz.stack, f"diag/{long_id}/check?kind=homing", None)[0][1]["error"] == "bad_aid"
-    assert _one(fuzz.stack, f"diag/{long_id}/result/latest", None)
+    r = _one(fuzz.stack, f"diag/{long_id}/result/latest", None)
+    assert [(w, b["error"]) for w, b in r] == [("err", "bad_aid")], r

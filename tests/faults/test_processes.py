@@ -51,6 +51,8 @@ seed = 42
 OFFSETS = {"fx-a": 0.0031, "fx-b": -0.0022}
 AIDS = list(OFFSETS)
 MOTION_BOUND_M = 5e-6
+GAS_SETTLE_S = 4.0
+"""Plant seconds after a hand-back for the gas to reach the wall temperature again."""
 SAFE = ("stale", "window revoked", "overload", "disappeared", "went away")
 
 
@@ -272,6 +274,10 @@ def test_router_restart(env: Stack, reliability: Recorder) -> None:
     rec = env.api("record", {"check_id": cid})
     moved, end_t, acc = _plant_truth(env, aid, cid)
     ended_s = _utc_s(rec["ended_at"]) - t_wall if rec.get("ended_at") else None
+    # the vented gas warms back to the wall over a few thermal time constants (≈ 1 s);
+    # a homing started at once ends "model invalid" (honestly): wait for it in plant time
+    if end_t is not None:
+        env.wait_stats(aid, lambda st: float(st["t"]) >= end_t + GAS_SETTLE_S, 30.0)
     again = _home_ok(env, aid)
     after = _stored_ids(env)
     reliability(

@@ -16,6 +16,7 @@ from service.core.results import Health
 from service.engine.events import (
     HOOK_NAMES,
     ActuatorChanged,
+    CalibrationChanged,
     CheckDriving,
     CheckFinished,
     CheckQueued,
@@ -159,6 +160,7 @@ def test_every_event_type_has_its_hook_list() -> None:
         CheckFinished(None, {}),  # type: ignore[arg-type]  # the bus does not look inside
         HealthChanged("a", INITIAL),
         ActuatorChanged("a", True, False),
+        CalibrationChanged("a", 1, {"ratio_error": 0.01}, "self-calibration"),
     ]
     got: dict[str, list[Any]] = {name: [] for name in bus.hooks}
     for name in bus.hooks:

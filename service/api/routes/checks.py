@@ -311,10 +311,11 @@ async def live(ctx: CtxDep, check_id: CheckIdPath, request: Request) -> Streamin
                     yield b": ping\n\n"
                     continue
                 wake.clear()
+                done = bool(ended)  # before the drain: every sample precedes the end
                 batch = [_clean(buf.popleft()) for _ in range(len(buf))]
                 if batch:
                     yield _sse("samples", batch)
-                if ended:
+                if done:
                     yield _sse("result", _clean(ended[0]))
                     return
                 if await request.is_disconnected():

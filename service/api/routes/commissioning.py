@@ -14,7 +14,7 @@ conditioned, the end stops included for an encoder:
    published; ``POST …/commissioning/finish`` fits it from the points so far.
 
 The operation is the service's ``commissioning`` (over Zenoh ``diag/service/<instance>/
-api/commissioning``, or in-process): a port that does not answer it gives 501.
+api/commissioning``, or in-process): a service without it (no store) gives 404 ``not_available``.
 """
 
 from __future__ import annotations
@@ -73,12 +73,12 @@ class PointIn(BaseModel):
 def _call(ctx: Any, aid: str, action: str, **args: Any) -> CommissioningOut:
     call = getattr(ctx.port, "call", None)
     if call is None:
-        raise ApiError(501, "not_available", "this service port does not answer commissioning")
+        raise ApiError(404, "not_available", "this service port does not answer commissioning")
     try:
         body = call("commissioning", {"aid": aid, "action": action, **args})
     except CheckRefused as exc:
         if exc.code == "not_available":
-            raise ApiError(501, exc.code, exc.message) from None
+            raise ApiError(404, exc.code, exc.message) from None
         if exc.code in ("calibration_refused", "check_not_usable", "bad_request"):
             raise ApiError(422, exc.code, exc.message) from None
         raise
@@ -88,7 +88,7 @@ def _call(ctx: Any, aid: str, action: str, **args: Any) -> CommissioningOut:
 @router.get(
     "/{aid}/commissioning",
     response_model=CommissioningOut,
-    responses=error_responses(401, 404, 501, 503),
+    responses=error_responses(401, 404, 503),
     summary="Where commissioning stands and what to do next",
 )
 def commissioning_status(ctx: CtxDep, aid: AidPath) -> CommissioningOut:
@@ -100,7 +100,7 @@ def commissioning_status(ctx: CtxDep, aid: AidPath) -> CommissioningOut:
     response_model=CommissioningOut,
     status_code=201,
     dependencies=[WriteAccess],
-    responses=error_responses(401, 403, 404, 501, 503),
+    responses=error_responses(401, 403, 404, 503),
     summary="Start a commissioning session (only its points count)",
 )
 def commissioning_start(ctx: CtxDep, aid: AidPath) -> CommissioningOut:
@@ -112,7 +112,7 @@ def commissioning_start(ctx: CtxDep, aid: AidPath) -> CommissioningOut:
     response_model=CommissioningOut,
     status_code=202,
     dependencies=[WriteAccess],
-    responses=error_responses(401, 403, 404, 409, 422, 501, 503),
+    responses=error_responses(401, 403, 404, 409, 422, 503),
     summary="Run the check of a commissioning point where the piston is now",
 )
 def commissioning_point(
@@ -131,7 +131,7 @@ def commissioning_point(
     "/{aid}/commissioning/finish",
     response_model=CommissioningOut,
     dependencies=[WriteAccess],
-    responses=error_responses(401, 403, 404, 422, 501, 503),
+    responses=error_responses(401, 403, 404, 422, 503),
     summary="Fit the calibration from the session's points now",
 )
 def commissioning_finish(ctx: CtxDep, aid: AidPath) -> CommissioningOut:
@@ -142,7 +142,7 @@ def commissioning_finish(ctx: CtxDep, aid: AidPath) -> CommissioningOut:
     "/{aid}/commissioning",
     response_model=CommissioningOut,
     dependencies=[WriteAccess],
-    responses=error_responses(401, 403, 404, 501, 503),
+    responses=error_responses(401, 403, 404, 503),
     summary="End the commissioning session (the calibration in force stays)",
 )
 def commissioning_cancel(ctx: CtxDep, aid: AidPath) -> CommissioningOut:
