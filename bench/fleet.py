@@ -221,12 +221,17 @@ def processes(n: int, seed: int, tmp: Path) -> Iterator[tuple[int, subprocess.Po
         _stop(plant)
 
 
-def run_fleet(n: int, seed: int, timeout_s: float) -> dict[str, Any]:
-    """Home ``n`` actuators at once; the row of the table."""
+def run_fleet(
+    n: int, seed: int, timeout_s: float, profile: Path | None = None
+) -> dict[str, Any]:
+    """Home ``n`` actuators at once; the row of the table. With ``profile``, py-spy
+    samples the service over the checks (collapsed stacks written there)."""
     _, truth = plant_toml(n, seed)
     by_aid = {t["aid"]: t for t in truth}
+    keep = os.environ.get("BENCH_KEEP")  # a directory: keep the processes' logs there
     with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
+        tmp = Path(keep) / f"n{n}" if keep else Path(d)
+        tmp.mkdir(parents=True, exist_ok=True)
         with processes(n, seed, tmp) as (port, plant, service):
             results: dict[str, dict[str, Any]] = {}
             done = threading.Event()
@@ -258,6 +263,15 @@ def run_fleet(n: int, seed: int, timeout_s: float) -> dict[str, Any]:
                     raise RuntimeError(f"the service did not start; see {tmp}/service.log")
                 _wait_actuators(s, [t["aid"] for t in truth], 60.0)
                 time.sleep(1.0)  # the service has seen the tokens and fetched descriptions
+                spy = None
+                if profile is not None:
+                    spy = subprocess.Popen(
+                        [str(Path(sys.executable).with_name("py-spy")), "record", "--pid",
+                         str(service.pid), "--rate", "500", "--format", "raw", "--threads", "--gil",
+                         "--nonblocking", "--output", str(profile)],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                    )
+                    time.sleep(1.0)  # attached
                 cpu0, t0 = _cpu_s(service.pid), time.monotonic()
                 queued = 0
                 refused: list[str] = []
@@ -278,6 +292,8 @@ def run_fleet(n: int, seed: int, timeout_s: float) -> dict[str, Any]:
                     time.sleep(0.05)
                 wall = time.monotonic() - t0
                 cpu = _cpu_s(service.pid) - cpu0
+                if spy is not None:
+                    _stop(spy)
                 time.sleep(1.0)  # the plant integrates on after every release
                 stats = {t["aid"]: _get_one(s, f"plant/{t['aid']}/stats?raw=1") for t in truth}
                 sub.undeclare()  # type: ignore[no-untyped-call]
@@ -434,14 +450,56 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+def profile_table(path: Path, top: int = 25) -> str:
+    """py-spy's collapsed stacks (``--format raw``) summed by function: the share of the
+    service's samples spent in each (own time) and under it (inclusive), per thread."""
+    own: dict[str, int] = {}
+    incl: dict[str, int] = {}
+    threads: dict[str, int] = {}
+    total = 0
+    for line in path.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit():
+            continue
+        k = int(count)
+        frames = stack.split(";")
+        total += k
+        threads[frames[0]] = threads.get(frames[0], 0) + k
+        names = [f.split(" (")[0] + " (" + f.split(" (")[-1].split(":")[0].rsplit("/", 1)[-1]
+                 + ")" if " (" in f else f for f in frames[1:]]
+        if names:
+            own[names[-1]] = own.get(names[-1], 0) + k
+        for name in set(names):
+            incl[name] = incl.get(name, 0) + k
+    if not total:
+        return "(no samples)"
+    out = [f"{total} samples; by thread: " + ", ".join(
+        f"{t} {c / total:.0%}" for t, c in sorted(threads.items(), key=lambda x: -x[1])[:6])]
+    out.append(f"{'own %':>6} {'incl %':>6}  function")
+    for name, c in sorted(own.items(), key=lambda x: -x[1])[:top]:
+        out.append(f"{100 * c / total:6.1f} {100 * incl[name] / total:6.1f}  {name}")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs="+", default=[1, 10, 20, 50])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--ping-s", type=float, default=3.0, help="ping-pong duration per row")
     ap.add_argument("--timeout-s", type=float, default=180.0)
+    ap.add_argument("--profile", action="store_true",
+                    help="sample the service with py-spy (its own run: py-spy costs CPU) and "
+                    "print where its time goes; writes bench/out/fleet_profile_<n>.txt")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
+    if args.profile:
+        for n in args.n:
+            path = OUT / f"fleet_profile_{n}.txt"
+            row = run_fleet(n, args.seed, args.timeout_s, profile=path)
+            print(f"N = {n}: {row['ok']} ok, service CPU {row['service_cpu_per_actuator']} "
+                  "core per actuator (with py-spy attached)")
+            print(profile_table(path))
+        return 0
     rows = []
     for n in args.n:
         row = run_fleet(n, args.seed, args.timeout_s)

@@ -280,6 +280,13 @@ class EngineSettings(_Section):
     max_queued: int = Field(
         default=1000, ge=0, description="Checks waiting for room, at most (more are refused)."
     )
+    ramp_s: float = Field(
+        default=0.5,
+        ge=0,
+        le=10,
+        description="Slow start: while checks run, at most one more enters the loop per this "
+        "many seconds (its load is measured before the next).",
+    )
     live_rate_hz: float = Field(
         default=50.0, gt=0, le=50, description="`diag/<aid>/live` rate per check, Hz."
     )

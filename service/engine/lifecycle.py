@@ -10,12 +10,17 @@
 the loop only while
 
 * fewer than ``engine.max_active`` checks are in it, and
-* the loop's predicted busy fraction stays below ``engine.utilisation_limit``:
+* the predicted load stays below ``engine.utilisation_limit``:
   ``cost × Σ sample rates`` over the checks in the loop plus the new one, where
-  ``cost`` is the loop time per sample it measures (``LoadReport``; a default
-  until it has measured), and
+  ``cost`` is the larger of the loop's time and the whole process's CPU (every
+  thread: Zenoh's, the history's) per sample it measures (``LoadReport``; a
+  default until it has measured), and
 * the loop is keeping real time (its lateness p99 is below a quarter of a
-  command deadline).
+  command deadline), and
+* no other check entered the loop in the last ``engine.ramp_s`` (slow start):
+  each new check's load is measured before the next one comes, so a burst of
+  requests (a whole machine homed at once) ramps up instead of all starting on
+  an idle loop's optimistic figures.
 
 The others wait in a FIFO queue whose positions are published; each starts as
 soon as there is room. No check is started that the loop cannot keep.
@@ -24,6 +29,7 @@ soon as there is room. No check is started that the loop cannot keep.
 from __future__ import annotations
 
 import logging
+import math
 import time
 import uuid
 from collections import deque
@@ -102,6 +108,7 @@ class Admission:
     utilisation_limit: float = 0.75
     cost_s_per_sample: float = 5e-5
     max_queued: int = 1000
+    ramp_s: float = 0.5
 
 
 @dataclass
@@ -193,6 +200,7 @@ class Lifecycle:
         self._in_loop: dict[str, CheckRecord] = {}
         self._calibrations: dict[str, tuple[int, Calibration]] = {}
         self._load = _Load(self.admission.cost_s_per_sample)
+        self._last_admit = -math.inf
         self._closing = False
         self.last_load: LoadReport | None = None
         self.started_total = 0
@@ -306,6 +314,8 @@ class Lifecycle:
         adm = self.admission
         if len(self._in_loop) >= adm.max_active:
             return False
+        if self._in_loop and self.clock() - self._last_admit < adm.ramp_s:
+            return False  # slow start (module docstring); the next LoadReport pumps again
         rate = sum(r.sample_rate_hz for r in self._in_loop.values())
         return True if not self._in_loop else (
             self._per_sample_cost() * (rate + 1000.0) <= adm.utilisation_limit
@@ -355,6 +365,7 @@ class Lifecycle:
                 rec.pre_health = a.health
                 rec.sample_rate_hz = params.sample_rate_hz
                 self._in_loop[cid] = rec
+                self._last_admit = self.clock()
                 self.started_total += 1
                 job = CheckJob(
                     check_id=cid,
@@ -420,8 +431,9 @@ class Lifecycle:
         elif isinstance(ev, LoadReport):
             self.last_load = ev
             ld = self._load
-            if ev.samples_per_s > 200.0 and ev.cost_s_per_sample > 0.0:
-                ld.history.append(ev.cost_s_per_sample)
+            cost = max(ev.cost_s_per_sample, ev.cpu_s_per_sample)
+            if ev.samples_per_s > 200.0 and cost > 0.0:
+                ld.history.append(cost)
                 ld.cost = max(ld.history)
                 ld.measured = True
             ld.lateness_p99 = ev.lateness_p99_s if ev.active else 0.0

@@ -74,6 +74,8 @@ class LoadReport:
     samples_per_s: float
     lateness_p99_s: float
     lateness_max_s: float
+    cpu_s_per_sample: float = 0.0
+    """The whole process's CPU (every thread: Zenoh's, the history's, …) per sample."""
 
 
 EngineEvent = SlotStarted | SlotDrove | LiveSample | SlotFinished | LoadReport
@@ -102,6 +104,7 @@ class LoopSettings:
 @dataclass
 class _Window:
     start: float
+    cpu0: float = field(default_factory=time.process_time)
     busy: float = 0.0
     samples: int = 0
     lateness: list[float] = field(default_factory=list)
@@ -281,6 +284,7 @@ class RealTimeLoop:
             samples_per_s=w.samples / span if span > 0 else 0.0,
             lateness_p99_s=p99,
             lateness_max_s=lat[-1] if lat else 0.0,
+            cpu_s_per_sample=(time.process_time() - w.cpu0) / w.samples if w.samples else 0.0,
         )
         self.last_report = rep
         self._window = _Window(now)

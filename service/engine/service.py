@@ -162,6 +162,7 @@ class StandstillService:
                 utilisation_limit=s.engine.utilisation_limit,
                 cost_s_per_sample=s.engine.cost_s_per_sample,
                 max_queued=s.engine.max_queued,
+                ramp_s=s.engine.ramp_s,
             ),
             policy.HealthPolicy(s.health.maintenance_after_aborts),
         )

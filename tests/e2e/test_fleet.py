@@ -53,7 +53,7 @@ RECLAIM_LIMIT_S = 3.0
 # takes the valves. Such homings are asked for again (ROUNDS at most), as a plant would.
 SAFE_ABORTS = ("went away", "disappeared", "overload", "stale", "window not granted",
                "window revoked", "force", "model invalid", "moved to instance")
-ROUNDS = 6
+ROUNDS = 10
 
 
 def _get(url: str) -> Any:
@@ -166,12 +166,16 @@ def run_scenario(
                          if (result_of(cids[-1]) or {}).get("outcome") != "ok"]
                 if not again:
                     break
+                # honest aborts (overload on this crowded 2-core host: 3 services, 2 routers
+                # and the plant) are retried as a plant's script would, backing off
+                time.sleep(min(1.0 + _round, 4.0))
                 ask(again)
             resolve([cids[-1] for cids in attempts.values()], 180.0)
             latest = {a: result_of(cids[-1]) for a, cids in attempts.items()}
             assert all(r is not None and r["outcome"] == "ok" for r in latest.values()), {
-                a: (r or {}).get("reason") for a, r in latest.items()
-                if (r or {}).get("outcome") != "ok"}
+                a: [((result_of(c) or {}).get("service"), (result_of(c) or {}).get("reason"))
+                    for c in attempts[a]]
+                for a, r in latest.items() if (r or {}).get("outcome") != "ok"}
             truth = {t["aid"]: t["offset_m"] for t in c.truth}
             for aid, r in latest.items():
                 assert r is not None

@@ -93,7 +93,12 @@ class Env:
         return [e for e in self.events if isinstance(e, kind)]
 
 
-def make_env(incremental: ActuatorParams, absolute: ActuatorParams, **adm: Any) -> Env:
+def make_env(
+    incremental: ActuatorParams, absolute: ActuatorParams, now: list[float] | None = None,
+    **adm: Any,
+) -> Env:
+    """``now``: the lifecycle's clock (a one-element list the test moves)."""
+    now = now if now is not None else [0.0]
     reg = Registry()
     loop = FakeLoop()
     bus = EventBus()
@@ -107,8 +112,9 @@ def make_env(incremental: ActuatorParams, absolute: ActuatorParams, **adm: Any) 
         "inst-1",
         CONFIG,
         {"window_timeout_s": 1.5, "silence_timeout_s": 0.3, "window_duration_s": 12.0},
-        Admission(**{"max_active": 2, "max_queued": 3, **adm}),
+        Admission(**{"max_active": 2, "max_queued": 3, "ramp_s": 0.0, **adm}),
         HealthPolicy(maintenance_after_aborts=2),
+        clock=lambda: now[0],
     )
     loop.lc = lc
     return Env(reg, loop, lc, events, {"inc": incremental, "abs": absolute})
@@ -289,6 +295,42 @@ def test_measured_cost_and_lateness_limit_admission(
                                   lateness_max_s=0.0))  # fmt: skip
     lc.on_engine_event(finished(job_of(env, ids[2])))
     assert env.loop.ids() == [*ids, last]
+
+
+def test_a_burst_of_requests_ramps_up_one_check_per_ramp(
+    incremental: ActuatorParams, absolute: ActuatorParams
+) -> None:
+    now = [100.0]
+    env = make_env(incremental, absolute, now, max_active=10, max_queued=10, ramp_s=0.5)
+    for i in range(4):
+        env.add(f"a{i}", incremental)
+    lc = env.lc
+    ids = [lc.request(f"a{i}", "homing").check_id for i in range(4)]
+    assert env.loop.ids() == ids[:1]  # an empty loop takes one at once, the rest wait
+
+    def report() -> None:
+        lc.on_engine_event(LoadReport(active=len(env.loop.ids()), utilisation=0.1,
+                                      cost_s_per_sample=1e-5, samples_per_s=1000.0,
+                                      lateness_p99_s=0.0, lateness_max_s=0.0,
+                                      cpu_s_per_sample=2e-5))  # fmt: skip
+
+    now[0] += 0.49
+    report()
+    assert env.loop.ids() == ids[:1]  # not yet: its load is being measured
+    now[0] += 0.02
+    report()
+    assert env.loop.ids() == ids[:2]
+    now[0] += 0.1
+    report()
+    assert env.loop.ids() == ids[:2]
+    # the process's CPU per sample counts when it is above the loop's own time
+    lc.on_engine_event(LoadReport(active=2, utilisation=0.1, cost_s_per_sample=1e-5,
+                                  samples_per_s=2000.0, lateness_p99_s=0.0,
+                                  lateness_max_s=0.0, cpu_s_per_sample=3e-4))  # fmt: skip
+    now[0] += 1.0
+    report()
+    assert env.loop.ids() == ids[:2]  # 3e-4 s × 3 kHz > 0.75: no room
+    assert [r.check_id for r in lc.queue()] == ids[2:]
 
 
 def test_an_empty_loop_always_takes_one(
