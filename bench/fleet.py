@@ -267,7 +267,7 @@ def run_fleet(
                 if profile is not None:
                     spy = subprocess.Popen(
                         [str(Path(sys.executable).with_name("py-spy")), "record", "--pid",
-                         str(service.pid), "--rate", "500", "--format", "raw", "--threads", "--gil",
+                         str(service.pid), "--rate", "500", "--format", "raw", "--threads",
                          "--nonblocking", "--output", str(profile)],
                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                     )
