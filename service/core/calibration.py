@@ -100,9 +100,7 @@ class CalibrationPriors:
     sigma_dead_volume_p_m3, sigma_dead_volume_n_m3 : float, m³
         Of each dead volume (``dead_volume_uncertainty_rel``).
     sigma_end_stop_m : float, m
-        Of the end stops' position about ``±half_stroke`` (half the stroke's tolerance):
-        both end stops share it, so the middle of two end stops is exact (y = 0 is
-        mid-stroke), and one end stop alone fixes the offset only to within it.
+        Of an end stop's position about ``±half_stroke`` (the stroke's tolerance).
     sigma_offset_m : float or None, m
         Of the offset o about 0: an absolute sensor trusted at commissioning; None for an
         incremental encoder (o unknown).
@@ -150,8 +148,6 @@ class CalibrationPriors:
         )
 
 
-STOP_READING_SIGMA_M = 5.0e-6
-"""The encoder's reading of a piston against its end stop (resolution, seating), m."""
 MAX_RATIO_ERROR = 0.10
 """The largest valve-pair ratio error a calibration may correct."""
 
@@ -389,8 +385,7 @@ def calibrate_full(
               - \log(1+r) - β_P φ_P(Q_{Pk}) + β_N φ_N(Q_{Nk})
 
     Residuals: each check's ``(log ρ̂_k − model_k)/σ_k``; an end-stop check's
-    ``(e_k + o ∓ (half_stroke + Δh))/σ_reading`` with the stroke's error Δh (prior
-    ``σ_stop``, shared by both end stops); the priors ``r/σ_r``, ``β_i/σ_βi``, ``δ_i/σ_δi`` (a
+    ``(e_k + o ∓ half_stroke)/σ_stop``; the priors ``r/σ_r``, ``β_i/σ_βi``, ``δ_i/σ_δi`` (a
     zero σ fixes the parameter) and, for an absolute sensor trusted at commissioning,
     ``o/σ_o``. The covariance is ``(JᵀJ)⁻¹``, inflated by the data's χ²/dof above 1.
 
@@ -414,23 +409,22 @@ def calibrate_full(
     names = ["o"]
     scale = [1e-3]
     pri: dict[str, float] = {}
-    stops = [(k, p.end_stop) for k, p in enumerate(points) if p.end_stop in (-1, 1)]
     for name, sd, sc in (
         ("r", priors.sigma_ratio, 1e-2),
         ("bp", priors.sigma_beta_p, 1e-2),
         ("bn", priors.sigma_beta_n, 1e-2),
         ("dp", priors.sigma_dead_volume_p_m3, 1e-6),
         ("dn", priors.sigma_dead_volume_n_m3, 1e-6),
-        ("dh", priors.sigma_end_stop_m if stops else 0.0, 1e-4),
     ):
         if sd > 0.0:
             names.append(name)
             scale.append(sc)
             pri[name] = sd
     sc_arr = np.array(scale)
+    stops = [(k, p.end_stop) for k, p in enumerate(points) if p.end_stop in (-1, 1)]
 
     def unpack(x: np.ndarray) -> dict[str, float]:
-        v = dict.fromkeys(("o", "dh", *order), 0.0)
+        v = dict.fromkeys(("o", *order), 0.0)
         for i, name in enumerate(names):
             v[name] = float(x[i] * sc_arr[i])
         return v
@@ -446,8 +440,8 @@ def calibrate_full(
     def resid(x: np.ndarray) -> np.ndarray:
         v = unpack(x)
         out = list((lr - model(v)) / sig)
-        for k, side in stops:  # an end stop is at ±(half-stroke + dh), dh the stroke's error
-            out.append((enc[k] + v["o"] - side * (h + v["dh"])) / STOP_READING_SIGMA_M)
+        for k, side in stops:
+            out.append((enc[k] + v["o"] - side * h) / priors.sigma_end_stop_m)
         if priors.sigma_offset_m is not None:
             out.append(v["o"] / max(priors.sigma_offset_m, 1e-9))
         for name, sd in pri.items():

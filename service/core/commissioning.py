@@ -17,10 +17,8 @@ cannot (the valve ratio and the dead volumes from the position, eq. 6 of
 
 * absolute sensor (trusted at commissioning: the fit's offset prior is 0): one check in each
   of four bands of the stroke, the outer two within a quarter stroke of the end stops;
-* incremental encoder: the two end stops (y = 0 is mid-stroke, so the middle of their
-  encoder readings is the encoder offset, whatever the stroke's tolerance; it fixes the
-  dead-volume split, which no check inside the stroke can tell from the offset) and one
-  check in each half, towards its end.
+* incremental encoder: the two end stops (they give the encoder offset and the dead-volume
+  split, which no check inside the stroke can tell apart) and one check in each half.
 
 **Good enough** (:func:`acceptable`): its own contribution to the interval of a check
 (:func:`contribution`) below a limit, its points consistent with it, and, for an
@@ -135,8 +133,8 @@ def targets(sensor_kind: str) -> tuple[Target, ...]:
     if sensor_kind == "incremental":
         return (
             Target("end stop −", -1.0, -1.0, -1, "move the piston to its − end stop (y < 0)"),
-            Target("− side", -0.9, -0.5, 0, "move the piston to 50–90 % of the − half-stroke"),
-            Target("+ side", 0.5, 0.9, 0, "move the piston to 50–90 % of the + half-stroke"),
+            Target("− half", -0.8, -0.4, 0, "move the piston to 40–80 % of the − half-stroke"),
+            Target("+ half", 0.4, 0.8, 0, "move the piston to 40–80 % of the + half-stroke"),
             Target("end stop +", 1.0, 1.0, 1, "move the piston to its + end stop (y > 0)"),
         )
     return (
