@@ -208,12 +208,13 @@ def plan(
             ref = p.end_stop * h - p.encoder_m
     done: dict[int, tuple[str, float]] = {}
     for cid, p in points:
-        pos = _position(p, params, ref)
+        # a point declared at an end stop is there (an absolute sensor's is its band's end)
+        pos = p.end_stop * h if p.end_stop in (-1, 1) else _position(p, params, ref)
         for i, t in enumerate(tg):
             if t.end_stop:
                 if p.end_stop == t.end_stop:
                     done[i] = (cid, t.end_stop * h)
-            elif p.end_stop == 0 and t.lo * h <= pos <= t.hi * h:
+            elif (p.end_stop == 0 or kind == "absolute") and t.lo * h <= pos <= t.hi * h:
                 done[i] = (cid, pos)
     steps = tuple(
         StepStatus(t, done[i][0] if i in done else None, done[i][1] if i in done else None)
