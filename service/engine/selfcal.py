@@ -19,11 +19,12 @@ bus on a thread of its own:
   ``diag/<aid>/calibration``;
 * **with one in force**, each new check is compared with its prediction
   (:func:`~service.core.commissioning.disagreement`); :data:`REFIT_AFTER` checks in a row
-  beyond :data:`DISAGREE_Z` standard deviations make it re-fit from the newest point of
-  each target; a re-fit that moved the valve ratio or a dead volume beyond their combined
-  uncertainty (:func:`~service.core.commissioning.drifted`), or a disagreement no re-fit
-  can resolve, is **drift**: the actuator's health becomes ``MAINTENANCE_REQUIRED`` with
-  the reason (kept while the drift stands, whatever the checks' own health says), until a
+  beyond :data:`DISAGREE_Z` standard deviations make it re-fit from those checks (the
+  plant as it is now), else from the newest point of each target; a re-fit that moved
+  the valve ratio or a dead volume beyond their combined uncertainty
+  (:func:`~service.core.commissioning.drifted`), or a disagreement no re-fit can
+  resolve, is **drift**: the actuator's health becomes ``MAINTENANCE_REQUIRED`` with the
+  reason (kept while the drift stands, whatever the checks' own health says), until a
   commissioning clears it.
 
 **Commissioning.** A person guides it through REST (``/api/v1/actuators/{aid}/
@@ -280,16 +281,23 @@ class SelfCalibration:
         return cal
 
     def _refit(self, aid: str, st: _Actuator, params: Any, old: Calibration) -> None:
-        use = self._spread(params, st.points)
+        # first from the checks that disagree (the plant as it is now): the older points
+        # predate the change, and a fit that mixes them with these cannot be acceptable
+        recent = st.points[-st.disagree :] if st.disagree else []
         new = None
-        if len(use) >= 2:
+        for pts in (recent, st.points):
+            use = self._spread(params, pts)
+            if len(use) < 2:
+                continue
             try:
                 cand = commissioning_fit(params, [p for _, p in use])
                 ok, _ = acceptable(cand, params, [p for _, p in use])
             except ParameterError:
                 ok = False
             if ok:
-                new = self._fit(aid, st, use, origin="re-fit")
+                # the drift goes out with the calibration it made
+                new = self._fit(aid, st, use, origin="re-fit", drift=drifted(old, cand))
+                break
         if new is None:
             why = (
                 f"{st.disagree} checks in a row disagree with the calibration by more than "
@@ -362,9 +370,8 @@ class SelfCalibration:
         with self._lock:
             st = self._st(aid)
             if action == "start":
-                st.session, st.session_started = True, time.time()
-                st.points, st.declared = [], {}
-                st.drift, st.note = "", "commissioning started"
+                self._begin(st)
+                st.declared = {}
             elif action == "cancel":
                 st.session = False
                 st.note = "commissioning cancelled"
@@ -376,9 +383,8 @@ class SelfCalibration:
             cid = svc.start_check(aid, kind, source="commissioning")
             with self._lock:
                 st.declared[cid] = _AT[at]
-                if not st.session:
-                    st.session, st.session_started = True, time.time()
-                    st.points = []
+                if not st.session:  # a point starts a session, as ``start`` does
+                    self._begin(st)
             out = self.status(aid)
             out["check_id"] = cid
             return out
@@ -387,10 +393,16 @@ class SelfCalibration:
                 use = list(st.points)
             if len(use) < 2:
                 raise CalibrationRefused("commissioning needs two or more points")
-            self._fit(aid, st, use, origin="commissioning")
-            if st.session:  # not fitted
+            if self._fit(aid, st, use, origin="commissioning") is None:  # in a session or not
                 raise CalibrationRefused(st.note or "the calibration could not be fitted")
         return self.status(aid)
+
+    @staticmethod
+    def _begin(st: _Actuator) -> None:
+        """A new commissioning session: only its points count, and it clears a drift."""
+        st.session, st.session_started = True, time.time()
+        st.points = []
+        st.drift, st.note = "", "commissioning started"
 
     def status(self, aid: str) -> dict[str, Any]:
         """Where commissioning and self-calibration of ``aid`` stand (JSON-ready)."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, Literal
 
 import pytest
 
@@ -53,7 +53,9 @@ def _plant(kind: str, gp: float = GAIN_P, gn: float = GAIN_N):  # type: ignore[n
 def _check(cfg, y0: float, seed: int, params=None, config=None):  # type: ignore[no-untyped-def]
     """One check on the sim: its result object (as the service stores it) and the link."""
     link = SimLink(cfg, y0=y0, seed=seed)
-    kind = "homing" if cfg.sensors.position_kind == "incremental" else "self_check"
+    kind: Literal["homing", "self_check"] = (
+        "homing" if cfg.sensors.position_kind == "incremental" else "self_check"
+    )
     rep = run_check(link, config or project_config(), kind, f"c{seed}", params=params)
     now = datetime.now(UTC)
     res = CheckResult.from_report(rep, now, now, calibrated=config is not None).to_json()

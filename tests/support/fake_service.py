@@ -51,6 +51,7 @@ from service.engine.events import (
 from service.engine.history import History
 from service.engine.schedule import ScheduleDriver
 from service.engine.scheduler import PlannedCheck
+from service.engine.selfcal import SelfCalibration
 from service.engine.store import CalibrationRecord, CheckStore
 from service.port import (
     ActuatorView,
@@ -138,6 +139,10 @@ class FakePort:
         Given to the History (which then leaves it open when the fake closes).
     max_running : int, optional
         Checks running at once; more wait in the queue (default: no limit).
+    with_selfcal : bool
+        Run the :class:`SelfCalibration` extension after the History, as
+        :func:`~service.engine.service.build_service` does (its ``commissioning``
+        operation answers :meth:`call`); it sees the fake through :class:`_Engine`.
     """
 
     def __init__(
@@ -147,6 +152,7 @@ class FakePort:
         with_history: bool = True,
         store: CheckStore | None = None,
         max_running: int | None = None,
+        with_selfcal: bool = False,
     ) -> None:
         self.settings = settings
         self.instance = settings.instance
@@ -170,10 +176,20 @@ class FakePort:
         self._ids = itertools.count(1)
         self._history: History | None = None
         self._driver: ScheduleDriver | None = None
+        self.selfcal: SelfCalibration | None = None
+        self.extensions: list[Any] = []
+        """The service's extensions (``call`` asks their ``api_ops``)."""
         if with_history:
             self._history = History(settings, store)
+            self.extensions.append(self._history)
             self._history.attach(self)  # type: ignore[arg-type]  # the parts History uses
             self._history.start()
+        if with_selfcal:
+            assert self._history is not None, "the self-calibration needs the history"
+            self.selfcal = SelfCalibration(settings)
+            self.extensions.append(self.selfcal)
+            self.selfcal.attach(_Engine(self))  # type: ignore[arg-type]  # the parts it uses
+            self.selfcal.start()
         planned = ScheduleDriver.from_settings(settings)
         if planned is not None:
             store_ = self._history.store if self._history is not None else None
@@ -198,6 +214,9 @@ class FakePort:
         if self._driver is not None:
             self._driver.close()
             self._driver = None
+        if self.selfcal is not None:
+            self.selfcal.close()
+            self.selfcal = None
         if self._history is not None:
             self._history.close()
             self._history = None
@@ -211,6 +230,8 @@ class FakePort:
     def _flush(self) -> None:
         if self._history is not None:
             assert self._history.flush(10.0), "the history writer is stuck"
+        if self.selfcal is not None:
+            assert self.selfcal.flush(10.0), "the self-calibration is stuck"
 
     # ------------------------------------------------------------ scripting
     def add(
@@ -346,6 +367,21 @@ class FakePort:
 
     def actuator_params(self, aid: str) -> ActuatorParams | None:
         return self.params.get(aid)
+
+    def calibration(self, aid: str) -> tuple[int, Calibration] | None:
+        """The calibration in force (as the service's lifecycle holds it)."""
+        with self._lock:
+            version, cal = self.calibrations_set.get(aid, (None, None))
+        return (version, cal) if version is not None and cal is not None else None
+
+    def set_health(self, aid: str, health: Health) -> bool:
+        """Set an actuator's health (True when it changed), as the registry does."""
+        with self._lock:
+            a = self._actuators.get(aid)
+            if a is None or a.health == health:
+                return False
+            a.health = health
+            return True
 
     # ----------------------------------------------------------- the engine
     def _pump(self) -> None:
@@ -537,6 +573,20 @@ class FakePort:
     def schedule_plan(self) -> list[PlannedCheck] | None:
         return self._driver.plan() if self._driver is not None else None
 
+    def call(self, op: str, args: Mapping[str, Any] | None = None) -> Any:
+        """An operation an extension answers (its ``api_ops``), as ``LocalPort.call``.
+
+        Raises
+        ------
+        ServiceUnavailable
+            No extension answers ``op`` (``not_available``).
+        """
+        for ext in self.extensions:
+            fn = getattr(ext, "api_ops", {}).get(op)
+            if fn is not None:
+                return fn(dict(args or {}))
+        raise ServiceUnavailable(f"this service does not answer {op!r}", code="not_available")
+
     def subscribe_events(self, on_event: Callable[[PortEvent], None]) -> Unsubscribe:
         """Health, check state and results from the fake's bus, as LocalPort tells them."""
 
@@ -563,3 +613,40 @@ class FakePort:
                 u()
 
         return unsubscribe
+
+
+class _Registry:
+    def __init__(self, fake: FakePort) -> None:
+        self._fake = fake
+
+    def set_health(self, aid: str, health: Health, now: float) -> bool:
+        return self._fake.set_health(aid, health)
+
+
+class _Engine:
+    """The parts of :class:`~service.engine.service.StandstillService` an extension uses
+    (:class:`SelfCalibration`), over a :class:`FakePort`: no Zenoh node or session, checks
+    started on the fake (their id back), health set on the fake's actuators."""
+
+    node = None
+    session = None
+
+    def __init__(self, fake: FakePort) -> None:
+        self._fake = fake
+        self.bus = fake.bus
+        self.extensions = fake.extensions
+        self.registry = _Registry(fake)
+
+    def actuator_params(self, aid: str) -> ActuatorParams | None:
+        return self._fake.actuator_params(aid)
+
+    def calibration(self, aid: str) -> tuple[int, Calibration] | None:
+        return self._fake.calibration(aid)
+
+    def set_calibration(self, aid: str, version: int | None, cal: Calibration | None) -> None:
+        self._fake.set_calibration(aid, version, cal)
+
+    def start_check(
+        self, aid: str, kind: str, source: str = "local", check_id: str | None = None
+    ) -> str:
+        return self._fake.start_check(aid, kind).check_id
