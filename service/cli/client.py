@@ -437,7 +437,7 @@ def _show_plan(console: Console, st: Mapping[str, Any]) -> None:
             "at end stops"
         )
     if st.get("drift"):
-        console.print(f"[bold red]drift: {st['drift']}[/]")
+        console.print(f"drift: {st['drift']}", style="bold red")  # markup is off
     if st.get("note"):
         console.print(st["note"])
 
@@ -455,7 +455,7 @@ def _wait_check(api: Api, c: httpx.Client, cid: str, timeout_s: float = 120.0) -
 def cmd_commission(args: argparse.Namespace, api: Api) -> int:
     """Guide a person through an actuator's commissioning (module docstring, REST
     ``/api/v1/actuators/{aid}/commissioning``)."""
-    console = _console(args)
+    console = _console(args, stderr=bool(args.json))  # --json: stdout holds only the JSON
     base = f"/api/v1/actuators/{args.aid}/commissioning"
     with api.client() as c:
         st = api.request(c, "GET", base)
@@ -478,7 +478,7 @@ def cmd_commission(args: argparse.Namespace, api: Api) -> int:
         while not st["plan"]["complete"]:
             _show_plan(console, st)
             todo = next(s for s in st["plan"]["steps"] if not s["done"])
-            console.print(f"\n[bold]next:[/] {st['plan']['next']}")
+            console.print(f"\nnext: {st['plan']['next']}", style="bold")
             try:
                 answer = input("press Enter when the piston is there (q to stop): ").strip()
             except EOFError:

@@ -93,6 +93,8 @@ class _Actuator:
     last_z: float | None = None
     drift: str = ""
     note: str = ""
+    starting: int = 0
+    """Commissioning points whose check is being started (their ``declared`` not set yet)."""
 
 
 class SelfCalibration:
@@ -104,6 +106,7 @@ class SelfCalibration:
         self._history: History | None = None
         self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue()
         self._lock = threading.RLock()
+        self._started = threading.Condition(self._lock)
         self._state: dict[str, _Actuator] = {}
         self._thread: threading.Thread | None = None
         self._unsub: list[Callable[[], None]] = []
@@ -195,6 +198,8 @@ class SelfCalibration:
         self._history.wait_recorded(r.check_id, 10.0)
         with self._lock:
             st = self._st(aid)
+            # a point's check may end before ``api`` has said where it was: wait for that
+            self._started.wait_for(lambda: st.starting == 0, 10.0)
             end_stop = st.declared.pop(r.check_id, 0)
             p = point_from_result(r.to_json(), end_stop)
             if p is None:
@@ -380,11 +385,18 @@ class SelfCalibration:
             if at not in _AT:
                 raise CheckRefused(f"at must be one of {', '.join(_AT)}", code="bad_request")
             kind = "homing" if params.position_sensor.kind == "incremental" else "self_check"
-            cid = svc.start_check(aid, kind, source="commissioning")
             with self._lock:
-                st.declared[cid] = _AT[at]
-                if not st.session:  # a point starts a session, as ``start`` does
-                    self._begin(st)
+                st.starting += 1
+            try:
+                cid = svc.start_check(aid, kind, source="commissioning")
+                with self._lock:
+                    st.declared[cid] = _AT[at]
+                    if not st.session:  # a point starts a session, as ``start`` does
+                        self._begin(st)
+            finally:
+                with self._lock:
+                    st.starting -= 1
+                    self._started.notify_all()
             out = self.status(aid)
             out["check_id"] = cid
             return out

@@ -227,10 +227,10 @@ class FakePort:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _flush(self) -> None:
+    def _flush(self, selfcal: bool = True) -> None:
         if self._history is not None:
             assert self._history.flush(10.0), "the history writer is stuck"
-        if self.selfcal is not None:
+        if selfcal and self.selfcal is not None:
             assert self.selfcal.flush(10.0), "the self-calibration is stuck"
 
     # ------------------------------------------------------------ scripting
@@ -484,7 +484,7 @@ class FakePort:
             pos = len(self._queue) - 1
         self.bus.publish(CheckQueued(chk.check_id, aid, ck, iso_utc(chk.queued_at), pos))
         self._pump()
-        self._flush()
+        self._flush(selfcal=False)  # the self-calibration may call this (a point's check)
         with self._lock:
             return self._view(chk)
 
