@@ -66,6 +66,19 @@ def _latency(fn: Any, n: int) -> dict[str, float | None]:
             "n": float(n)}
 
 
+def _wait_http(url: str, timeout_s: float) -> None:
+    """Until ``url`` answers (a killed instance's REST process restarts with it)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            urllib.request.urlopen(url, timeout=5).read()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
 def _results(c: Cluster, ids: dict[str, str], timeout_s: float) -> dict[str, dict[str, Any]]:
     c.wait_results(ids.values(), timeout_s)
     with c.seen.cond:
@@ -171,6 +184,7 @@ def run(k: int, n: int, kills: int, ladder: list[int], seed: int) -> dict[str, A
             rounds.append(r)
         try:
             base = f"http://127.0.0.1:{c.http_port}/api/v1"
+            _wait_http(f"{base}/fleet", 60.0)  # diag-1's REST process may be restarting
             rest = _latency(lambda: urllib.request.urlopen(f"{base}/fleet", timeout=10).read(),
                             200)
             fan = _latency(lambda: port.fanout("actuators", {"owned": True}, cached=False), 200)
@@ -230,8 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     for k in a.instances:
         print(f"-- {k} instance(s): {a.n} actuators, {kills} kills", flush=True)
         rows.append(run(k, a.n, kills, ladder, a.seed))
-    OUT.mkdir(exist_ok=True)
-    (OUT / "scaleout.json").write_text(json.dumps(rows, indent=2))
+        OUT.mkdir(exist_ok=True)  # after every row: a long run keeps what it measured
+        (OUT / "scaleout.json").write_text(json.dumps(rows, indent=2))
     head = (f"{'inst':>4} {'at once ok':>10} {'batch ok':>9} {'batch s':>8} "
             f"{'reclaim med':>11} {'max':>6} {'lost':>5} {'recorded':>8} "
             f"{'REST fleet p50/p99 ms':>22} {'fan-out p50/p99 ms':>19} {'2nd src':>7} "
