@@ -180,6 +180,8 @@ class Cluster:
         if routers < 1 or instances < 1:
             raise ValueError("a cluster needs a router and an instance")
         self.tmp = tmp
+        self.unanswered_gets = 0
+        """Check gets nobody answered, asked again (:meth:`home`'s ``retries``)."""
         self.toml, self.truth = plant_toml(n_actuators, seed)
         self.aids = [t["aid"] for t in self.truth]
         self.router_ports = [free_port() for _ in range(routers)]
@@ -363,8 +365,13 @@ class Cluster:
             raise TimeoutError(f"not ready: members {members}, lease not single: {missing}")
 
     # ------------------------------------------------------------ acting
-    def home(self, aids: Sequence[str], kind: str = "homing") -> dict[str, str]:
-        """``diag/<aid>/check?kind=…`` for each; the check id per actuator.
+    def home(
+        self, aids: Sequence[str], kind: str = "homing", retries: int = 0
+    ) -> dict[str, str]:
+        """``diag/<aid>/check?kind=…`` for each; the check id per actuator. A get nobody
+        answered (an actuator whose lease is moving between instances) is asked again up
+        to ``retries`` times, as a plant's script would after a timeout; each is counted in
+        ``unanswered_gets``.
 
         Raises
         ------
@@ -374,12 +381,16 @@ class Cluster:
         assert self.session is not None
         out: dict[str, str] = {}
         for aid in aids:
-            replies = []
-            for r in self.session.get(f"diag/{aid}/check?kind={kind}", timeout=5.0):
-                if r.ok is not None:
-                    replies.append(("ok", json.loads(r.ok.payload.to_bytes())))
-                elif r.err is not None:
-                    replies.append(("err", json.loads(r.err.payload.to_bytes())))
+            for attempt in range(retries + 1):
+                replies = []
+                for r in self.session.get(f"diag/{aid}/check?kind={kind}", timeout=5.0):
+                    if r.ok is not None:
+                        replies.append(("ok", json.loads(r.ok.payload.to_bytes())))
+                    elif r.err is not None:
+                        replies.append(("err", json.loads(r.err.payload.to_bytes())))
+                if replies or attempt == retries:
+                    break
+                self.unanswered_gets += 1
             assert len(replies) == 1, (aid, replies)
             what, body = replies[0]
             assert what == "ok", (aid, body)
