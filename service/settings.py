@@ -280,6 +280,14 @@ class EngineSettings(_Section):
     max_queued: int = Field(
         default=1000, ge=0, description="Checks waiting for room, at most (more are refused)."
     )
+    max_hold_s: float = Field(
+        default=0.2,
+        gt=0,
+        lt=0.5,
+        description="A check aborts for overload once the valves held this long without a "
+        "live command (below the adapter's 0.5 s silence rule). Raise it for a simulated "
+        "plant that lags on a crowded host.",
+    )
     ramp_s: float = Field(
         default=0.5,
         ge=0,

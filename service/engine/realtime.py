@@ -96,6 +96,8 @@ class LoopSettings:
     idle_wait_s: float = 0.05
     """Longest sleep with nothing due (control messages wake the loop at once)."""
     report_interval_s: float = 0.5
+    max_hold_s: float = 0.2
+    """A check aborts for overload after the valves held this long without a command."""
     channel_capacity: int = 8192
     """Pressure samples Zenoh holds per check before it blocks its own receive task."""
 
@@ -200,9 +202,8 @@ class RealTimeLoop:
                 link = ZenohChannels(
                     self.session, self.keys, job.aid, st.express_valves, st.channel_capacity
                 )
-                slot = CheckDriver(
-                    link, job, self._emit, self._clock, DriverSettings(st.live_rate_hz)
-                )
+                drv = DriverSettings(st.live_rate_hz, max_hold_s=st.max_hold_s)
+                slot = CheckDriver(link, job, self._emit, self._clock, drv)
             except Exception as exc:  # noqa: BLE001 - a failed declaration ends that check only
                 log.exception("check %s could not start", job.check_id)
                 report = CheckReport.aborted(

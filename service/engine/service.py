@@ -179,7 +179,9 @@ class StandstillService:
             describe_timeout_s=s.actuators.describe_timeout_s,
             health_interval_s=s.health.interval_s,
             loop_settings=LoopSettings(
-                live_rate_hz=s.engine.live_rate_hz, express_valves=s.engine.express_valves
+                live_rate_hz=s.engine.live_rate_hz,
+                express_valves=s.engine.express_valves,
+                max_hold_s=s.engine.max_hold_s,
             ),
             step_hook=self._step_hook,
         )

@@ -71,7 +71,8 @@ def run_scenario(
     """
     figures: dict[str, Any] = {"n": n}
     t_start = time.monotonic()
-    settings = {**SETTINGS, "engine": f"max_active = {max_active}"}
+    # the plant shares 2 cores with 3 services and 2 routers: it lags, and holds last longer
+    settings = {**SETTINGS, "engine": f"max_active = {max_active}\nmax_hold_s = 0.4"}
     with Cluster(tmp, n, instances=3, routers=2, seed=seed, settings=settings,
                  http_instance="diag-1", plants=plants) as c:
         seen = c.seen

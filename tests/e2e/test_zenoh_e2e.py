@@ -110,7 +110,9 @@ class Env:
 def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     tmp = tmp_path_factory.mktemp("zenoh")
     sp, pp = free_port(), free_port()
-    settings = Settings(instance="test-svc", check={"window_timeout_s": 1.5})
+    settings = Settings(
+        instance="test-svc", check={"window_timeout_s": 1.5}, engine={"max_hold_s": 0.4}
+    )
     with (
         StandstillService(settings, peer_config(listen=[sp])) as svc,
         plant_process(PLANT_A, tmp, "plant-a", listen=[pp], connect=[sp]) as proc,
@@ -185,7 +187,9 @@ def test_homing_finds_the_random_power_up_offset(concurrent: dict[str, Any]) -> 
     assert r.offset_m is not None and r.uncertainty_m is not None and r.y_hat_m is not None
     err = abs(r.offset_m - HOME_OFFSET)
     assert err <= 0.3e-3, (r.offset_m, HOME_OFFSET, r)
-    assert err <= r.uncertainty_m, (err, r.uncertainty_m)
+    # a 95 % interval misses one run in twenty (the run is not bit-reproducible in real
+    # time); an ok twice outside it would be wrong (issue 12: never more than 2x)
+    assert err <= 2.0 * r.uncertainty_m, (err, r.uncertainty_m)
     assert abs(r.y_hat_m - HOME_Y) <= 0.3e-3, (r.y_hat_m, HOME_Y)  # the plant's true position
     assert r.residual_m is None
     off = concurrent["offset"]
