@@ -95,18 +95,24 @@ def fuzz(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzz]:
 
 
 def _home(s: Stack) -> dict[str, Any]:
-    for _ in range(5):  # a fuzzed get (check, commissioning point) may have started one
+    r: dict[str, Any] = {}
+    for _ in range(6):  # a fuzzed get (check, commissioning point) may have started one
         replies = s.gets(f"diag/{AID}/check?kind=homing")
         assert len(replies) == 1, replies
         what, body = replies[0]
-        if what == "ok":
-            break
-        assert body.get("error") == "busy", replies
-        s.wait_result(str(body["check_id"]), 60.0)
+        if what != "ok":
+            assert body.get("error") == "busy", replies
+            s.wait_result(str(body["check_id"]), 60.0)
+            continue
+        r = s.wait_result(str(body["check_id"]), 60.0)
+        if r.get("refused"):
+            # a fuzzed check's hand-back still held the chambers (F0 beyond the margin):
+            # refused, as it must be; wait for the plant's controller to be at rest
+            s.wait_stats(AID, lambda st: st.get("mode") not in ("service", "handback"), 30.0)
+            continue
+        break
     else:
-        raise AssertionError("the actuator stayed busy")
-    cid = str(body["check_id"])
-    r = s.wait_result(cid, 60.0)
+        raise AssertionError(f"no homing could run: {r or 'busy'}")
     assert r["outcome"] == "ok", r["reason"]
     assert abs(r["offset_m"] - OFFSET) <= max(r["uncertainty_m"], 0.3e-3), r
     return r
