@@ -75,6 +75,20 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def _thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds so far of each of a process's threads, by thread name."""
+    out: dict[str, float] = {}
+    for t in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (t / "comm").read_text().strip()
+            f = (t / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # the thread ended
+        name = name.rstrip("0123456789-") or name  # Zenoh's workers: one row per kind
+        out[name] = out.get(name, 0.0) + (int(f[11]) + int(f[12])) / CLK_TCK
+    return out
+
+
 def _pct(a: Sequence[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(a, float), q)) if len(a) else None
 
@@ -273,6 +287,7 @@ def run_fleet(
                     )
                     time.sleep(1.0)  # attached
                 cpu0, t0 = _cpu_s(service.pid), time.monotonic()
+                threads0 = _thread_cpu_s(service.pid)
                 queued = 0
                 refused: list[str] = []
                 for t in truth:
@@ -292,13 +307,20 @@ def run_fleet(
                     time.sleep(0.05)
                 wall = time.monotonic() - t0
                 cpu = _cpu_s(service.pid) - cpu0
+                threads = {
+                    k: round((v - threads0.get(k, 0.0)) / wall, 4)
+                    for k, v in _thread_cpu_s(service.pid).items()
+                    if v - threads0.get(k, 0.0) > 0
+                }
                 if spy is not None:
                     _stop(spy)
                 time.sleep(1.0)  # the plant integrates on after every release
                 stats = {t["aid"]: _get_one(s, f"plant/{t['aid']}/stats?raw=1") for t in truth}
                 sub.undeclare()  # type: ignore[no-untyped-call]
                 tok.undeclare()  # type: ignore[no-untyped-call]
-    return _row(n, by_aid, list(results.values()), stats, queued, refused, wall, cpu)
+    row = _row(n, by_aid, list(results.values()), stats, queued, refused, wall, cpu)
+    row["service_cpu_core_by_thread"] = dict(sorted(threads.items(), key=lambda kv: -kv[1]))
+    return row
 
 
 def _wait_actuators(s: zenoh.Session, aids: list[str], timeout_s: float) -> None:

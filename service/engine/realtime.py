@@ -90,9 +90,15 @@ class LoopSettings:
     express_valves: bool = True
     """Write each valve command to the socket at once (lower latency, more CPU)."""
     wake_margin_s: float = 1.5e-4
-    """Wake this long before a sample is due."""
+    """First wake this long before a sample is due; then the wake offset adapts."""
     poll_s: float = 5e-5
-    """Re-poll interval while a due sample has not arrived yet."""
+    """First re-poll interval while a due sample has not arrived yet (doubles per miss)."""
+    poll_max_s: float = 4e-4
+    """Longest re-poll interval."""
+    wake_hit_rate: float = 0.75
+    """Fraction of wake-ups that should find the sample already there. Each wake-up costs
+    ≈ 40 µs of CPU on a small VM: aiming every wake just before the arrival would
+    re-poll ≈ 7 times per sample (measured, ``docs/performance.md``)."""
     idle_wait_s: float = 0.05
     """Longest sleep with nothing due (control messages wake the loop at once)."""
     report_interval_s: float = 0.5
@@ -154,6 +160,9 @@ class RealTimeLoop:
         self._thread: threading.Thread | None = None
         self._window = _Window(clock())
         self.last_report: LoadReport | None = None
+        self.wake_offset_s = -self.settings.wake_margin_s
+        """Where the loop aims its wake-up, relative to the predicted arrival (adapted)."""
+        self.wakes = {"hit": 0, "miss": 0, "poll": 0}
 
     # ------------------------------------------------------------ control
     def start(self) -> RealTimeLoop:
@@ -230,6 +239,12 @@ class RealTimeLoop:
         inbox = self._inbox
         slots = self._slots
         wake = self._wake
+        aimed: float | None = None  # the arrival time the last sleep aimed at
+        misses = 0  # consecutive empty polls since the last sample
+        up = 2e-5
+        rate = min(max(st.wake_hit_rate, 0.05), 0.95)
+        down = up * (1.0 - rate) / rate
+        period_cap = 1e-3
         while not self._stop.is_set():
             now = clock()
             while inbox:
@@ -261,15 +276,39 @@ class RealTimeLoop:
                         w.lateness.extend(s.lateness)
                         s.lateness = []
             self._report(t1, force=False)
-            if n == 0:
-                due = min((s.next_due() for s in slots.values()), default=-math.inf)
-                wait = due - st.wake_margin_s - t1
-                if wait < st.poll_s:
-                    wait = st.poll_s
-                elif wait > st.idle_wait_s:
+            if aimed is not None:
+                # The wake-up aimed at a predicted arrival: a stochastic quantile tracker
+                # moves the aim so that ``wake_hit_rate`` of wake-ups find the sample there.
+                if n:
+                    self.wakes["hit"] += 1
+                    off = self.wake_offset_s - down
+                    self.wake_offset_s = off if off > -period_cap else -period_cap
+                    aimed = None
+                elif now >= aimed:
+                    self.wakes["miss"] += 1
+                    off = self.wake_offset_s + up
+                    self.wake_offset_s = off if off < period_cap else period_cap
+                    aimed = None
+            if n:
+                misses = 0
+                continue
+            due = min((s.next_due() for s in slots.values()), default=-math.inf)
+            target = due + self.wake_offset_s
+            wait = target - t1
+            if wait > 0.0 and misses == 0:
+                aimed = target
+                if wait > st.idle_wait_s:
                     wait = st.idle_wait_s
-                if wake.wait(wait):
-                    wake.clear()
+                    aimed = None
+            else:
+                # nothing due yet known, or the aimed arrival missed: back off
+                self.wakes["poll"] += 1
+                wait = st.poll_s * (1 << misses) if misses < 16 else st.poll_max_s
+                if wait > st.poll_max_s:
+                    wait = st.poll_max_s
+                misses += 1
+            if wake.wait(wait):
+                wake.clear()
 
     def _report(self, now: float, force: bool) -> None:
         w = self._window
