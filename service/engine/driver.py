@@ -441,6 +441,27 @@ class CheckDriver:
             restore=True,
         )
 
+    def fail(self, exc: BaseException) -> None:
+        """End after an unexpected error of this check's step: release at once (its state
+        is not to be trusted for a restore), report it aborted, free the loop for the rest."""
+        if self.state == _ENDED:
+            return
+        reason = f"internal error: {type(exc).__name__}: {exc}"[:500]
+        try:
+            self.link.release(
+                self._last_t if self._last_t > -math.inf else 0.0, self.check_id, reason
+            )
+        finally:
+            self.link.close()
+            self.state = _ENDED
+            self.release_reason = reason
+            job = self.job
+            report = CheckReport.aborted(
+                job.check_id, job.aid, job.kind, job.params.position_sensor.kind, reason,
+                refused=not self._drove,
+            )
+            self._emit(SlotFinished(self.check_id, self.aid, report, dict(self.counters), {}))
+
     def _end(self) -> None:
         report = self.check.report()
         reason = report.reason or "check finished"

@@ -259,9 +259,16 @@ class RealTimeLoop:
             n = 0
             hook = self.step_hook
             for s in list(slots.values()):
-                n += s.step(now)
-                if hook is not None:
-                    hook(s)
+                try:
+                    n += s.step(now)
+                    if hook is not None:
+                        hook(s)
+                except Exception as exc:  # noqa: BLE001 - one check's bug never stops the loop
+                    log.exception("check %s failed in its step; released", s.check_id)
+                    try:
+                        s.fail(exc)
+                    except Exception:  # noqa: BLE001 - the link itself is broken
+                        log.exception("check %s: release after its failure failed", s.check_id)
                 if s.ended:
                     del slots[s.check_id]
                     self._window.lateness.extend(s.lateness)

@@ -51,8 +51,12 @@ class Gate:
         self._cond = threading.Condition()
         self._passes: int | None = None  # None: open
         self._waiting = False
+        self.fail_for: str | None = None  # a check id whose next step raises (a bug)
 
-    def hook(self, _driver: object) -> None:
+    def hook(self, driver: object) -> None:
+        if self.fail_for is not None and getattr(driver, "check_id", None) == self.fail_for:
+            self.fail_for = None
+            raise RuntimeError("injected bug in a check's step")
         with self._cond:
             while self._passes == 0:
                 self._waiting = True
@@ -387,3 +391,38 @@ def test_a_dropped_sample_does_not_move_the_plant_clock(plant: FakePlant) -> Non
     assert ev.result.counters["dropped_out_of_order"] == 1
     assert ev.result.reason == "window revoked by the plant", ev.result.reason
     assert [o["seq"] for o in plant.valves.matching(lambda k, o: True)] == [6]
+
+
+def test_a_bug_in_one_checks_step_ends_that_check_and_the_loop_runs_on(
+    rig: Rig, plant: FakePlant
+) -> None:
+    """An unexpected exception in a check's step: that check is released at once and
+    reported aborted (never ok), and the loop goes on stepping the other checks."""
+    cid = plant.start()
+    _grant(plant)
+    for k in range(1, 4):
+        plant.pressure(k)
+    rig.gate.fail_for = cid
+    plant.delivered()
+    rig.gate.open()
+    ev = rig.wait_finished(cid)
+    r = ev.result
+    assert r.outcome is Outcome.ABORTED
+    assert r.reason == "internal error: RuntimeError: injected bug in a check's step"
+    rel = plant.releases.wait_for(lambda k, o: o.get("check_id") == cid, 10.0)
+    assert rel is not None and rel["reason"].startswith("internal error")
+    assert rig.svc.wait_result(cid, 5.0) == r
+    # the loop is alive: a second check on another actuator is taken and stepped
+    other = FakePlant(rig, f"fake-{next(_aids)}")
+    try:
+        cid2 = other.start()
+        _grant(other)
+        for k in range(1, 4):
+            other.pressure(k)
+        other.batch()
+        cmd = other.valves.wait_for(lambda k, o: True, 10.0)
+        assert cmd is not None and cmd["seq"] == 3
+        assert other.end(cid2, T0 + 3.5 * DT).result.reason == "window revoked by the plant"
+    finally:
+        rig.gate.open()
+        other.close()
