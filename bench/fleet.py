@@ -42,6 +42,7 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -380,6 +381,18 @@ def _row(
         low = st.get("loop", {}).get("real_time_factor_min", st.get("real_time_factor"))
         if low is not None:
             rtf.append(float(low))
+    # How many ran at once: each check's run from its admission for its duration.
+    spans = []
+    for r in results:
+        if r.get("started_at") and r.get("duration_s"):
+            t0 = datetime.fromisoformat(str(r["started_at"]).replace("Z", "+00:00")).timestamp()
+            spans.append((t0, t0 + float(r["duration_s"])))
+    edges = sorted([(a, 1) for a, _ in spans] + [(b, -1) for _, b in spans])
+    at_once = peak = 0
+    for _, d in edges:
+        at_once += d
+        peak = max(peak, at_once)
+    run_s = sum(b - a for a, b in spans)
     reasons: dict[str, int] = {}
     for r in aborted:
         key = str(r.get("reason", "")).split(":")[0][:40]
@@ -408,6 +421,10 @@ def _row(
         "wall_s": wall,
         "service_cpu_core": cpu / wall if wall > 0 else None,
         "service_cpu_per_actuator": cpu / wall / max(len(results), 1) if wall > 0 else None,
+        "peak_at_once": peak,
+        "check_s_total": run_s,
+        # what one running check costs: the engine's CPU over the checks' summed run time
+        "service_cpu_per_running_check": cpu / run_s if run_s > 0 else None,
         "plant_rtf": min(rtf) if rtf else None,
         "latencies_s": lat,
     }
@@ -421,7 +438,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     hdr = (
         f"{'N':>3} {'ok':>4} {'queued':>6} {'abort':>5} {'offset p95/max mm':>18} "
         f"{'max|F-F0|':>9} {'disp µm':>8} {'late':>5} {'lat med/p99 ms':>15} "
-        f"{'ping med/p99':>13} {'CPU/act':>8} {'RTF':>5}"
+        f"{'ping med/p99':>13} {'CPU/act':>8} {'at once':>7} {'CPU/run':>7} {'RTF':>5}"
     )
     lines = [hdr, "-" * len(hdr)]
     for r in rows:
@@ -433,7 +450,8 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['late_commands']:>5} "
             f"{_f(r['latency_median_ms']):>6}/{_f(r['latency_p99_ms']):<8} "
             f"{_f(pp.get('median_ms')):>5}/{_f(pp.get('p99_ms')):<7} "
-            f"{_f(r['service_cpu_per_actuator'], '.3f'):>8} {_f(r['plant_rtf'], '.2f'):>5}"
+            f"{_f(r['service_cpu_per_actuator'], '.3f'):>8} {r['peak_at_once']:>7} "
+            f"{_f(r['service_cpu_per_running_check'], '.3f'):>7} {_f(r['plant_rtf'], '.2f'):>5}"
         )
         if r["abort_reasons"]:
             lines.append(f"    aborted: {r['abort_reasons']}")
@@ -459,7 +477,13 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
                                         for r in rows], "r^", label="ping-pong median")
     ax[0].set(xlabel="actuators at once", ylabel="command latency, ms", title="Latency")
     ax[0].legend()
-    ax[1].bar([str(n) for n in ns], [r["service_cpu_per_actuator"] or 0 for r in rows])
+    x = np.arange(len(ns))
+    ax[1].bar(x - 0.2, [r["service_cpu_per_actuator"] or 0 for r in rows], 0.4,
+              label="per actuator (CPU/wall/N)")
+    ax[1].bar(x + 0.2, [r["service_cpu_per_running_check"] or 0 for r in rows], 0.4,
+              label="per running check")
+    ticks = [f"{r['n']}\n({r['peak_at_once']} at once)" for r in rows]
+    ax[1].set_xticks(x, ticks)
     ax[1].axhline(0.05, color="r", ls="--", label="0.05 core")
     ax[1].set(xlabel="actuators at once", ylabel="core per actuator", title="Service CPU")
     ax[1].legend()

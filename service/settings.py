@@ -280,6 +280,13 @@ class EngineSettings(_Section):
     max_queued: int = Field(
         default=1000, ge=0, description="Checks waiting for room, at most (more are refused)."
     )
+    cpu_cores: float | None = Field(
+        default=None,
+        gt=0,
+        le=1024,
+        description="Cores the service process may use, for admission (None: every CPU it "
+        "may run on). Lower it when other real-time work (a simulated plant) shares the host.",
+    )
     max_hold_s: float = Field(
         default=0.2,
         gt=0,

@@ -110,6 +110,10 @@ class FlowHistory:
             h[-2] = (0.0, 0.0)
 
 
+_GAS_EVERY = 10
+"""Samples per step of the leak check's gas model (:meth:`PycnometerEstimator._gas_step`)."""
+
+
 def student_t975(dof: int) -> float:
     """The 0.975 quantile of Student's t with ``dof`` degrees of freedom."""
     if dof < 1:
@@ -527,6 +531,10 @@ class PycnometerEstimator:
         # gas temperature model (P, N) for each heat-transfer variant, for the leak check
         t0 = self._temp
         self._temps = [[t0, t0] for _ in self._h_variants]
+        self._gq = [0.0, 0.0, 0.0, 0.0]  # Σq⁺dt, Σq⁻dt of P, then of N, since the last step
+        self._gdt = 0.0
+        self._gn = 0
+        self._gp = (0.0, 0.0)
 
     # -- the estimator interface used by the check ---------------------------------
     @property
@@ -582,7 +590,22 @@ class PycnometerEstimator:
         t = self._t + dt
         self._t = t
         if self._detrend:
-            self._gas_step(dt, p_p, p_n, q_p, q_n)
+            # the gas model steps every _GAS_EVERY samples on these sums (its time
+            # constants are ≥ 0.1 s); in and out flows apart, as their terms differ
+            gq = self._gq
+            if q_p > 0.0:
+                gq[0] += q_p * dt
+            else:
+                gq[1] += q_p * dt
+            if q_n > 0.0:
+                gq[2] += q_n * dt
+            else:
+                gq[3] += q_n * dt
+            self._gdt += dt
+            self._gp = (p_p, p_n)
+            self._gn += 1
+            if self._gn >= _GAS_EVERY:
+                self._gas_step()
         lock_y = self._lock_y
         if self._lockin_on:
             # Eq. (3): slide the one-period window by this sample. e^{-jωt} as cmath.exp of
@@ -746,15 +769,26 @@ class PycnometerEstimator:
         out = [half * complex(x[2], -x[3]) for x in sol]
         return out[0], out[1], out[2], out[3]
 
-    def _gas_step(self, dt: float, p_p: float, p_n: float, q_p: float, q_n: float) -> None:
-        """One step of each chamber's gas temperature (first order, the leak check's model).
+    def _gas_step(self) -> None:
+        """Step each chamber's gas temperature over the samples summed since the last step
+        (first order, the leak check's model).
 
         At fixed volume, with inflow at the supply temperature and outflow at the gas's::
 
             m c_v dT/dt = q (c_p T_s − c_v T)  (q > 0),   q r T  (q < 0),   + h A (T_w − T)
 
-        ``m = p V/(r T)``, V at the current estimate, for each heat-transfer variant.
+        ``m = p V/(r T)``, V at the current estimate, for each heat-transfer variant. Over
+        the step the flows are their means and m is held, so the equation is linear in T,
+        ``m dT/dt = a − b T``, and is integrated exactly.
         """
+        dt = self._gdt
+        qi_p, qo_p, qi_n, qo_n = self._gq
+        self._gq = [0.0, 0.0, 0.0, 0.0]
+        self._gdt = 0.0
+        self._gn = 0
+        if dt <= 0.0:
+            return
+        p_p, p_n = self._gp
         g = self.settings.gamma
         r = self._gas_r
         tw = self._temp
@@ -764,16 +798,23 @@ class PycnometerEstimator:
             return
         ap = self._two_s + self._perimeter * vp / self._s
         an = self._two_s + self._perimeter * vn / self._s
+        chambers = ((p_p, qi_p / dt, qo_p / dt, vp, ap), (p_n, qi_n / dt, qo_n / dt, vn, an))
         for k, h in enumerate(self._h_variants):
             tt = self._temps[k]
-            for i, (p, q, v, a) in enumerate(((p_p, q_p, vp, ap), (p_n, q_n, vn, an))):
+            for i, (p, q_in, q_out, v, area) in enumerate(chambers):
                 temp = tt[i]
                 m = p * v / (r * temp)
                 if m <= 0.0:
                     continue
-                flow = q * (g * tw - temp) if q > 0.0 else q * (g - 1.0) * temp
-                heat = (g - 1.0) * h * a * (tw - temp) / r
-                tt[i] = temp + dt * (flow + heat) / m
+                hc = (g - 1.0) * h * area / r
+                a = q_in * g * tw + hc * tw
+                b = q_in - q_out * (g - 1.0) + hc  # ≥ 0: q_out ≤ 0
+                x = b * dt / m
+                if x > 1e-9:
+                    t_inf = a / b
+                    tt[i] = t_inf + (temp - t_inf) * math.exp(-x)
+                else:
+                    tt[i] = temp + dt * (a - b * temp) / m
 
     def _highpass(
         self, dt: float, mp: float, mn: float, dpp: float, dpn: float
@@ -869,6 +910,8 @@ class PycnometerEstimator:
         self._pb = [0.0, 0.0]
 
     def _keep_record(self, y: float, z: tuple[complex, complex, complex, complex]) -> None:
+        if self._gn:
+            self._gas_step()  # the temperatures up to this sample
         s0 = self._tsum[0]
         if s0 <= 0.0:
             return

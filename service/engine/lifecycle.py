@@ -12,9 +12,13 @@ the loop only while
 * fewer than ``engine.max_active`` checks are in it, and
 * the predicted load stays below ``engine.utilisation_limit``:
   ``cost × Σ sample rates`` over the checks in the loop plus the new one, where
-  ``cost`` is the larger of the loop's time and the whole process's CPU (every
-  thread: Zenoh's, the history's) per sample it measures (``LoadReport``; a
-  default until it has measured), and
+  ``cost`` is the larger of the loop's wall time and its own thread's CPU (its
+  wake-ups included) per sample it measures (``LoadReport``; a default until it
+  has measured): the loop is the one thread every check needs, and it cannot run
+  in parallel; and
+* the whole process's CPU (every thread: Zenoh's, the history's) per sample,
+  times the same rates, stays below ``utilisation_limit × engine.cpu_cores``
+  (the cores the process may use), and
 * the loop is keeping real time (its lateness p99 is below a quarter of a
   command deadline), and
 * no other check entered the loop in the last ``engine.ramp_s`` (slow start):
@@ -109,6 +113,8 @@ class Admission:
     cost_s_per_sample: float = 5e-5
     max_queued: int = 1000
     ramp_s: float = 0.5
+    cpu_cores: float = 1.0
+    """Cores the whole process may use (its Zenoh threads run beside the loop)."""
 
 
 @dataclass
@@ -138,9 +144,13 @@ class CheckRecord:
 @dataclass
 class _Load:
     cost: float
+    """The loop's cost per sample (the worst of the recent reports)."""
+    cpu: float = 0.0
+    """The whole process's CPU per sample (the worst of the recent reports)."""
     lateness_p99: float = 0.0
     measured: bool = False
     history: deque[float] = field(default_factory=lambda: deque(maxlen=8))
+    cpu_history: deque[float] = field(default_factory=lambda: deque(maxlen=8))
 
 
 class Lifecycle:
@@ -316,9 +326,10 @@ class Lifecycle:
             return False
         if self._in_loop and self.clock() - self._last_admit < adm.ramp_s:
             return False  # slow start (module docstring); the next LoadReport pumps again
-        rate = sum(r.sample_rate_hz for r in self._in_loop.values())
+        rate = sum(r.sample_rate_hz for r in self._in_loop.values()) + 1000.0
         return True if not self._in_loop else (
-            self._per_sample_cost() * (rate + 1000.0) <= adm.utilisation_limit
+            self._per_sample_cost() * rate <= adm.utilisation_limit
+            and self._load.cpu * rate <= adm.utilisation_limit * adm.cpu_cores
             and self._load.lateness_p99 < 0.005
         )
 
@@ -431,10 +442,12 @@ class Lifecycle:
         elif isinstance(ev, LoadReport):
             self.last_load = ev
             ld = self._load
-            cost = max(ev.cost_s_per_sample, ev.cpu_s_per_sample)
+            cost = max(ev.cost_s_per_sample, ev.loop_cpu_s_per_sample)
             if ev.samples_per_s > 200.0 and cost > 0.0:
                 ld.history.append(cost)
                 ld.cost = max(ld.history)
+                ld.cpu_history.append(ev.cpu_s_per_sample)
+                ld.cpu = max(ld.cpu_history)
                 ld.measured = True
             ld.lateness_p99 = ev.lateness_p99_s if ev.active else 0.0
             self.pump()

@@ -76,6 +76,11 @@ class LoadReport:
     lateness_max_s: float
     cpu_s_per_sample: float = 0.0
     """The whole process's CPU (every thread: Zenoh's, the history's, …) per sample."""
+    loop_cpu_s_per_sample: float = 0.0
+    """The loop thread's own CPU per sample (its wake-ups included): what admission
+    weighs, since the loop is the one thread a check needs that cannot run in parallel."""
+    wake_offset_s: float = 0.0
+    """Where the loop aims its wake-ups, relative to the predicted arrival."""
 
 
 EngineEvent = SlotStarted | SlotDrove | LiveSample | SlotFinished | LoadReport
@@ -113,6 +118,7 @@ class LoopSettings:
 class _Window:
     start: float
     cpu0: float = field(default_factory=time.process_time)
+    loop_cpu0: float = 0.0  # the loop thread's time.thread_time() at the start
     busy: float = 0.0
     samples: int = 0
     lateness: list[float] = field(default_factory=list)
@@ -245,6 +251,7 @@ class RealTimeLoop:
         rate = min(max(st.wake_hit_rate, 0.05), 0.95)
         down = up * (1.0 - rate) / rate
         period_cap = 1e-3
+        self._window.loop_cpu0 = time.thread_time()
         while not self._stop.is_set():
             now = clock()
             while inbox:
@@ -322,6 +329,7 @@ class RealTimeLoop:
         span = now - w.start
         if span < self.settings.report_interval_s and not force:
             return
+        tt = time.thread_time()  # called from the loop thread only
         lat = sorted(w.lateness)
         p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else 0.0
         rep = LoadReport(
@@ -332,7 +340,9 @@ class RealTimeLoop:
             lateness_p99_s=p99,
             lateness_max_s=lat[-1] if lat else 0.0,
             cpu_s_per_sample=(time.process_time() - w.cpu0) / w.samples if w.samples else 0.0,
+            loop_cpu_s_per_sample=(tt - w.loop_cpu0) / w.samples if w.samples else 0.0,
+            wake_offset_s=self.wake_offset_s,
         )
         self.last_report = rep
-        self._window = _Window(now)
+        self._window = _Window(now, loop_cpu0=tt)
         self._emit(rep)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -163,6 +164,7 @@ class StandstillService:
                 cost_s_per_sample=s.engine.cost_s_per_sample,
                 max_queued=s.engine.max_queued,
                 ramp_s=s.engine.ramp_s,
+                cpu_cores=s.engine.cpu_cores or float(len(os.sched_getaffinity(0))),
             ),
             policy.HealthPolicy(s.health.maintenance_after_aborts),
         )

@@ -323,14 +323,41 @@ def test_a_burst_of_requests_ramps_up_one_check_per_ramp(
     now[0] += 0.1
     report()
     assert env.loop.ids() == ids[:2]
-    # the process's CPU per sample counts when it is above the loop's own time
+    # the loop thread's own CPU per sample (its wake-ups) counts when above its wall time
     lc.on_engine_event(LoadReport(active=2, utilisation=0.1, cost_s_per_sample=1e-5,
                                   samples_per_s=2000.0, lateness_p99_s=0.0,
-                                  lateness_max_s=0.0, cpu_s_per_sample=3e-4))  # fmt: skip
+                                  lateness_max_s=0.0, cpu_s_per_sample=3e-4,
+                                  loop_cpu_s_per_sample=2.6e-4))  # fmt: skip
     now[0] += 1.0
     report()
-    assert env.loop.ids() == ids[:2]  # 3e-4 s × 3 kHz > 0.75: no room
+    assert env.loop.ids() == ids[:2]  # 2.6e-4 s × 3 kHz > 0.75: no room
     assert [r.check_id for r in lc.queue()] == ids[2:]
+
+
+def test_the_process_cpu_is_weighed_against_the_cores_it_may_use(
+    incremental: ActuatorParams, absolute: ActuatorParams
+) -> None:
+    """The loop has room, but the process's CPU (Zenoh's threads beside it) would not fit
+    in ``cpu_cores``: the next check waits; with more cores it starts."""
+    now = [100.0]
+    env = make_env(incremental, absolute, now, max_active=10, max_queued=10, ramp_s=0.0,
+                   cpu_cores=2.0)  # fmt: skip
+    for i in range(3):
+        env.add(f"a{i}", incremental)
+    lc = env.lc
+    ids = [lc.request("a0", "homing").check_id]
+    # one running check: the loop 1e-4 s/sample (room for 7), the process 6e-4 s/sample
+    lc.on_engine_event(LoadReport(active=1, utilisation=0.1, cost_s_per_sample=1e-4,
+                                  samples_per_s=1000.0, lateness_p99_s=0.0,
+                                  lateness_max_s=0.0, cpu_s_per_sample=6e-4,
+                                  loop_cpu_s_per_sample=1e-4))  # fmt: skip
+    ids.append(lc.request("a1", "homing").check_id)
+    assert env.loop.ids() == ids  # 6e-4 × 2 kHz = 1.2 ≤ 0.75 × 2 cores
+    third = lc.request("a2", "homing").check_id
+    assert env.loop.ids() == ids and lc.queue_position(third) == 0  # 1.8 > 1.5
+    lc.admission = replace(lc.admission, cpu_cores=3.0)
+    lc.pump()
+    assert env.loop.ids() == [*ids, third]
 
 
 def test_an_empty_loop_always_takes_one(
