@@ -93,29 +93,41 @@ class Proc:
     def alive(self) -> bool:
         return self.popen is not None and self.popen.poll() is None
 
-    def kill(self, sig: int = signal.SIGKILL) -> None:
+    def kill(self, sig: int = signal.SIGKILL) -> float:
         """Send ``sig`` to the process and its children (a service's REST process), as
-        systemd signals a unit's control group; wait for the process to exit."""
+        systemd signals a unit's control group; wait for the process to exit. The
+        monotonic time of the signal."""
+        t = time.monotonic()
         if self.popen is not None and self.popen.poll() is None:
-            try:
-                os.killpg(self.popen.pid, sig)
-            except ProcessLookupError:
-                pass
+            self.signal(sig)
             try:
                 self.popen.wait(30.0)
             except subprocess.TimeoutExpired:
                 self.popen.kill()
                 self.popen.wait(10.0)
+        return t
+
+    def signal(self, sig: int) -> float:
+        """Send ``sig`` to the process group (no wait); the monotonic time it was sent."""
+        t = time.monotonic()
+        if self.popen is not None:
+            try:
+                os.killpg(self.popen.pid, sig)
+            except ProcessLookupError:
+                pass
+        return t
 
     def stop(self) -> None:
         """SIGINT (the units' KillSignal), then SIGKILL after 20 s."""
-        if self.popen is not None and self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGINT)
-            try:
-                self.popen.wait(20.0)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(10.0)
+        p = self.popen
+        if p is None or p.poll() is not None:
+            return
+        self.signal(signal.SIGCONT)  # a stopped process cannot take SIGINT
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(20.0)
+        except subprocess.TimeoutExpired:
+            self.kill()
 
 
 class Observed:

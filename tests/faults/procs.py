@@ -12,10 +12,7 @@ account of each check's grant, release and hand-back).
 from __future__ import annotations
 
 import json
-import os
-import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -27,23 +24,12 @@ from typing import Any
 
 import zenoh
 
+from bench.cluster import Proc, _ep, free_port
 from service.protocol.zenoh_config import ZenohOptions, build_config
 
 __all__ = ["Proc", "Stack", "stack", "free_port", "rss_mb"]
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-def _ep(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
 
 
 def rss_mb(pid: int) -> float:
@@ -52,70 +38,6 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     raise RuntimeError(f"no VmRSS for {pid}")
-
-
-@dataclass
-class Proc:
-    """One process, restartable with the same command line, in its own process group."""
-
-    name: str
-    args: list[str]
-    log: Path
-    popen: subprocess.Popen[bytes] | None = None
-    starts: int = 0
-
-    def start(self) -> Proc:
-        with open(self.log, "ab") as out:
-            out.write(f"\n===== start {self.starts + 1}\n".encode())
-            out.flush()
-            self.popen = subprocess.Popen(
-                self.args,
-                cwd=ROOT,
-                env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        self.starts += 1
-        return self
-
-    @property
-    def pid(self) -> int:
-        assert self.popen is not None
-        return self.popen.pid
-
-    def alive(self) -> bool:
-        return self.popen is not None and self.popen.poll() is None
-
-    def signal(self, sig: int) -> float:
-        """Send ``sig`` to the process group; the monotonic time it was sent."""
-        assert self.popen is not None
-        t = time.monotonic()
-        os.killpg(self.popen.pid, sig)
-        return t
-
-    def kill(self) -> float:
-        """SIGKILL the group and reap it; the monotonic time of the signal."""
-        t = self.signal(signal.SIGKILL)
-        assert self.popen is not None
-        self.popen.wait(30.0)
-        return t
-
-    def stop(self) -> None:
-        """SIGINT (the units' KillSignal), then SIGKILL after 20 s."""
-        p = self.popen
-        if p is None or p.poll() is not None:
-            return
-        try:
-            os.killpg(p.pid, signal.SIGCONT)  # a stopped process cannot take SIGINT
-        except ProcessLookupError:
-            return
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(20.0)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(10.0)
 
 
 @dataclass
