@@ -541,6 +541,7 @@ class SimActuator:
         """
         if (
             self.controller.mode is not Mode.HOLD
+            or self.controller.open_loop  # a dead sensor: not the loops' compiled copy
             or self._deadline is not None
             or self._pending
             or self._grant_at is not None

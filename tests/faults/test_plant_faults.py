@@ -202,19 +202,16 @@ SHARED: list[tuple[str, str, SensorFault]] = [
 ]
 
 
-@pytest.mark.xfail(strict=True, raises=(AssertionError, ValueError), reason="the simulated "
-                   "adapter's controller hands back on the dead sensor: frozen, its loops drive "
-                   "the piston into its end stop; NaN, it raises (plant_adapter/sim/controller.py)")
 @pytest.mark.parametrize(("name", "injected", "fault"), SHARED, ids=[s[0] for s in SHARED])
 def test_a_sensor_the_plant_controller_shares(
     name: str, injected: str, fault: SensorFault, reliability: Recorder
 ) -> None:
     """The service ends the check at once (its guards); then the *simulated adapter's*
-    controller hands back with its pressure loops on the same dead sensor. Frozen: its loops
-    chase the frozen reading and drive the piston into its end stop; NaN: the simulated
-    adapter raises on the NaN command (``SimulatedPlant.set_valves``). Both are bugs of
-    ``plant_adapter/sim/controller.py`` (a hand-back on a dead sensor should fall back to
-    venting through openings proportional to the chamber volumes), not of the service."""
+    controller hands back on the same dead sensor. Its loops would chase it (frozen: into
+    the end stop; NaN: a NaN command, which ``SimulatedPlant.set_valves`` refuses), so its
+    dead-sensor monitor stops them — NaN at once, frozen after a few equal readings — and it
+    vents both chambers open loop through openings proportional to their volumes
+    (``plant_adapter/sim/controller.py``): the piston must not move."""
     case = Case(name, injected, "the service ends the check at once; the plant's own hand-back "
                 "then stays safe", ("sensor:", "21 consecutive"), sensors=(fault,))
     try:
@@ -230,3 +227,6 @@ def test_a_sensor_the_plant_controller_shares(
     assert run.max_dev_check_m <= 5e-6  # the service's part: no motion until its release
     _record(case, [run], reliability, [run.max_dev_m])
     assert run.max_dev_m <= 5e-6, f"the hand-back moved the piston {run.max_dev_m * 1e3:.1f} mm"
+    ctl = run.link.core.controller
+    assert ctl.sensor_faults[0] is not None and ctl.open_loop_reason.startswith("P sensor")
+    assert run.at_rest_t is not None, "the plant's controller never reached its rest"
