@@ -519,9 +519,14 @@ class PycnometerEstimator:
         self._hist: deque[tuple[float, complex, complex, complex, complex]] = deque()
         self._z_mp = self._z_mn = self._z_pp = self._z_pn = 0j  # their sums, eq. (3)
         # trend sums, eq. (3'): rows (t, dt, t dt, t² dt, e, t e, X dt ×4, t X dt ×4)
-        self._thist: deque[tuple[tuple[float, ...], complex, complex, complex]] = deque()
-        self._tsum = [0.0] * 11  # dt, t dt, t² dt, X dt ×4, t X dt ×4
-        self._e0 = self._e1 = self._e2 = 0j  # Σ e dt, Σ t e dt, Σ e² dt
+        # as running totals since the start, each row keeping its own: the window's sums
+        # are the newest totals less those of the last row that left it
+        self._thist: deque[tuple[float, tuple[float, ...], complex, complex, complex]] = deque()
+        zero = (0.0,) * 11  # dt, t dt, t² dt, X dt ×4, t X dt ×4
+        self._tcum: tuple[float, ...] = zero
+        self._tbase: tuple[float, ...] = zero
+        self._ecum = (0j, 0j, 0j)  # Σ e dt, Σ t e dt, Σ e² dt
+        self._ebase = (0j, 0j, 0j)
         self._n_upd = 0
         self._t = 0.0
         self._lock_y: float | None = None
@@ -535,6 +540,7 @@ class PycnometerEstimator:
         self._gdt = 0.0
         self._gn = 0
         self._gp = (0.0, 0.0)
+        self._gp0 = (0.0, 0.0)
 
     # -- the estimator interface used by the check ---------------------------------
     @property
@@ -567,6 +573,7 @@ class PycnometerEstimator:
         """Begin integrating: the pressures at the start of the excitation."""
         self._started = True
         self._p0 = (p_p, p_n)
+        self._gp0 = self._gp = (p_p, p_n)
         self._dp_last = (0.0, 0.0)
         self._m_p = 0.0
         self._m_n = 0.0
@@ -693,43 +700,50 @@ class PycnometerEstimator:
     ) -> None:
         """Slide the sums of eq. (3') by this sample (and drop what left the window)."""
         tdt = t * dt
-        te = t * e
-        e2 = e * e / dt  # e^{-2jωt} dt
+        c = self._tcum
         row = (
-            t,
-            dt,
-            tdt,
-            t * tdt,
-            mp * dt,
-            mn * dt,
-            dpp * dt,
-            dpn * dt,
-            mp * tdt,
-            mn * tdt,
-            dpp * tdt,
-            dpn * tdt,
+            c[0] + dt,
+            c[1] + tdt,
+            c[2] + t * tdt,
+            c[3] + mp * dt,
+            c[4] + mn * dt,
+            c[5] + dpp * dt,
+            c[6] + dpn * dt,
+            c[7] + mp * tdt,
+            c[8] + mn * tdt,
+            c[9] + dpp * tdt,
+            c[10] + dpn * tdt,
         )
+        e0, e1, e2 = self._ecum
+        e0 += e
+        e1 += t * e
+        e2 += e * e / dt  # e^{-2jωt} dt
+        self._tcum = row
+        self._ecum = (e0, e1, e2)
         th = self._thist
-        th.append((row, e, te, e2))
-        acc = self._tsum
-        for i in range(11):
-            acc[i] += row[i + 1]
-        e0 = self._e0 + e
-        e1 = self._e1 + te
-        ee = self._e2 + e2
-        while th[0][0][0] <= cut:
-            old, oe, ote, oe2 = th.popleft()
-            for i in range(11):
-                acc[i] -= old[i + 1]
-            e0 -= oe
-            e1 -= ote
-            ee -= oe2
-        self._e0, self._e1, self._e2 = e0, e1, ee
+        th.append((t, row, e0, e1, e2))
+        if th[0][0] <= cut:
+            old = th.popleft()
+            while th[0][0] <= cut:
+                old = th.popleft()
+            self._tbase = old[1]
+            self._ebase = (old[2], old[3], old[4])
+
+    @property
+    def _tsum(self) -> list[float]:
+        """The window's sums of eq. (3'): dt, t dt, t² dt, X dt ×4, t X dt ×4."""
+        return [a - b for a, b in zip(self._tcum, self._tbase, strict=True)]
+
+    def _esum(self) -> tuple[complex, complex, complex]:
+        """The window's Σ e dt, Σ t e dt, Σ e² dt."""
+        c, b = self._ecum, self._ebase
+        return c[0] - b[0], c[1] - b[1], c[2] - b[2]
 
     def _line(self, i: int) -> tuple[float, float]:
         """The window's least-squares line ``a + b t`` of signal ``i`` (0..3), alone."""
-        s0, s1, s2 = self._tsum[0], self._tsum[1], self._tsum[2]
-        sx, stx = self._tsum[3 + i], self._tsum[7 + i]
+        acc = self._tsum
+        s0, s1, s2 = acc[0], acc[1], acc[2]
+        sx, stx = acc[3 + i], acc[7 + i]
         det = s0 * s2 - s1 * s1
         if s0 <= 0.0 or det <= 1e-18 * s0 * s2:
             return (sx / s0 if s0 > 0.0 else 0.0), 0.0
@@ -749,7 +763,7 @@ class PycnometerEstimator:
             return z
         acc = self._tsum
         s0, s1, s2 = acc[0], acc[1], acc[2]
-        e0, e1, e2 = self._e0, self._e1, self._e2
+        e0, e1, e2 = self._esum()
         sc, ss = e0.real, -e0.imag  # Σ cos dt, Σ sin dt
         tc, ts = e1.real, -e1.imag  # Σ t cos dt, Σ t sin dt
         cc = 0.5 * (s0 + e2.real)  # Σ cos² dt
@@ -789,6 +803,8 @@ class PycnometerEstimator:
         if dt <= 0.0:
             return
         p_p, p_n = self._gp
+        s_p, s_n = self._gp0  # the pressures at the step's start
+        self._gp0 = self._gp
         g = self.settings.gamma
         r = self._gas_r
         tw = self._temp
@@ -798,23 +814,25 @@ class PycnometerEstimator:
             return
         ap = self._two_s + self._perimeter * vp / self._s
         an = self._two_s + self._perimeter * vn / self._s
-        chambers = ((p_p, qi_p / dt, qo_p / dt, vp, ap), (p_n, qi_n / dt, qo_n / dt, vn, an))
+        chambers = (
+            (s_p, p_p, qi_p / dt, qo_p / dt, vp, ap),
+            (s_n, p_n, qi_n / dt, qo_n / dt, vn, an),
+        )
         for k, h in enumerate(self._h_variants):
             tt = self._temps[k]
-            for i, (p, q_in, q_out, v, area) in enumerate(chambers):
+            for i, (p0, p1, q_in, q_out, v, area) in enumerate(chambers):
                 temp = tt[i]
-                m = p * v / (r * temp)
-                if m <= 0.0:
+                if p0 <= 0.0 or p1 <= 0.0 or temp <= 0.0:
                     continue
                 hc = (g - 1.0) * h * area / r
                 a = q_in * g * tw + hc * tw
                 b = q_in - q_out * (g - 1.0) + hc  # ≥ 0: q_out ≤ 0
-                x = b * dt / m
-                if x > 1e-9:
-                    t_inf = a / b
-                    tt[i] = t_inf + (temp - t_inf) * math.exp(-x)
-                else:
-                    tt[i] = temp + dt * (a - b * temp) / m
+                # Heun on the mass: the step once with m at the start, then again with the
+                # mean of 1/m at its two ends (m = pV/(rT) moves with T and p)
+                inv0 = r * temp / (p0 * v)
+                t1 = _gas_exp(temp, a, b, dt * inv0)
+                inv = 0.5 * (inv0 + r * t1 / (p1 * v))
+                tt[i] = _gas_exp(temp, a, b, dt * inv)
 
     def _highpass(
         self, dt: float, mp: float, mn: float, dpp: float, dpn: float
@@ -912,22 +930,23 @@ class PycnometerEstimator:
     def _keep_record(self, y: float, z: tuple[complex, complex, complex, complex]) -> None:
         if self._gn:
             self._gas_step()  # the temperatures up to this sample
-        s0 = self._tsum[0]
+        acc = self._tsum
+        s0 = acc[0]
         if s0 <= 0.0:
             return
         w = self.settings.lockin_omega_rad_s
         resid, c = self._fit
         p0p, p0n = self._p0
         dpp, dpn = self._dp_last
-        mp_raw = self._tsum[3] / s0 / (self._ratio or 1.0)  # the tables' own (uncalibrated)
+        mp_raw = acc[3] / s0 / (self._ratio or 1.0)  # the tables' own (uncalibrated)
         rec = _Record(
             t=self._t,
             y=y,
             resid=resid,
             c=c,
             q_amp=(2.0 * w * abs(z[0]) / s0 / (self._ratio or 1.0), 2.0 * w * abs(z[1]) / s0),
-            m_bar=(mp_raw, self._tsum[4] / s0),
-            dp_bar=(self._tsum[5] / s0, self._tsum[6] / s0),
+            m_bar=(mp_raw, acc[4] / s0),
+            dp_bar=(acc[5] / s0, acc[6] / s0),
             temps=tuple((tt[0], tt[1]) for tt in self._temps),
             z=z,
             p_last=(p0p + dpp, p0n + dpn),
@@ -1211,6 +1230,15 @@ class ValidityLimits:
     """ŷ may move across the batch by at most this many of its own standard deviations ..."""
     min_drift_m: float = 1.0e-4
     """... and at least this far before the gate calls it motion."""
+
+
+def _gas_exp(temp: float, a: float, b: float, k: float) -> float:
+    """T after a step of ``dT/dt = (a − b T)/m`` at fixed ``k = dt/m``: exactly."""
+    x = b * k
+    if x > 1e-9:
+        t_inf = a / b
+        return t_inf + (temp - t_inf) * math.exp(-x)
+    return temp + k * (a - b * temp)
 
 
 def _solve4(a: list[list[float]], rhs: list[list[float]]) -> list[list[float]] | None:
