@@ -50,6 +50,16 @@ class CheckQueued:
 
 
 @dataclass(frozen=True)
+class CheckHandedOver:
+    """A queued check left this instance without running here: another instance took it
+    under the same id (``to``)."""
+
+    check_id: str
+    aid: str
+    to: str
+
+
+@dataclass(frozen=True)
 class CheckStarted:
     """The engine took the check (it asks for the window)."""
 
@@ -139,6 +149,7 @@ class CalibrationChanged:
 
 Event = (
     CheckQueued
+    | CheckHandedOver
     | CheckStarted
     | CheckDriving
     | LiveUpdate
@@ -150,6 +161,7 @@ Event = (
 
 HOOK_NAMES: dict[type, str] = {
     CheckQueued: "check_queued",
+    CheckHandedOver: "check_handed_over",
     CheckStarted: "check_started",
     CheckDriving: "check_driving",
     LiveUpdate: "live",

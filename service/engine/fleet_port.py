@@ -58,7 +58,14 @@ from ..protocol.handles import undeclare
 from ..settings import Settings
 from .remote_port import EngineUnreachable, RemotePort
 from .scheduler import PlannedCheck
-from .store import STOPPED_REASON, CalibrationRecord, CheckPage, CheckRecord, decode_trace
+from .store import (
+    QUEUED_STOPPED_REASON,
+    STOPPED_REASON,
+    CalibrationRecord,
+    CheckPage,
+    CheckRecord,
+    decode_trace,
+)
 
 __all__ = ["FleetPort", "FleetHistory", "merge_pages"]
 
@@ -394,12 +401,13 @@ class FleetPort:
 
 def _prefer(a: CheckRecord, b: CheckRecord) -> CheckRecord:
     """Of two stored copies of one check: the finished one; then not the stub a restart
-    writes for a check it found running; then the one that ended last (a check taken
+    writes for a check it found running or queued; then the one that ended last (a check taken
     over from a cut-off instance ended there, and then ran here)."""
     if (a.state == "finished") != (b.state == "finished"):
         return a if a.state == "finished" else b
-    if (a.reason == STOPPED_REASON) != (b.reason == STOPPED_REASON):
-        return b if a.reason == STOPPED_REASON else a
+    stubs = (STOPPED_REASON, QUEUED_STOPPED_REASON)
+    if (a.reason in stubs) != (b.reason in stubs):
+        return b if a.reason in stubs else a
     return b if (b.ended_at or "") > (a.ended_at or "") else a
 
 

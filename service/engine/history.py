@@ -203,6 +203,8 @@ class History:
         else:
             self._opened(self.store)
         self._unsub += [
+            svc.bus.subscribe("check_queued", lambda ev: self._writes.put(("queued", ev))),
+            svc.bus.subscribe("check_handed_over", lambda ev: self._writes.put(("forget", ev))),
             svc.bus.subscribe("check_started", lambda ev: self._writes.put(("start", ev))),
             svc.bus.subscribe("check_finished", lambda ev: self._writes.put(("result", ev))),
         ]
@@ -294,6 +296,9 @@ class History:
             try:
                 self._write(what, ev)
             except Exception as exc:  # noqa: BLE001 - the spool takes it
+                if what in ("queued", "forget"):
+                    log.warning("history: %s of %s not written (%s)", what, _check_id(ev), exc)
+                    continue
                 log.error("history %s of %s not written to the database (%s): spooled",
                           what, _check_id(ev), exc)
                 self.store_error = str(exc)
@@ -405,6 +410,15 @@ class History:
             r0 = ev.result
             with self._lock:
                 self.finished[(r0.kind, r0.outcome.value)] += 1
+        if what in ("queued", "forget"):
+            # best effort: a queued check's record only guards against a crash before it
+            # starts; with the database away it is not spooled (its start and result are)
+            if store is not None and not len(self.spool):
+                if what == "queued":
+                    store.record_queued(ev.check_id, ev.aid, ev.kind, ev.queued_at)
+                else:
+                    store.forget_queued(ev.check_id)
+            return
         if store is None or len(self.spool):
             self._spool(what, ev)  # keep the order: behind what is spooled already
             return

@@ -61,7 +61,7 @@ from ..protocol.codec import encode
 from ..protocol.handles import undeclare
 from ..protocol.keys import AID_RE, DiagKeys, PlantKeys
 from . import health as policy
-from .events import CheckFinished, EventBus, HealthChanged
+from .events import CheckFinished, CheckHandedOver, EventBus, HealthChanged
 from .lifecycle import Lifecycle
 from .registry import Registry
 
@@ -825,6 +825,7 @@ class Ownership:
                 "took it"
             )
             return
+        self.bus.publish(CheckHandedOver(rec.check_id, rec.aid, winner))
         self.adopted_out.append(rec.check_id)
         del self.adopted_out[:-256]
         log.info("queued check %s on %s handed over to %s", rec.check_id, rec.aid, winner)

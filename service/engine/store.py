@@ -45,6 +45,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "RECORD_VERSION",
     "STOPPED_REASON",
+    "QUEUED_STOPPED_REASON",
     "CheckRecord",
     "CheckPage",
     "CalibrationRecord",
@@ -65,6 +66,7 @@ a version-1 file is migrated on open)."""
 RECORD_VERSION = 1
 """Version of the payload format written into ``record_version``."""
 STOPPED_REASON = "service stopped while the check was running"
+QUEUED_STOPPED_REASON = "service stopped before the check started (it was queued)"
 
 CheckState = Literal["running", "finished"]
 
@@ -258,6 +260,14 @@ CREATE TABLE IF NOT EXISTS checks (
 CREATE INDEX IF NOT EXISTS checks_aid_started ON checks (aid, started_ts DESC);
 CREATE INDEX IF NOT EXISTS checks_started ON checks (started_ts DESC);
 CREATE INDEX IF NOT EXISTS checks_state ON checks (state);
+CREATE TABLE IF NOT EXISTS queued_checks (
+    check_id TEXT PRIMARY KEY,
+    aid TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    queued_at TEXT NOT NULL,
+    queued_ts REAL NOT NULL,
+    instance TEXT
+);
 CREATE TABLE IF NOT EXISTS calibrations (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     aid TEXT NOT NULL,
@@ -393,12 +403,39 @@ class CheckStore:
 
     def _abort_running(self) -> list[str]:
         now = self._clock()
+        queued_ids: list[str] = []
         sql = "SELECT check_id, aid, kind, started_at FROM checks WHERE state = 'running'"
         args: tuple[Any, ...] = ()
         if self.instance is not None:
             sql += " AND (instance = ? OR instance IS NULL)"
             args = (self.instance,)
+        qsql = "SELECT check_id, aid, kind, queued_at FROM queued_checks"
+        if self.instance is not None:
+            qsql += " WHERE instance = ? OR instance IS NULL"
         with self._tx() as db:
+            # accepted checks that never started: closed, never lost (a check that ran
+            # elsewhere after a hand-over has left this table)
+            for q in db.execute(qsql, args).fetchall():
+                known = db.execute(
+                    "SELECT 1 FROM checks WHERE check_id = ?", (q["check_id"],)
+                ).fetchone()
+                if known is None:
+                    body = {
+                        "check_id": q["check_id"], "aid": q["aid"], "kind": q["kind"],
+                        "outcome": "aborted", "reason": QUEUED_STOPPED_REASON,
+                        "started_at": q["queued_at"], "ended_at": iso_utc(now),
+                    }
+                    db.execute(
+                        "INSERT INTO checks (check_id, aid, kind, state, outcome, reason, "
+                        "started_at, started_ts, ended_at, ended_ts, result_json, "
+                        "record_version, instance) VALUES (?, ?, ?, 'finished', 'aborted', "
+                        "?, ?, ?, ?, ?, ?, ?, ?)",
+                        (q["check_id"], q["aid"], q["kind"], QUEUED_STOPPED_REASON,
+                         q["queued_at"], parse_iso(q["queued_at"]), iso_utc(now), now,
+                         json.dumps(body), RECORD_VERSION, self.instance),
+                    )
+                    queued_ids.append(q["check_id"])
+                db.execute("DELETE FROM queued_checks WHERE check_id = ?", (q["check_id"],))
             rows = db.execute(sql, args).fetchall()
             for row in rows:
                 result = {
@@ -415,7 +452,7 @@ class CheckStore:
                     "ended_at = ?, ended_ts = ?, result_json = ? WHERE check_id = ?",
                     (STOPPED_REASON, iso_utc(now), now, json.dumps(result), row["check_id"]),
                 )
-        return [r["check_id"] for r in rows]
+        return queued_ids + [r["check_id"] for r in rows]
 
     def close(self) -> None:
         """Close the connection (idempotent)."""
@@ -431,6 +468,38 @@ class CheckStore:
         self.close()
 
     # ---------------------------------------------------------------- writes
+    def record_queued(
+        self,
+        check_id: str,
+        aid: str,
+        kind: str,
+        queued_at: str,
+        instance: str | None = None,
+    ) -> None:
+        """Record an accepted check that waits for room: if the process dies before it
+        starts, the next open closes it as aborted (:data:`QUEUED_STOPPED_REASON`)
+        instead of losing it. Idempotent; nothing for a check already recorded."""
+        with self._tx() as db:
+            if db.execute("SELECT 1 FROM checks WHERE check_id = ?", (check_id,)).fetchone():
+                return
+            db.execute(
+                "INSERT OR IGNORE INTO queued_checks (check_id, aid, kind, queued_at, "
+                "queued_ts, instance) VALUES (?, ?, ?, ?, ?, ?)",
+                (check_id, aid, kind, queued_at, parse_iso(queued_at),
+                 instance or self.instance),
+            )
+
+    def forget_queued(self, check_id: str) -> None:
+        """A queued check left this store without running here (handed over)."""
+        with self._tx() as db:
+            db.execute("DELETE FROM queued_checks WHERE check_id = ?", (check_id,))
+
+    def queued_ids(self) -> list[str]:
+        """Accepted checks recorded as waiting (oldest first)."""
+        with self._lock:
+            return [r[0] for r in self._conn.execute(
+                "SELECT check_id FROM queued_checks ORDER BY queued_ts, check_id")]
+
     def record_start(
         self,
         check_id: str,
@@ -444,6 +513,7 @@ class CheckStore:
         ts = parse_iso(started_at) if started_at else self._clock()
         try:
             with self._tx() as db:
+                db.execute("DELETE FROM queued_checks WHERE check_id = ?", (check_id,))
                 db.execute(
                     "INSERT INTO checks (check_id, aid, kind, state, started_at, started_ts, "
                     "record_version, instance) VALUES (?, ?, ?, 'running', ?, ?, ?, ?)",
@@ -493,6 +563,7 @@ class CheckStore:
         ran_on = result.get("service")
         instance = str(ran_on) if isinstance(ran_on, str) and ran_on else self.instance
         with self._tx() as db:
+            db.execute("DELETE FROM queued_checks WHERE check_id = ?", (check_id,))
             # one upsert: a check recorded at its start keeps its aid, kind and record version
             db.execute(
                 "INSERT INTO checks (check_id, aid, kind, state, outcome, reason, "

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from service.engine.fleet_port import merge_pages
-from service.engine.store import STOPPED_REASON, CheckPage, CheckRecord
+from service.engine.store import QUEUED_STOPPED_REASON, STOPPED_REASON, CheckPage, CheckRecord
 
 
 def rec(cid: str, started: str, *, state: str = "finished", outcome: str | None = "ok",
@@ -54,3 +54,11 @@ def test_a_check_stored_twice_is_shown_once_with_its_best_account() -> None:
     ran = rec("e", started, outcome="ok", ended="2026-01-01T00:00:12Z", instance="diag-2")
     items, _ = merge_pages([page(ran), page(cut_off)], limit=10, offset=0)
     assert items == [ran]
+    # a queued check handed over and run elsewhere beats the stub its old holder's restart
+    # wrote (had the hand-over not reached its store)
+    q_stub = rec("f", started, outcome="aborted", reason=QUEUED_STOPPED_REASON,
+                 instance="diag-2", ended="2026-01-01T00:02:00Z")
+    q_ran = rec("f", started, outcome="ok", ended="2026-01-01T00:00:20Z", instance="diag-1")
+    for order in ([q_stub, q_ran], [q_ran, q_stub]):
+        items, _ = merge_pages([page(order[0]), page(order[1])], limit=10, offset=0)
+        assert items == [q_ran]

@@ -12,7 +12,13 @@ import pytest
 
 from service.core.results import CheckResult
 from service.core.types import Outcome
-from service.engine.events import CheckFinished, CheckStarted, EventBus
+from service.engine.events import (
+    CheckFinished,
+    CheckHandedOver,
+    CheckQueued,
+    CheckStarted,
+    EventBus,
+)
 from service.engine.history import History
 from service.settings import Settings
 
@@ -69,6 +75,23 @@ def test_checks_are_recorded_from_the_bus(history: tuple[History, _Svc]) -> None
     assert rec is not None and rec.state == "finished" and rec.outcome == "ok"
     assert rec.offset_m == pytest.approx(0.003) and rec.trace_points == 50
     assert h.counts() == ({("homing", "ok"): 1}, 0)
+
+
+def test_queued_checks_are_recorded_until_they_start_or_leave(
+    history: tuple[History, _Svc],
+) -> None:
+    h, svc = history
+    t = "2026-12-15T08:00:00.000Z"
+    for cid in ("q1", "q2", "q3"):
+        svc.bus.publish(CheckQueued(cid, "a", "homing", t, 0))
+    assert h.flush()
+    store = h.store
+    assert store is not None and store.queued_ids() == ["q1", "q2", "q3"]
+    svc.bus.publish(CheckStarted("q1", "a", "homing", t))
+    svc.bus.publish(CheckHandedOver("q2", "a", "diag-2"))
+    assert h.flush()
+    assert store.queued_ids() == ["q3"]
+    assert store.get("q1") is not None and store.get("q2") is None
 
 
 def test_a_reader_is_told_once_the_record_is_written(history: tuple[History, _Svc]) -> None:

@@ -19,6 +19,7 @@ from service.engine.events import (
     CalibrationChanged,
     CheckDriving,
     CheckFinished,
+    CheckHandedOver,
     CheckQueued,
     CheckStarted,
     EventBus,
@@ -154,6 +155,7 @@ def test_every_event_type_has_its_hook_list() -> None:
     assert set(bus.hooks) == set(HOOK_NAMES.values())
     events: list[Any] = [
         CheckQueued("c", "a", "homing", "t", 0),
+        CheckHandedOver("c", "a", "diag-2"),
         CheckStarted("c", "a", "homing", "t"),
         CheckDriving("c", "a"),
         _live(),

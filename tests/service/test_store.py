@@ -12,6 +12,7 @@ import pytest
 
 from service.core.check import TRACE_FIELDS
 from service.engine.store import (
+    QUEUED_STOPPED_REASON,
     SCHEMA_VERSION,
     STOPPED_REASON,
     CheckStore,
@@ -163,6 +164,40 @@ def test_nothing_is_lost_on_a_crash_and_running_checks_are_aborted(db: Path) -> 
     s.close()
     with CheckStore(db, clock=clock) as s3:
         assert s3.recovered == []
+
+
+def test_a_queued_check_is_never_lost_on_a_crash(db: Path) -> None:
+    """Accepted checks waiting for room when the process dies: the next open closes each
+    as aborted (never forgotten); those that started, finished or were handed over leave
+    no stub."""
+    clock = Clock()
+    s = CheckStore(db, clock=clock, instance="diag-1")
+    for cid in ("waits", "starts", "ends", "leaves"):
+        s.record_queued(cid, "press-7", "homing", iso_utc(T0))
+    s.record_queued("waits", "press-7", "homing", iso_utc(T0 + 1))  # a new position: once
+    s.record_start("starts", "press-7", "homing", iso_utc(T0 + 2))
+    s.record_result(result("ends", started=T0 + 3), None)
+    s.forget_queued("leaves")
+    s.record_queued("ends", "press-7", "homing", iso_utc(T0 + 4))  # late: already recorded
+    assert s.queued_ids() == ["waits"]
+    clock.t = T0 + 60
+    other = CheckStore(db, clock=clock, instance="diag-2")  # not its checks
+    assert other.recovered == [] and other.get("waits") is None
+    other.close()
+    s2 = CheckStore(db, clock=clock, instance="diag-1")  # the process dies; it restarts
+    assert s2.recovered == ["waits", "starts"]
+    w = s2.get("waits")
+    assert w is not None and w.state == "finished" and w.outcome == "aborted"
+    assert w.reason == QUEUED_STOPPED_REASON and w.started_at == iso_utc(T0)
+    assert w.result is not None and w.result["reason"] == QUEUED_STOPPED_REASON
+    assert w.ended_at == iso_utc(T0 + 60) and w.instance == "diag-1"
+    st = s2.get("starts")
+    assert st is not None and st.reason == STOPPED_REASON
+    e = s2.get("ends")
+    assert e is not None and e.outcome == "ok"
+    assert s2.get("leaves") is None and s2.queued_ids() == []
+    s2.close()
+    s.close()
 
 
 def test_history_filters_and_pages(db: Path) -> None:
