@@ -191,6 +191,10 @@ def run(k: int, n: int, kills: int, ladder: list[int], seed: int) -> dict[str, A
             page = port.history_reader.history(limit=500)
             stored = {r.check_id: r.state for r in page.items}
             missing = [cid for cid in accepted if stored.get(cid) != "finished"]
+            missing_states: dict[str, int] = {}
+            for cid in missing:
+                key = stored.get(cid) or "absent"
+                missing_states[key] = missing_states.get(key, 0) + 1
         finally:
             port.close()
         second = c.second_source()
@@ -215,6 +219,8 @@ def run(k: int, n: int, kills: int, ladder: list[int], seed: int) -> dict[str, A
         "fanout_actuators_ms": fan,
         "second_source_commands": sum(second.values()),
         "stored_results_missing": len(missing),
+        "stored_results_missing_by_state": missing_states,
+        "accepted": len(accepted),
         "must": {
             "reclaim_le_3s": not rec or max(rec) <= RECLAIM_LIMIT_S,
             "lost_all_recorded": sum(r["recorded"] for r in rounds)
