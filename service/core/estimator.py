@@ -884,10 +884,10 @@ class PycnometerEstimator:
         r1, r2, r3 = cn * mn_.real * sc, -cn * mn_.imag * sc, vs * pn_.real * sc
         s1, s2, s3 = cn * mn_.imag * sc, cn * mn_.real * sc, vs * pn_.imag * sc
         if not self._detrend:
-            x3 = _lstsq3_last(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
-            if x3 is None:
+            x = _lstsq3(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
+            if x is None:
                 return None
-            return self._clip((x3 * vs - self._vp0) / self._s)
+            return self._clip((x[2] * vs - self._vp0) / self._s)
         x = _lstsq3(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
         if x is None:
             return None
@@ -1345,44 +1345,6 @@ def _lstsq3(
     x2 = (n11 * (v2 * n33 - v3 * n23) - v1 * c12 + n13 * (n12 * v3 - v2 * n13)) / det
     x3 = (n11 * (n22 * v3 - v2 * n23) - n12 * (n12 * v3 - v2 * n13) + v1 * c13) / det
     return x1, x2, x3
-
-
-def _lstsq3_last(
-    p1: float,
-    p2: float,
-    p3: float,
-    q1: float,
-    q2: float,
-    q3: float,
-    r1: float,
-    r2: float,
-    r3: float,
-    s1: float,
-    s2: float,
-    s3: float,
-) -> float | None:
-    """x3 of the least squares ``A x = b`` with the four rows ``(p | 0), (q | 0), (r | r3),
-    (s | s3)`` (the shape of eq. 4), by Cramer's rule on the normal equations; None if they
-    are singular."""
-    n11 = p1 * p1 + q1 * q1 + r1 * r1 + s1 * s1
-    n12 = p1 * p2 + q1 * q2 + r1 * r2 + s1 * s2
-    n13 = p1 * p3 + q1 * q3 + r1 * r3 + s1 * s3
-    n22 = p2 * p2 + q2 * q2 + r2 * r2 + s2 * s2
-    n23 = p2 * p3 + q2 * q3 + r2 * r3 + s2 * s3
-    n33 = p3 * p3 + q3 * q3 + r3 * r3 + s3 * s3
-    v1 = r1 * r3 + s1 * s3
-    v2 = r2 * r3 + s2 * s3
-    v3 = r3 * r3 + s3 * s3
-    det = (
-        n11 * (n22 * n33 - n23 * n23)
-        - n12 * (n12 * n33 - n23 * n13)
-        + n13 * (n12 * n23 - n22 * n13)
-    )
-    scale = n11 * n22 * n33
-    if scale <= 0.0 or abs(det) <= 1e-12 * scale:
-        return None
-    num = n11 * (n22 * v3 - v2 * n23) - n12 * (n12 * v3 - v2 * n13) + v1 * (n12 * n23 - n22 * n13)
-    return num / det
 
 
 def _solve2(a: list[float], b: list[float]) -> tuple[float, float] | None:
