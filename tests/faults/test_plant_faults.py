@@ -171,14 +171,12 @@ def test_plant_fault(case: Case, reliability: Recorder) -> None:
         _record(case, runs, reliability, motion)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="no guard sees a sensor drift "
-                   "that the check's own loop compensates: the true force leaves the margin and "
-                   "the piston breaks away before the motion guard aborts (estimator work)")
 def test_a_drifting_sensor_the_check_cannot_see(reliability: Recorder) -> None:
     """A P sensor drifting at 20 kPa/s: the check holds the *measured* force at F0, so the
-    true force leaves its margin at ≈ 144 N/s and the piston breaks away; the motion guard
-    stops the check only then. Not caught by any guard yet (a real-time consistency check
-    of the commanded flows against the pressures would be needed: estimator work)."""
+    true force leaves it at ≈ 144 N/s while the force guard sees nothing. The flow-consistency
+    guard (``service.core.check.guards.FlowConsistency``) sees the loop feeding an active
+    flow the measured force does not show, and ends the check (``sensor:``) before the true
+    force leaves its margin: the piston never moves."""
     case = Case(
         "fast-drifting P sensor", "the P reading drifts by +20 kPa/s from 0.3 s",
         "aborted before the true force leaves its margin (no motion)", ("sensor:",),
@@ -189,6 +187,7 @@ def test_a_drifting_sensor_the_check_cannot_see(reliability: Recorder) -> None:
     rep = run.report
     assert rep.outcome is Outcome.ABORTED and rep.offset_m is None  # never an offset
     _record(case, [run], reliability, [run.max_dev_m])
+    assert rep.reason.startswith(case.reasons), rep.reason
     assert run.max_dev_m <= 5e-6, f"the piston moved {run.max_dev_m * 1e6:.0f} µm"
 
 

@@ -65,6 +65,16 @@ class GuardSettings:
     """Abort when the check has run this long (plant time) without finishing."""
     enforce: bool = True
     """False only for experiments that must see what an unguarded law does (benchmarks)."""
+    consistency: bool = True
+    """The flow-consistency guard (:class:`~.guards.FlowConsistency`): abort when, over the
+    last two excitation periods, the force loop feeds an active flow the measured force
+    does not show beyond what the description's stated quality explains: ``sensor:`` (a
+    pressure reading drifting under the loop; released at once), or ``model invalid``
+    when the chambers also answer the excitation differently (a valve off its table)."""
+    consistency_sigma: float = 4.0
+    """The description's stated standard uncertainties (valve null flows and gains, dead
+    volumes, sensor drift and span) and the sensor noise enter the consistency guard's
+    allowance at this many σ."""
 
 
 @dataclass(frozen=True)

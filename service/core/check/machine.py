@@ -20,7 +20,9 @@ Standstill guards, checked on every sample: |F − F0| below a fraction of the
 margin (eq. 23 generalised), no motion on the position sensor, no gap in the
 plant clock longer than ``max_gap_s``, no run of bad samples, observability
 (eq. 41) not lost for longer than ``observability_timeout_s``, the window
-still granted, the check within its time budget.
+still granted, the check within its time budget; and during the excitation the
+pressures consistent with the commanded flows (eq. 1: a pressure sensor the force
+loop follows, :class:`~.guards.FlowConsistency`; a ``sensor:`` abort releases at once).
 
 An abort while the data still flows (force, motion, observability, timeout,
 overload, cancel) runs the **controlled restore** first: the outcome is
@@ -44,7 +46,14 @@ from ..params import ActuatorParams
 from ..types import CheckKind, Outcome, Phase, PositionSample, PressureSample, ValveCommand
 from ..valve_model import ValveModel
 from .config import CheckConfig
-from .guards import force_margin, force_trip, governor_speed, limit_pressurisation
+from .guards import (
+    FlowConsistency,
+    flow_consistency,
+    force_margin,
+    force_trip,
+    governor_speed,
+    limit_pressurisation,
+)
 from .report import PHASE_CODES, TRACE_FIELDS, CheckReport
 from .trajectory import half_cosine, ramp_duration, sine
 
@@ -104,6 +113,8 @@ class StandstillCheck:
         self.valve_n = ValveModel(params.valve_n)
         self._area = params.cylinder.piston_area_m2
         self._top = 2.0 * params.supply_pressure_pa
+        self.consistency: FlowConsistency | None = flow_consistency(params, config)
+        """The flow-consistency guard (:class:`~.guards.FlowConsistency`), when enabled."""
         self._valid_for = config.valid_for_periods / params.sample_rate_hz
         ex = config.excitation
         fs = params.sample_rate_hz
@@ -285,6 +296,10 @@ class StandstillCheck:
         """The runner replaced ``cmd`` by a newer command before sending it (it fell behind
         the samples); the valves kept the previous command, so the estimator must too."""
         self.counters["superseded"] += 1
+        if self.consistency is not None and len(self._cmd_seqs) == 2 and (
+            self._cmd_seqs[0] == cmd.seq
+        ):
+            self.consistency.supersede_previous()
         est = self.estimator
         if est is not None and len(self._cmd_seqs) == 2 and self._cmd_seqs[0] == cmd.seq:
             est.supersede_previous()
@@ -502,6 +517,20 @@ class StandstillCheck:
             assert self.observer is not None
             step = self.observer.update(dt, dforce, dpt, z1, z2, dp_d)  # eq. 50 / 58
             y_hat, crit, crit_n = step.y_hat, step.criterion, step.criterion_n
+        fc = self.consistency
+        if fc is not None and self.phase is _EXCITE and not self._aborting:
+            # the pressures against the commanded flows (eq. 1): a sensor the loop follows
+            fc.update(s.t, self._tau, dt, speed * dt, s.p_p, s.p_n, y_hat)
+            trip = fc.verdict()
+            if trip is not None:
+                why, code = trip
+                if code is None:  # a sensor in doubt: never drive on with it
+                    self.abort(why, restore=False)
+                else:
+                    self.reason_code = code
+                    self.abort(why)
+                if self.finished:
+                    return None
         if self.phase in (_PRESSURISE, _EXCITE):
             a = min(1.0, dt / 0.05)  # 50 ms average of |q̂_A² − q̂_T²|
             self._crit_avg += a * (abs(crit) - self._crit_avg)
@@ -600,10 +629,12 @@ class StandstillCheck:
                 )
                 return None
             est = self.estimator
+            sig = _baseline_sigma(self._base_pp, self._base_pn)
             if isinstance(est, EKFEstimator) and self.config.ekf.measure_pressure_sigma:
-                sig = _baseline_sigma(self._base_pp, self._base_pn)
                 if sig is not None:
                     est.set_pressure_sigma(sig)
+            if self.consistency is not None and sig is not None:
+                self.consistency.noise_pa = sig
             if est is not None:
                 est.start(s.p_p, s.p_n)
             ex = self.config.excitation
@@ -810,12 +841,16 @@ class StandstillCheck:
             q_n = (m.v0 - m.s * y_c) * (q_t - q_a) / (2.0 * m.v0)
         u_p = self.valve_p.command(q_p, s.p_p)
         u_n = self.valve_n.command(q_n, s.p_n)
-        est = self.estimator
-        if est is not None:
+        est, fc = self.estimator, self.consistency
+        if est is not None or fc is not None:
             if held:
-                est.push_flows(0.0, 0.0)
+                f_p = f_n = 0.0
             else:  # the flows the table says these (possibly saturated) commands give
-                est.push_flows(self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n))
+                f_p, f_n = self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n)
+            if est is not None:
+                est.push_flows(f_p, f_n)
+            if fc is not None:
+                fc.push_flows(f_p, f_n)
         self.counters["commands"] += 1
         self._cmd_seqs.append(s.seq)
         return ValveCommand(t=s.t, seq=s.seq, u_p=u_p, u_n=u_n, valid_for_s=self._valid_for)
