@@ -61,6 +61,7 @@ def _synthetic(
     drift: tuple[str, float, float] | None = None,
     extra_kg_s: Callable[[float, float, float], tuple[float, float]] | None = None,
     seed: int = 1,
+    hold: tuple[float, float] | None = None,
 ) -> Trip | None:
     """Feed ``fc`` a plant that obeys eq. 1 exactly: flows ``Q_i cos ωt`` (p_T follows
     eq. 57), delayed as the guard pairs them, sensor noise 300 Pa. ``drift`` = (chamber,
@@ -91,9 +92,10 @@ def _synthetic(
         trip = fc.verdict()
         if trip is not None:
             return Trip(t, *trip)
-        q = (q_amp[0] * math.cos(w * t), q_amp[1] * math.cos(w * t))
+        held = hold is not None and hold[0] <= t < hold[1]
+        q = (0.0, 0.0) if held else (q_amp[0] * math.cos(w * t), q_amp[1] * math.cos(w * t))
         sent.append(q)
-        fc.push_flows(*q)
+        fc.push_flows(*q, held)
     return None
 
 
@@ -117,6 +119,21 @@ def test_a_drifting_reading_trips_it_within_two_periods(chamber: str, rate: floa
     assert trip.code is None and trip.why.startswith("sensor:"), trip.why
     up = "P" if (chamber == "p") == (rate > 0) else "N"
     assert f"the {up} reading drifting up" in trip.why
+
+
+def test_a_hold_of_the_valves_is_not_judged_and_a_drift_after_it_is() -> None:
+    """A stall of the loop (the valves held): nothing is judged from the periods that hold
+    it, nor from the two after it (the loops catch up); a drift after that still trips."""
+    params = _params()
+    period = project_config().excitation.period_s
+    fc = _guard(params)
+    hold = (1.0, 1.12)
+    # a drift that would trip at once, hidden by the hold's blank-out until it settles
+    trip = _synthetic(fc, params, drift=("p", 1.0, 6e4), hold=hold)
+    assert trip is not None and trip.why.startswith("sensor:")
+    assert hold[1] + 3.0 * period <= trip.t <= hold[1] + 4.0 * period + 0.02, trip
+    fc = _guard(params)
+    assert _synthetic(fc, params, hold=hold) is None  # and no trip without one
 
 
 def test_a_slow_drift_within_the_allowance_does_not() -> None:

@@ -216,6 +216,10 @@ _Snapshot = tuple[float, tuple[float, ...], tuple[complex, ...]]
 """(τ, running real sums, running amplitudes at ω) at one sample."""
 
 
+_HOLD_SETTLE_PERIODS = 2.0
+"""Periods after a hold of the valves before :class:`FlowConsistency` judges again."""
+
+
 class FlowConsistency:
     r"""The commanded flows against the measured pressures, in real time.
 
@@ -292,10 +296,14 @@ class FlowConsistency:
         self.peak_ratio = 0.0
         """The largest |φ|/allowance seen (the guard's margin on this check)."""
         self.evaluations = 0
+        self._held_tau = -math.inf  # trajectory time of the last held sample
 
-    def push_flows(self, q_p: float, q_n: float) -> None:
-        """The chamber flows (kg/s) the table gives for the command just sent."""
+    def push_flows(self, q_p: float, q_n: float, held: bool = False) -> None:
+        """The chamber flows (kg/s) the table gives for the command just sent; ``held``: the
+        sample fell in a hold of the valves (the loop fell behind: zero flow assumed)."""
         self._q.append((q_p, q_n))
+        if held:
+            self._held_tau = self._tau
 
     def supersede_previous(self) -> None:
         """The command before the newest was never applied: the one before it stayed."""
@@ -362,6 +370,11 @@ class FlowConsistency:
         if self._since < self.ex.evaluate_every or self._tau - self._tau0 < 2.0 * self.period:
             return None
         self._since = 0
+        if self._held_tau >= self._far[0] - _HOLD_SETTLE_PERIODS * self.period:
+            # a hold of the valves (a stall of the loop) in either period, or just before
+            # them: what the valves did then, and the loops' catching up after it, are not
+            # known well enough to judge a sustained rate from
+            return None
         now = self._acc
         far = self._far[1]
         mid_s = self._older[-1] if self._older else self._far

@@ -850,7 +850,7 @@ class StandstillCheck:
             if est is not None:
                 est.push_flows(f_p, f_n)
             if fc is not None:
-                fc.push_flows(f_p, f_n)
+                fc.push_flows(f_p, f_n, held)
         self.counters["commands"] += 1
         self._cmd_seqs.append(s.seq)
         return ValveCommand(t=s.t, seq=s.seq, u_p=u_p, u_n=u_n, valid_for_s=self._valid_for)
