@@ -305,14 +305,6 @@ class EngineSettings(_Section):
     live_rate_hz: float = Field(
         default=50.0, gt=0, le=50, description="`diag/<aid>/live` rate per check, Hz."
     )
-    batch_s: float = Field(
-        default=2e-3,
-        ge=0,
-        le=0.01,
-        description="With two checks or more in the loop, take their samples in passes this "
-        "far apart (one warm pass for many samples; 0: a pass per sample). Adds up to this "
-        "much to the command latency.",
-    )
     express_valves: bool = Field(
         default=True, description="Send each valve command at once (lower latency)."
     )

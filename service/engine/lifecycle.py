@@ -19,8 +19,8 @@ the loop only while
 * the whole process's CPU (every thread: Zenoh's, the history's) per sample,
   times the same rates, stays below ``utilisation_limit × engine.cpu_cores``
   (the cores the process may use), and
-* the loop is keeping real time (its lateness p90 is below a quarter of a
-  command deadline: the p99 of this host is its stalls, not the loop's load), and
+* the loop is keeping real time (its lateness p99 is below a quarter of a
+  command deadline), and
 * no other check entered the loop in the last ``engine.ramp_s`` (slow start):
   each new check's load is measured before the next one comes, so a burst of
   requests (a whole machine homed at once) ramps up instead of all starting on
@@ -147,8 +147,7 @@ class _Load:
     """The loop's cost per sample (the worst of the recent reports)."""
     cpu: float = 0.0
     """The whole process's CPU per sample (the worst of the recent reports)."""
-    lateness: float = 0.0
-    """The loop's lateness p90 (s)."""
+    lateness_p99: float = 0.0
     measured: bool = False
     history: deque[float] = field(default_factory=lambda: deque(maxlen=8))
     cpu_history: deque[float] = field(default_factory=lambda: deque(maxlen=8))
@@ -331,7 +330,7 @@ class Lifecycle:
         return True if not self._in_loop else (
             self._per_sample_cost() * rate <= adm.utilisation_limit
             and self._load.cpu * rate <= adm.utilisation_limit * adm.cpu_cores
-            and self._load.lateness < 0.005
+            and self._load.lateness_p99 < 0.005
         )
 
     def pump(self) -> None:
@@ -450,7 +449,7 @@ class Lifecycle:
                 ld.cpu_history.append(ev.cpu_s_per_sample)
                 ld.cpu = max(ld.cpu_history)
                 ld.measured = True
-            ld.lateness = ev.lateness_p90_s if ev.active else 0.0
+            ld.lateness_p99 = ev.lateness_p99_s if ev.active else 0.0
             self.pump()
         elif isinstance(ev, SlotStarted):
             pass

@@ -74,9 +74,6 @@ class LoadReport:
     samples_per_s: float
     lateness_p99_s: float
     lateness_max_s: float
-    lateness_p90_s: float = 0.0
-    """What admission weighs: a host stall of 10–40 ms (a few a second on a small VM) makes
-    the p99 of a 0.5 s window, not a loop that falls behind."""
     cpu_s_per_sample: float = 0.0
     """The whole process's CPU (every thread: Zenoh's, the history's, …) per sample."""
     loop_cpu_s_per_sample: float = 0.0
@@ -109,11 +106,6 @@ class LoopSettings:
     re-poll ≈ 7 times per sample (measured, ``docs/performance.md``)."""
     idle_wait_s: float = 0.05
     """Longest sleep with nothing due (control messages wake the loop at once)."""
-    batch_s: float = 2e-3
-    """With ``batch_from`` checks or more, wait this long after a pass so that every check's
-    next samples are taken in one pass (0: never); only each batch's newest command is sent,
-    so it adds up to this much to the command latency."""
-    batch_from: int = 2
     report_interval_s: float = 0.5
     max_hold_s: float = 0.2
     """A check aborts for overload after the valves held this long without a command."""
@@ -259,7 +251,6 @@ class RealTimeLoop:
         rate = min(max(st.wake_hit_rate, 0.05), 0.95)
         down = up * (1.0 - rate) / rate
         period_cap = 1e-3
-        batch_s = st.batch_s
         self._window.loop_cpu0 = time.thread_time()
         while not self._stop.is_set():
             now = clock()
@@ -314,12 +305,6 @@ class RealTimeLoop:
                     aimed = None
             if n:
                 misses = 0
-                if batch_s > 0.0 and len(slots) >= st.batch_from:
-                    # several checks: let their next samples pile up, and take them in one
-                    # warm pass (a sample handled right after a sleep costs ≈ 3× one
-                    # handled in a run: the caches are cold; measured, docs/performance.md)
-                    if wake.wait(batch_s):
-                        wake.clear()
                 continue
             due = min((s.next_due() for s in slots.values()), default=-math.inf)
             target = due + self.wake_offset_s
@@ -347,14 +332,12 @@ class RealTimeLoop:
         tt = time.thread_time()  # called from the loop thread only
         lat = sorted(w.lateness)
         p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else 0.0
-        p90 = lat[min(len(lat) - 1, int(0.90 * len(lat)))] if lat else 0.0
         rep = LoadReport(
             active=len(self._slots),
             utilisation=w.busy / span if span > 0 else 0.0,
             cost_s_per_sample=w.busy / w.samples if w.samples else 0.0,
             samples_per_s=w.samples / span if span > 0 else 0.0,
             lateness_p99_s=p99,
-            lateness_p90_s=p90,
             lateness_max_s=lat[-1] if lat else 0.0,
             cpu_s_per_sample=(time.process_time() - w.cpu0) / w.samples if w.samples else 0.0,
             loop_cpu_s_per_sample=(tt - w.loop_cpu0) / w.samples if w.samples else 0.0,

@@ -184,7 +184,6 @@ class StandstillService:
                 live_rate_hz=s.engine.live_rate_hz,
                 express_valves=s.engine.express_valves,
                 max_hold_s=s.engine.max_hold_s,
-                batch_s=s.engine.batch_s,
             ),
             step_hook=self._step_hook,
         )

@@ -276,14 +276,14 @@ def test_measured_cost_and_lateness_limit_admission(
     lc.on_engine_event(finished(job_of(env, ids[0])))
     assert env.loop.ids() == ids[:4]
     lc.on_engine_event(LoadReport(active=3, utilisation=0.7, cost_s_per_sample=1e-5,
-                                  samples_per_s=3000.0, lateness_p99_s=0.009,
-                                  lateness_max_s=0.01, lateness_p90_s=0.006))  # fmt: skip
+                                  samples_per_s=3000.0, lateness_p99_s=0.006,
+                                  lateness_max_s=0.01))  # fmt: skip
     lc.on_engine_event(finished(job_of(env, ids[1])))
     assert env.loop.ids() == ids[:4] and lc.running_count() == 2
-    # back in real time: the last one starts (a host stall makes the p99, not the p90)
+    # back in real time: the last one starts
     lc.on_engine_event(LoadReport(active=2, utilisation=0.2, cost_s_per_sample=1e-5,
-                                  samples_per_s=2000.0, lateness_p99_s=0.03,
-                                  lateness_max_s=0.04, lateness_p90_s=0.0002))  # fmt: skip
+                                  samples_per_s=2000.0, lateness_p99_s=0.0002,
+                                  lateness_max_s=0.001))  # fmt: skip
     assert env.loop.ids() == ids and lc.last_load is not None
     # the cost admitted by is the worst of the recent reports: still 250 µs, so a fourth
     # 1 kHz check waits
