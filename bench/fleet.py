@@ -367,6 +367,7 @@ def _row(
     late = 0
     missed = 0
     disp: list[float] = []
+    moved: dict[str, Any] = {}
     rtf: list[float] = []
     for aid, st in stats.items():
         if "error" in st:
@@ -376,7 +377,10 @@ def _row(
             late += int(c.get("late_ticks", c.get("missed_deadlines", 0)))
             missed += int(c.get("missed_deadlines", 0))
         if "true_y_m" in st:
-            disp.append(abs(float(st["true_y_m"]) - truth[aid]["y_m"]))
+            d = abs(float(st["true_y_m"]) - truth[aid]["y_m"])
+            disp.append(d)
+            if d > 5e-6:  # the plant's whole account of an actuator that moved
+                moved[aid] = {"displacement_um": d * 1e6, "stats": st}
         # the plant's slowest 1 s window of the run (the last one is idle, after the checks)
         low = st.get("loop", {}).get("real_time_factor_min", st.get("real_time_factor"))
         if low is not None:
@@ -414,6 +418,7 @@ def _row(
         "sensor_displacement_um": max(
             (r.get("max_displacement_m") or 0.0) for r in results
         ) * 1e6 if results else None,
+        "moved": moved,
         "late_commands": late,
         "missed_deadlines": missed,
         "latency_median_ms": (_pct(lat, 50) or 0.0) * 1e3 if lat else None,
