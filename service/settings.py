@@ -281,11 +281,13 @@ class EngineSettings(_Section):
         default=1000, ge=0, description="Checks waiting for room, at most (more are refused)."
     )
     cpu_cores: float | None = Field(
-        default=None,
+        default=1.0,
         gt=0,
         le=1024,
-        description="Cores the service process may use, for admission (None: every CPU it "
-        "may run on). Lower it when other real-time work (a simulated plant) shares the host.",
+        description="Cores the whole service process may use, for admission (None: every CPU "
+        "it may run on). Raise it only on a host with cores to spare: on a 2-core host with "
+        "the simulated plant beside it, two checks at once let force loops fall behind "
+        "(docs/performance.md).",
     )
     max_hold_s: float = Field(
         default=0.2,
