@@ -94,6 +94,11 @@ class DriverSettings:
     """Abort (overload) when more than this fraction of the last ``held_window`` samples
     fell in holds."""
     held_window: int = 1000
+    held_window_min: int = 200
+    """The held fraction is judged once this many samples are in (over those so far): a
+    loop that falls behind from the start must stop before the force has used its margin
+    (two checks measured sliding 31 and 39 mm after 360 of 589 and 270 of 347 samples
+    held)."""
     frozen_s: float = 0.02
     """Abort (sensor) when one chamber's reading stays bit-for-bit the same this long while
     the check drives the chambers (at least 3 samples)."""
@@ -187,6 +192,7 @@ class CheckDriver:
         self._held_ring: deque[bool] = deque()
         self._held_n = 0
         self._held_window = st.held_window
+        self._late_lost = 0.5 * job.params.sample_period_s * job.config.valid_for_periods
         self.check = StandstillCheck(job.params, job.config, job.check_id, job.kind)
         self.period = job.params.sample_period_s
         self._frozen_n = max(3, math.ceil(st.frozen_s / self.period - 1e-9))
@@ -329,6 +335,7 @@ class CheckDriver:
         expiry = last_sent.t + last_sent.valid_for_s if last_sent is not None else math.inf
         cmd_held = False
         held_ring = self._held_ring
+        late_lost = self._late_lost
         for s in batch:
             if side:
                 self._feed_side(side, s.t)
@@ -344,12 +351,17 @@ class CheckDriver:
                     self._floor = delay
                 late = delay - self._floor
                 lateness.append(late)
+                # the force guard's look-ahead: how late this sample's answer will be
+                check.reaction_s = late + self.period
                 if late > self._late_max:
                     self._late_max = late
                 if s.t > self._last_t:
                     self._last_t = s.t
-                held_ring.append(held)
-                if held:
+                # a sample answered half a deadline late counts as held: its answer
+                # reaches valves that have nearly given up on the command before it
+                lost = held or late > late_lost
+                held_ring.append(lost)
+                if lost:
                     self._held_n += 1
                 if len(held_ring) > self._held_window and held_ring.popleft():
                     self._held_n -= 1
@@ -425,12 +437,12 @@ class CheckDriver:
                 f"(limit {st.max_hold_s * 1e3:.0f} ms)"
             )
         elif (
-            len(self._held_ring) >= self._held_window
-            and self._held_n > st.max_held_fraction * self._held_window
+            (n := len(self._held_ring)) >= st.held_window_min
+            and self._held_n > st.max_held_fraction * n
         ):
             why = (
-                f"{self._held_n} of the last {self._held_window} samples fell in holds "
-                f"(limit {st.max_held_fraction:.0%})"
+                f"{self._held_n} of the last {n} samples fell in holds or were answered more "
+                f"than {self._late_lost * 1e3:.0f} ms late (limit {st.max_held_fraction:.0%})"
             )
         if why is None:
             return

@@ -102,3 +102,18 @@ def test_a_loop_that_cannot_keep_up_aborts_for_overload() -> None:
     assert "overload" in rep.reason and "holds" in rep.reason, rep.reason
     assert rep.offset_m is None
     assert abs(link.true_y - y0) <= 5e-6
+
+
+def test_a_loop_behind_from_the_start_aborts_before_the_force_uses_its_margin() -> None:
+    """Stalls of 15 ms every 20 ms from the grant on: every answer 10–15 ms late (none of
+    them past its 20 ms deadline, so no hold). Judged once 200 samples are in, not after a
+    whole window of 1000: the check stops early for overload, with the force well inside
+    its margin and the piston still."""
+    y0 = 0.012
+    link, fin, _ = _run(y0, lambda t: (t % 0.02) < 0.015)
+    rep = fin.report
+    assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
+    assert rep.reason.startswith("overload: ") and "ms late" in rep.reason, rep.reason
+    assert rep.counters["samples"] < 450, rep.counters["samples"]
+    assert rep.max_abs_force_n < 0.9 * (rep.margin_n or 0.0)
+    assert abs(link.true_y - y0) <= 5e-6

@@ -49,18 +49,35 @@ def force_margin(static_friction_n: float, f0_n: float, load_n: float | None) ->
 
 
 def force_trip(
-    z1: float, dforce: float, margin: float, g: GuardSettings, fraction: float
+    z1: float,
+    dforce: float,
+    margin: float,
+    g: GuardSettings,
+    fraction: float,
+    reaction_s: float = 0.0,
 ) -> str | None:
     """Why the force guard trips, or None.
 
-    It looks ahead: ``|z1| + |dF/dt|·horizon`` against ``fraction·margin``.
+    It looks ahead: ``|z1| + |dF/dt|·force_horizon_s`` against ``fraction·margin``, and,
+    when the loop's answers reach the valves later than that (``reaction_s``: a loop that
+    falls behind must stop while the force still has room for its restore), also where the
+    force heads over that time, ``|z1 + dF/dt·reaction_s|`` (a force coming back to F0
+    does not trip it).
     """
-    predicted = abs(z1) + abs(dforce) * g.force_horizon_s
+    horizon = g.force_horizon_s
+    predicted = abs(z1) + abs(dforce) * horizon
+    if reaction_s > horizon:
+        # at most 4 horizons: a derivative is no forecast much beyond that (after a stall
+        # of 120 ms the loop's catching up reads ≈ 1000 N/s)
+        reach = reaction_s if reaction_s < 4.0 * horizon else 4.0 * horizon
+        ahead = abs(z1 + dforce * reach)
+        if ahead > predicted:
+            predicted, horizon = ahead, reach
     if predicted <= fraction * margin:
         return None
     return (
         f"force: |F - F0| = {abs(z1):.0f} N, heading for {predicted:.0f} N within "
-        f"{g.force_horizon_s * 1e3:.0f} ms, beyond {fraction:.0%} of the {margin:.0f} N "
+        f"{horizon * 1e3:.0f} ms, beyond {fraction:.0%} of the {margin:.0f} N "
         "force margin"
     )
 

@@ -113,6 +113,9 @@ class StandstillCheck:
         self.valve_n = ValveModel(params.valve_n)
         self._area = params.cylinder.piston_area_m2
         self._top = 2.0 * params.supply_pressure_pa
+        self.reaction_s = 0.0
+        """How late the answers to the samples reach the valves now, s (the runner says:
+        its lateness, recent peaks kept); the force guard looks this far ahead."""
         self.consistency: FlowConsistency | None = flow_consistency(params, config)
         """The flow-consistency guard (:class:`~.guards.FlowConsistency`), when enabled."""
         self._valid_for = config.valid_for_periods / params.sample_rate_hz
@@ -480,7 +483,7 @@ class StandstillCheck:
         margin = self.margin
         if g.enforce:
             fraction = g.restore_force_fraction if self._aborting else g.force_abort_fraction
-            why = force_trip(z1, dforce, margin, g, fraction)
+            why = force_trip(z1, dforce, margin, g, fraction, self.reaction_s)
             if why is not None:
                 self.abort(why)
                 if self.finished:
