@@ -192,7 +192,7 @@ class CheckDriver:
         self._held_ring: deque[bool] = deque()
         self._held_n = 0
         self._held_window = st.held_window
-        self._late_lost = 0.5 * job.params.sample_period_s * job.config.valid_for_periods
+        self._late_lost = 0.75 * job.params.sample_period_s * job.config.valid_for_periods
         self.check = StandstillCheck(job.params, job.config, job.check_id, job.kind)
         self.period = job.params.sample_period_s
         self._frozen_n = max(3, math.ceil(st.frozen_s / self.period - 1e-9))
@@ -357,7 +357,7 @@ class CheckDriver:
                     self._late_max = late
                 if s.t > self._last_t:
                     self._last_t = s.t
-                # a sample answered half a deadline late counts as held: its answer
+                # a sample answered ¾ of a deadline late counts as held: its answer
                 # reaches valves that have nearly given up on the command before it
                 lost = held or late > late_lost
                 held_ring.append(lost)

@@ -192,6 +192,7 @@ class History:
         self._next_retry = 0.0
         self._written = threading.Condition()
         self._recent: OrderedDict[str, None] = OrderedDict()
+        self._accepted: OrderedDict[str, None] = OrderedDict()  # queued records written
         self._waiters: dict[str, list[Callable[[], None]]] = {}
         self._closed = False
 
@@ -213,6 +214,7 @@ class History:
         node = getattr(svc, "node", None)
         if node is not None:  # results are published once stored (or spooled)
             node.when_durable = self.when_recorded
+            node.wait_accepted = self.wait_accepted  # and accepts answered once recorded
 
     def _try_open(self) -> bool:
         try:
@@ -382,6 +384,22 @@ class History:
             except Exception:
                 log.exception("a wait for the record of %s failed", check_id)
 
+    def _accepted_written(self, check_id: str) -> None:
+        with self._written:
+            self._accepted[check_id] = None
+            while len(self._accepted) > RECENT_RECORDED:
+                self._accepted.popitem(last=False)
+            self._written.notify_all()
+
+    def wait_accepted(self, check_id: str, timeout_s: float = 2.0) -> bool:
+        """Wait until the record of the just accepted check ``check_id`` is written (or
+        could not be): an accept is answered once a crash can no longer lose the check."""
+        with self._written:
+            return self._written.wait_for(
+                lambda: self._closed or check_id in self._accepted or check_id in self._recent,
+                timeout_s,
+            )
+
     def wait_recorded(self, check_id: str, timeout_s: float) -> bool:
         """Wait until the result of the finished check ``check_id`` is in the store.
 
@@ -411,13 +429,17 @@ class History:
             with self._lock:
                 self.finished[(r0.kind, r0.outcome.value)] += 1
         if what in ("queued", "forget"):
-            # best effort: a queued check's record only guards against a crash before it
-            # starts; with the database away it is not spooled (its start and result are)
-            if store is not None and not len(self.spool):
+            # a queued check's record guards against a crash before it starts; with the
+            # database away it is not spooled (its start and result are)
+            try:
+                if store is not None and not len(self.spool):
+                    if what == "queued":
+                        store.record_queued(ev.check_id, ev.aid, ev.kind, ev.queued_at)
+                    else:
+                        store.forget_queued(ev.check_id)
+            finally:
                 if what == "queued":
-                    store.record_queued(ev.check_id, ev.aid, ev.kind, ev.queued_at)
-                else:
-                    store.forget_queued(ev.check_id)
+                    self._accepted_written(ev.check_id)
             return
         if store is None or len(self.spool):
             self._spool(what, ev)  # keep the order: behind what is spooled already

@@ -265,7 +265,9 @@ class StandstillService:
         lc = self._lc()
         assert self.node is not None
         self.node.refetch_if_needed(aid)
-        return lc.request(aid, kind, source=source, check_id=check_id).check_id
+        cid = lc.request(aid, kind, source=source, check_id=check_id).check_id
+        self.node.wait_accepted(cid)  # answered once a crash can no longer lose it
+        return cid
 
     def serves(self, aid: str) -> bool:
         """This instance speaks for ``aid`` in its fleet (it holds the lease, or it is the

@@ -84,6 +84,8 @@ def test_queued_checks_are_recorded_until_they_start_or_leave(
     t = "2026-12-15T08:00:00.000Z"
     for cid in ("q1", "q2", "q3"):
         svc.bus.publish(CheckQueued(cid, "a", "homing", t, 0))
+    # an accept is answered once its record is written (a crash cannot lose it then)
+    assert h.wait_accepted("q3", 10.0) and not h.wait_accepted("never", 0.05)
     assert h.flush()
     store = h.store
     assert store is not None and store.queued_ids() == ["q1", "q2", "q3"]

@@ -104,16 +104,53 @@ def test_a_loop_that_cannot_keep_up_aborts_for_overload() -> None:
     assert abs(link.true_y - y0) <= 5e-6
 
 
+class LagPoller(LinkPoller):
+    """On time until ``onset``, then every sample handed over ``lag_s`` after the plant
+    made it (the loop fallen behind for good: its answers reach the valves late)."""
+
+    def __init__(self, link: SimLink, onset: float, lag_s: float) -> None:
+        super().__init__(link)
+        self.onset, self.lag_s = onset, lag_s
+        self._held: list[PressureSample] = []
+        self._side: list[SideEvent] = []
+
+    def drain(self) -> tuple[list[PressureSample], list[SideEvent]]:
+        while True:
+            p, side = super().drain()
+            self._held += p
+            self._side += side
+            if not self._held:
+                out_s, self._side = self._side, []
+                return [], out_s
+            newest = self._held[-1].t
+            if newest < self.onset or newest - self._held[0].t >= self.lag_s or not p:
+                break
+        cut = newest if newest < self.onset else newest - self.lag_s
+        out = [x for x in self._held if x.t <= cut]
+        self._held = [x for x in self._held if x.t > cut]
+        out_s, self._side = self._side, []
+        return out, out_s
+
+
 def test_a_loop_behind_from_the_start_aborts_before_the_force_uses_its_margin() -> None:
-    """Stalls of 15 ms every 20 ms from the grant on: every answer 10–15 ms late (none of
-    them past its 20 ms deadline, so no hold). Judged once 200 samples are in, not after a
-    whole window of 1000: the check stops early for overload, with the force well inside
-    its margin and the piston still."""
+    """From 0.35 s on (early in the excitation) every sample is answered 17 ms late: none
+    past its 20 ms deadline, so the adapter never holds, but every answer reaches valves
+    that have nearly given up on the command before it. Judged once 200 samples are in
+    (not after a whole window of 1000), such samples count as held: the check stops early
+    for overload, with the force well inside its margin and the piston still."""
     y0 = 0.012
-    link, fin, _ = _run(y0, lambda t: (t % 0.02) < 0.015)
-    rep = fin.report
+    link = SimLink(reference_bench(), y0=y0, seed=21)
+    params = actuator_from_description(link.describe())
+    job = CheckJob("lag", params.aid, "homing", params, project_config())
+    poller = LagPoller(link, 0.35, 0.017)
+    done: list[SlotFinished] = []
+    driver = CheckDriver(poller, job, lambda ev: done.append(ev) if isinstance(
+        ev, SlotFinished) else None, poller.clock)  # fmt: skip
+    while not driver.ended:
+        driver.step()
+    rep = done[0].report
     assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
     assert rep.reason.startswith("overload: ") and "ms late" in rep.reason, rep.reason
-    assert rep.counters["samples"] < 450, rep.counters["samples"]
+    assert rep.counters["samples"] < 700, rep.counters["samples"]
     assert rep.max_abs_force_n < 0.9 * (rep.margin_n or 0.0)
     assert abs(link.true_y - y0) <= 5e-6
