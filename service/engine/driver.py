@@ -442,13 +442,14 @@ class CheckDriver:
         ):
             why = (
                 f"{self._held_n} of the last {n} samples fell in holds or were answered more "
-                f"than {self._late_lost * 1e3:.0f} ms late (limit {st.max_held_fraction:.0%})"
+                f"than {self._late_lost * 1e3:.0f} ms late against the plant's clock (the loop "
+                f"or the plant fell behind; limit {st.max_held_fraction:.0%})"
             )
         if why is None:
             return
         self.counters["overload_aborts"] += 1
         self.check.abort(
-            f"overload: {why}; the loop cannot keep real time (its own longest wait "
+            f"overload: {why}; real time is not kept (the loop's own longest wait "
             f"{self._own_lag * 1e3:.0f} ms)",
             restore=True,
         )
