@@ -192,7 +192,6 @@ class CheckDriver:
         self._held_ring: deque[bool] = deque()
         self._held_n = 0
         self._held_window = st.held_window
-        self._late_lost = 0.75 * job.params.sample_period_s * job.config.valid_for_periods
         self.check = StandstillCheck(job.params, job.config, job.check_id, job.kind)
         self.period = job.params.sample_period_s
         self._frozen_n = max(3, math.ceil(st.frozen_s / self.period - 1e-9))
@@ -335,7 +334,6 @@ class CheckDriver:
         expiry = last_sent.t + last_sent.valid_for_s if last_sent is not None else math.inf
         cmd_held = False
         held_ring = self._held_ring
-        late_lost = self._late_lost
         for s in batch:
             if side:
                 self._feed_side(side, s.t)
@@ -357,11 +355,8 @@ class CheckDriver:
                     self._late_max = late
                 if s.t > self._last_t:
                     self._last_t = s.t
-                # a sample answered ¾ of a deadline late counts as held: its answer
-                # reaches valves that have nearly given up on the command before it
-                lost = held or late > late_lost
-                held_ring.append(lost)
-                if lost:
+                held_ring.append(held)
+                if held:
                     self._held_n += 1
                 if len(held_ring) > self._held_window and held_ring.popleft():
                     self._held_n -= 1
@@ -441,9 +436,8 @@ class CheckDriver:
             and self._held_n > st.max_held_fraction * n
         ):
             why = (
-                f"{self._held_n} of the last {n} samples fell in holds or were answered more "
-                f"than {self._late_lost * 1e3:.0f} ms late against the plant's clock (the loop "
-                f"or the plant fell behind; limit {st.max_held_fraction:.0%})"
+                f"{self._held_n} of the last {n} samples fell in holds "
+                f"(limit {st.max_held_fraction:.0%})"
             )
         if why is None:
             return

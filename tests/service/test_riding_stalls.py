@@ -134,10 +134,11 @@ class LagPoller(LinkPoller):
 
 def test_a_loop_behind_from_the_start_aborts_before_the_force_uses_its_margin() -> None:
     """From 0.35 s on (early in the excitation) every sample is answered 17 ms late: none
-    past its 20 ms deadline, so the adapter never holds, but every answer reaches valves
-    that have nearly given up on the command before it. Judged once 200 samples are in
-    (not after a whole window of 1000), such samples count as held: the check stops early
-    for overload, with the force well inside its margin and the piston still."""
+    past its 20 ms deadline, so the adapter never holds. The check is stopped (the
+    estimator's validity gate sees the lag), never ok, with the force well inside its
+    margin and the piston still. (Counting such samples as held was tried: on a plant
+    whose clock runs behind the wall, every sample reads late, and healthy checks
+    aborted.)"""
     y0 = 0.012
     link = SimLink(reference_bench(), y0=y0, seed=21)
     params = actuator_from_description(link.describe())
@@ -150,7 +151,19 @@ def test_a_loop_behind_from_the_start_aborts_before_the_force_uses_its_margin() 
         driver.step()
     rep = done[0].report
     assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
-    assert rep.reason.startswith("overload: ") and "ms late" in rep.reason, rep.reason
-    assert rep.counters["samples"] < 700, rep.counters["samples"]
+    assert rep.reason.startswith(("overload: ", "model invalid: ")), rep.reason
+    assert rep.max_abs_force_n < 0.9 * (rep.margin_n or 0.0)
+    assert abs(link.true_y - y0) <= 5e-6
+
+
+def test_holds_from_the_start_are_judged_from_200_samples() -> None:
+    """Stalls of 60 ms every 100 ms from the grant on (40 % held): judged once 200 samples
+    are in, not after a whole window of 1000, the check stops early for overload."""
+    y0 = 0.012
+    link, fin, _ = _run(y0, lambda t: (t % 0.1) < 0.06)
+    rep = fin.report
+    assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
+    assert rep.reason.startswith("overload: ") and "fell in holds" in rep.reason, rep.reason
+    assert rep.counters["samples"] < 600, rep.counters["samples"]
     assert rep.max_abs_force_n < 0.9 * (rep.margin_n or 0.0)
     assert abs(link.true_y - y0) <= 5e-6
