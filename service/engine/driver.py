@@ -94,11 +94,13 @@ class DriverSettings:
     """Abort (overload) when more than this fraction of the last ``held_window`` samples
     fell in holds."""
     held_window: int = 1000
-    held_window_min: int = 200
-    """The held fraction is judged once this many samples are in (over those so far): a
-    loop that falls behind from the start must stop before the force has used its margin
-    (two checks measured sliding 31 and 39 mm after 360 of 589 and 270 of 347 samples
-    held)."""
+    held_window_min: int = 1000
+    """The held fraction is judged once this many samples are in (over those so far).
+    200 stopped checks behind from their start sooner (two slid 31 and 39 mm on a host
+    overloaded by benchmarks, 360 of 589 and 270 of 347 samples held), but a plant whose
+    clock falls behind the wall then read as held too and the demo's healthy self-check
+    aborted in 2 of 4 CI runs: judging lateness by a clock-rate-free measure is left to
+    do (docs/performance.md)."""
     frozen_s: float = 0.02
     """Abort (sensor) when one chamber's reading stays bit-for-bit the same this long while
     the check drives the chambers (at least 3 samples)."""

@@ -154,16 +154,3 @@ def test_a_loop_behind_from_the_start_aborts_before_the_force_uses_its_margin() 
     assert rep.reason.startswith(("overload: ", "model invalid: ")), rep.reason
     assert rep.max_abs_force_n < 0.9 * (rep.margin_n or 0.0)
     assert abs(link.true_y - y0) <= 5e-6
-
-
-def test_holds_from_the_start_are_judged_from_200_samples() -> None:
-    """Stalls of 60 ms every 100 ms from the grant on (40 % held): judged once 200 samples
-    are in, not after a whole window of 1000, the check stops early for overload."""
-    y0 = 0.012
-    link, fin, _ = _run(y0, lambda t: (t % 0.1) < 0.06)
-    rep = fin.report
-    assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
-    assert rep.reason.startswith("overload: ") and "fell in holds" in rep.reason, rep.reason
-    assert rep.counters["samples"] < 600, rep.counters["samples"]
-    assert rep.max_abs_force_n < 0.9 * (rep.margin_n or 0.0)
-    assert abs(link.true_y - y0) <= 5e-6
