@@ -3,26 +3,28 @@ against what the commanded flows predict (paper eq. 1 at v = 0), so that a press
 the check's own force loop follows cannot walk the true force out of its margin.
 
 First on a synthetic plant that obeys eq. 1 exactly (what the allowance must let through,
-what it must not); then closed loop on the simulated plants: drifting sensors end the check
-before the piston moves, and seeded healthy checks (the reference families described exactly
-and plants drawn around their datasheet descriptions, leaks up to the 1 l/min limit) never
-trip it.
+what it must not; with a calibration's leak baseline, the valves' null flows it explains);
+then closed loop on the simulated plants: drifting sensors end the check before the piston
+moves, and seeded healthy checks (the reference families described exactly and plants drawn
+around their datasheet descriptions, leaks up to the 1 l/min limit) never trip it. The
+closed loop on self-calibrated datasheet plants is ``test_flow_consistency_calibrated.py``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import pytest
 
 from plant_adapter.sim.characterise import describe
 from plant_adapter.sim.config import LeakConfig, PlantConfig, reference_bench
-from plant_adapter.sim.inprocess import SimLink
+from plant_adapter.sim.inprocess import LinkSettings, SimLink
 from plant_adapter.sim.mismatch import DEFAULT_MISMATCH, FAMILIES, draw_plant
-from service.core.check import CheckReport, StandstillCheck
+from service.core.check import CheckConfig, CheckReport, StandstillCheck
 from service.core.check.guards import FlowConsistency, flow_consistency
 from service.core.params import ActuatorParams, actuator_from_description
 from service.core.presets import project_config
@@ -38,8 +40,8 @@ def _params() -> ActuatorParams:
     return actuator_from_description(describe(reference_bench()))
 
 
-def _guard(params: ActuatorParams) -> FlowConsistency:
-    fc = flow_consistency(params, project_config())
+def _guard(params: ActuatorParams, config: CheckConfig | None = None) -> FlowConsistency:
+    fc = flow_consistency(params, config or project_config())
     assert fc is not None
     fc.noise_pa = 300.0
     return fc
@@ -184,6 +186,85 @@ def test_a_valve_off_its_table_is_a_model_fault_not_a_sensor_fault() -> None:
     assert trip.why.startswith("model invalid:"), trip.why
 
 
+# --------------------------------------------------------------- calibrated
+NULL_KG_S = (3.0e-5, -2.0e-5)
+"""True flows of the valves at their tables' zero-flow command (into P, out of N) that the
+tables do not know: about half the datasheet's 1-σ null-flow uncertainty."""
+DATASHEET_NULL_KG_S = 6.5e-5
+"""The datasheet's null-flow uncertainty (``plant_adapter.sim.mismatch``)."""
+
+
+def _datasheet() -> ActuatorParams:
+    """The reference bench as a datasheet describes its valves' null flows."""
+    p = _params()
+    return replace(
+        p,
+        valve_p=replace(p.valve_p, null_flow_uncertainty_kg_s=DATASHEET_NULL_KG_S),
+        valve_n=replace(p.valve_n, null_flow_uncertainty_kg_s=DATASHEET_NULL_KG_S),
+    )
+
+
+def _calibrated(sigma_kg_s: float = 4.0e-6) -> CheckConfig:
+    """The check's settings with the leak baseline a calibration measures on that plant:
+    an apparent leak *out of* each chamber (``apply_calibration``), so minus the inflows."""
+    cfg = project_config()
+    py = replace(
+        cfg.pycnometer,
+        leak_baseline_kg_s=(-NULL_KG_S[0], -NULL_KG_S[1]),
+        leak_baseline_sigma_kg_s=sigma_kg_s,
+    )
+    return cfg.with_(pycnometer=py)
+
+
+def _null(t: float, q_p: float, q_n: float) -> tuple[float, float]:
+    return NULL_KG_S
+
+
+def test_a_calibration_baseline_explains_the_valves_null_flows() -> None:
+    """Uncalibrated the null flows are unexplained rates ``k r T/V_i · q0_i`` (eq. 1), let
+    through by the datasheet's null-flow term; against the baseline they are explained, and
+    its σ alone (not scaled by the tables' or the volumes' uncertainty) makes that term."""
+    params = _datasheet()
+    y = 0.008
+    v_p, v_n = params.cylinder.volumes(y)
+    krt, s = params.gas.krt, params.cylinder.piston_area_m2
+    fc = _guard(params)
+    assert fc.m.baseline_kg_s is None
+    assert _synthetic(fc, params, y=y, extra_kg_s=_null) is None
+    assert fc.rates[0] == pytest.approx(krt / v_p * NULL_KG_S[0], rel=0.05)  # ≈ +11.6 kPa/s
+    assert fc.rates[1] == pytest.approx(krt / v_n * NULL_KG_S[1], rel=0.05)  # ≈ −13.9 kPa/s
+    uncalibrated = fc.terms["null_flow"]
+    assert uncalibrated > 1000.0  # N/s: 4 σ of 6.5e-5 kg/s per valve
+
+    fc = _guard(params, _calibrated(4.0e-6))
+    assert fc.m.baseline_kg_s == (-NULL_KG_S[0], -NULL_KG_S[1])
+    assert _synthetic(fc, params, y=y, extra_kg_s=_null) is None
+    assert max(abs(r) for r in fc.rates) < 1.0e3  # Pa/s: explained
+    assert abs(fc.phi) < 10.0 and fc.peak_ratio < 0.1
+    n = project_config().guards.consistency_sigma
+    v_p, v_n = fc.m.volumes(fc._y)  # noqa: SLF001 - the guard's last ŷ (clamped)
+    expected = s * n * 4.0e-6 * math.hypot(krt / v_p, krt / v_n)
+    assert fc.terms["null_flow"] == pytest.approx(expected, rel=1e-9)
+    assert fc.terms["null_flow"] < 0.1 * uncalibrated
+
+
+@pytest.mark.parametrize(("chamber", "rate"), [("p", 8e4), ("p", -8e4), ("n", 8e4), ("n", -8e4)])
+def test_a_drift_the_datasheet_allowance_hides_trips_it_once_calibrated(
+    chamber: str, rate: float
+) -> None:
+    """The same plant and drift: the datasheet's null flows hide it, the baseline does not."""
+    params = _datasheet()
+    drift = (chamber, 1.0, rate)
+    fc = _guard(params)
+    assert _synthetic(fc, params, drift=drift, extra_kg_s=_null) is None
+    assert fc.peak_ratio < 0.5
+    fc = _guard(params, _calibrated())
+    trip = _synthetic(fc, params, drift=drift, extra_kg_s=_null)
+    assert trip is not None and trip.code is None and trip.why.startswith("sensor:"), trip
+    period = project_config().excitation.period_s
+    assert 1.0 < trip.t <= 1.0 + 2.0 * period + 0.02, trip
+
+
 def test_the_guard_is_off_without_enforcement() -> None:
     params = _params()
     cfg = project_config()
@@ -201,10 +282,11 @@ class DriftLink(SimLink):
         config: PlantConfig,
         y0: float,
         seed: int,
-        description: dict[str, object] | None = None,
+        description: Mapping[str, Any] | None = None,
         drift: tuple[str, float, float] | None = None,
+        settings: LinkSettings | None = None,
     ) -> None:
-        super().__init__(config, y0=y0, seed=seed, description=description)
+        super().__init__(config, y0=y0, seed=seed, description=description, settings=settings)
         self.drift = drift
         self.y0 = y0
         self.truth: list[tuple[float, float, float]] = []

@@ -22,6 +22,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from ..estimator import DescriptionQuality
 from ..params import ActuatorParams
 from .config import CheckConfig, GuardSettings
 
@@ -115,6 +116,9 @@ class ConsistencyModel:
 
     The chamber model is the paper's eq. 1 at v = 0, ``dp_i/dt = k r T/V_i(y) · q_i``
     (eq. 2 for the volumes), with the flows ``q_i`` the valve tables give for the commands.
+    The description's stated quality is the estimator's :class:`DescriptionQuality`; a
+    calibration's leak baseline (``baseline_kg_s``), when there is one, says what the
+    valves' null flows really are on this plant.
     """
 
     s: float
@@ -130,24 +134,35 @@ class ConsistencyModel:
     half_stroke: float
     perimeter: float
     """Wetted perimeter of barrel and rod, m (wall area ``2S + perimeter·V/S``)."""
-    null_flow_kg_s: tuple[float, float]
-    """Each valve's stated flow uncertainty at its table's zero-flow command (1 σ)."""
-    flow_rel: tuple[float, float]
-    """Each valve's stated relative flow uncertainty (1 σ)."""
-    dead_volume_m3: tuple[float, float]
-    """Each dead volume's stated uncertainty (1 σ), m³."""
+    quality: DescriptionQuality
+    """The description's stated standard uncertainties (valves, dead volumes, span)."""
     drift_pa_s: float
     """Each pressure sensor's stated drift (1 σ), Pa/s."""
-    span_rel: float
-    """Each pressure sensor's stated span uncertainty (1 σ)."""
     leak_kg_s: float
     """The largest leak of a chamber that is no fault (the check's leak limit), kg/s."""
+    baseline_kg_s: tuple[float, float] | None = None
+    """A calibration's apparent leak of each chamber on the healthy plant (out of it, as
+    the leak check's): ``a_i + b·V_i`` kg/s (these are the a_i); None: no calibration."""
+    baseline_slope_kg_s_m3: float = 0.0
+    """The baseline's b, kg/s per m³ of chamber volume."""
+    baseline_sigma_kg_s: float = 0.0
+    """The baseline's 1 σ (of a prediction), kg/s: with a baseline it replaces the valves'
+    ``null_flow_kg_s`` in the allowance."""
 
     @classmethod
-    def from_params(cls, params: ActuatorParams, leak_limit_l_min: float) -> ConsistencyModel:
+    def from_params(
+        cls,
+        params: ActuatorParams,
+        leak_limit_l_min: float,
+        baseline_kg_s: tuple[float, float] | None = None,
+        baseline_slope_kg_s_m3: float = 0.0,
+        baseline_sigma_kg_s: float | None = None,
+    ) -> ConsistencyModel:
+        """From the description; with ``baseline_sigma_kg_s`` (a calibration's leak
+        baseline, :func:`~service.core.calibration.apply_calibration`) the valves' null
+        flows are the baseline's."""
         c, gas = params.cylinder, params.gas
-        u = c.dead_volume_uncertainty_rel
-        vp, vn = params.valve_p, params.valve_n
+        calibrated = baseline_sigma_kg_s is not None
         return cls(
             s=c.piston_area_m2,
             k=gas.polytropic_k,
@@ -157,13 +172,44 @@ class ConsistencyModel:
             v_n0=c.v_n0,
             half_stroke=c.half_stroke_m,
             perimeter=c.wall_perimeter_m,
-            null_flow_kg_s=(vp.null_flow_uncertainty_kg_s, vn.null_flow_uncertainty_kg_s),
-            flow_rel=(vp.flow_uncertainty_rel, vn.flow_uncertainty_rel),
-            dead_volume_m3=(u * c.dead_volume_p_m3, u * c.dead_volume_n_m3),
+            quality=DescriptionQuality.from_params(params),
             drift_pa_s=params.pressure_sensors.drift_uncertainty_pa_s,
-            span_rel=params.pressure_sensors.span_uncertainty_rel,
             leak_kg_s=max(leak_limit_l_min, 0.0) * _KG_S_PER_L_MIN,
+            baseline_kg_s=(baseline_kg_s or (0.0, 0.0)) if calibrated else None,
+            baseline_slope_kg_s_m3=baseline_slope_kg_s_m3 if calibrated else 0.0,
+            baseline_sigma_kg_s=max(baseline_sigma_kg_s or 0.0, 0.0),
         )
+
+    @property
+    def null_flow_kg_s(self) -> tuple[float, float]:
+        """Each valve's stated flow uncertainty at its table's zero-flow command (1 σ)."""
+        q = self.quality
+        return q.null_flow_p_kg_s, q.null_flow_n_kg_s
+
+    @property
+    def flow_rel(self) -> tuple[float, float]:
+        """Each valve's stated relative flow uncertainty (1 σ)."""
+        return self.quality.flow_rel_p, self.quality.flow_rel_n
+
+    @property
+    def dead_volume_m3(self) -> tuple[float, float]:
+        """Each dead volume's stated uncertainty (1 σ), m³."""
+        return self.quality.dead_volume_p_m3, self.quality.dead_volume_n_m3
+
+    @property
+    def span_rel(self) -> float:
+        """Each pressure sensor's stated span uncertainty (1 σ)."""
+        return self.quality.span_rel
+
+    def baseline_rates(self, v_p: float, v_n: float) -> tuple[float, float]:
+        """The unexplained pressure rate (u_P, u_N) the calibration's baseline makes at
+        these volumes, Pa/s: an apparent leak ``L_i = a_i + b·V_i`` out of chamber i is
+        ``−k r T/V_i · L_i`` (eq. 1); (0, 0) without a baseline."""
+        b = self.baseline_kg_s
+        if b is None:
+            return 0.0, 0.0
+        slope, krt = self.baseline_slope_kg_s_m3, self.krt
+        return -krt / v_p * (b[0] + slope * v_p), -krt / v_n * (b[1] + slope * v_n)
 
     @property
     def krt(self) -> float:
@@ -259,6 +305,11 @@ class FlowConsistency:
     A real flow (a leak) moves the true force as the loop sees it; a drifting sensor does
     not, and the true force then leaves F0 at about φ. The guard trips when ``|φ|``
     exceeds what the description's stated quality allows (:meth:`allowance`).
+
+    A datasheet's null-flow uncertainty alone may allow more than a drift makes. Once
+    calibrated, the valves' apparent null flows on the healthy plant are known (the leak
+    baseline, :meth:`ConsistencyModel.baseline_rates`): each ``u_i`` is taken net of them,
+    and only the baseline's σ is allowed for them.
 
     The drift and a plant that does not follow its model (a sticking valve, a leak beyond
     the limit) look alike in φ; they differ in how the chambers answer the sine. Each
@@ -414,6 +465,11 @@ class FlowConsistency:
             a, b = means(i)
             rates.append((a - b) / span)
         u_p, u_n, dp_p, dp_n = rates
+        if self.m.baseline_kg_s is not None:
+            # calibrated: the valves' null flows (and the model's own mass-balance error)
+            # as the healthy plant showed them are explained (eq. 1 of the baseline's L_i)
+            b_p, b_n = self.m.baseline_rates(*self.m.volumes(self._y))
+            u_p, u_n = u_p - b_p, u_n - b_n
         w = wn + wo
         qa_p = (now[7] - far[7]) / w  # mean |q_i| over both periods
         qa_n = (now[8] - far[8]) / w
@@ -432,7 +488,9 @@ class FlowConsistency:
             f"the force loop feeds an active flow worth {phi:+.0f} N/s that the measured force "
             f"does not show (eq. 1: unexplained P {u_p / 1e3:+.1f} kPa/s, N "
             f"{u_n / 1e3:+.1f} kPa/s), beyond the {allowed:.0f} N/s a leak up to the limit, "
-            "the valves' null flows and the heat exchange explain"
+            "the valves' null flows"
+            + (" (net of the calibration's baseline)" if self.m.baseline_kg_s is not None else "")
+            + " and the heat exchange explain"
         )
         alike, diff, lim = self.answers_alike()
         if not alike:
@@ -457,6 +515,9 @@ class FlowConsistency:
           φ > 0, out of P for φ < 0: a leak only takes mass): ``S k r T q_L / V_i`` (eq. 1);
         * each valve's null flow (``null_flow_uncertainty_kg_s``), ``n`` σ;
         * both scaled by the stated flow and dead-volume uncertainties;
+        * calibrated, the baseline's σ (``n`` σ, unscaled: the baseline was measured through
+          the same tables and V̂_i) instead of the null flows, whose expected rates are
+          already out of ``u_i`` (:meth:`ConsistencyModel.baseline_rates`);
         * the table's error on a period's mean flow (:func:`flow_floor` of the mean |q_i|),
           and the polytropic index's (:attr:`ConsistencyModel.polytropic_rel`) and the
           sensors' span on a measured pressure trend |Δp_i/Δt|;
@@ -471,7 +532,11 @@ class FlowConsistency:
         rel_p = 1.0 + n * math.hypot(m.flow_rel[0], m.dead_volume_m3[0] / v_p)
         rel_n = 1.0 + n * math.hypot(m.flow_rel[1], m.dead_volume_m3[1] / v_n)
         leak = m.leak_kg_s * (k_n * rel_n if phi > 0.0 else k_p * rel_p)
-        null = n * math.hypot(k_p * rel_p * m.null_flow_kg_s[0], k_n * rel_n * m.null_flow_kg_s[1])
+        if m.baseline_kg_s is None:
+            q0_p, q0_n = m.null_flow_kg_s
+            null = n * math.hypot(k_p * rel_p * q0_p, k_n * rel_n * q0_n)
+        else:  # measured through the same tables and V̂_i: their errors do not scale it
+            null = n * m.baseline_sigma_kg_s * math.hypot(k_p, k_n)
         floor = self.ex.flow_floor_rel * (k_p * qa_p + k_n * qa_n)
         poly = (m.polytropic_rel + n * m.span_rel) * (abs(dp_p) + abs(dp_n))
         a_p, a_n = m.wall_per_volume(v_p), m.wall_per_volume(v_n)
@@ -530,7 +595,13 @@ def flow_consistency(params: ActuatorParams, config: CheckConfig) -> FlowConsist
     delay = py.flow_delay_samples
     fs = params.sample_rate_hz
     return FlowConsistency(
-        ConsistencyModel.from_params(params, config.leak_limit_l_min),
+        ConsistencyModel.from_params(
+            params,
+            config.leak_limit_l_min,
+            baseline_kg_s=py.leak_baseline_kg_s,
+            baseline_slope_kg_s_m3=py.leak_baseline_slope_kg_s_m3,
+            baseline_sigma_kg_s=py.leak_baseline_sigma_kg_s,
+        ),
         CheckContext(
             period_s=ex.period_s,
             a0_pa=ex.a0_pa,

@@ -1,0 +1,207 @@
+"""Issue 11: a drifting pressure sensor on a datasheet-described plant, once self-calibrated.
+
+On plants described from a datasheet (``plant_adapter.sim.mismatch``: each valve's null flow
+uncertain by 6.5e-5 kg/s) the flow-consistency guard's null-flow term lets a 20 kPa/s drift
+through, and the check's own force loop then walks the true force out of its margin. The
+self-calibration (the commissioning plan's four checks, as ``bench/accuracy.py`` runs it)
+measures the valves' apparent null flows on the healthy plant (``leak_baseline_*``, σ of a
+few 1e-6 kg/s); with it the guard explains them and allows only the baseline's σ
+(``service.core.check.guards.FlowConsistency``).
+
+Seeded plants of the three families with absolute position sensors, commissioned, then on
+each: drifting P and N readings (±20 kPa/s from 0.3 s, published to the service only) and
+healthy checks, judged against the simulated plant's truth (the true piston displacement).
+The same drifts uncalibrated are run for comparison.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bench.accuracy import _commission, _draw
+from plant_adapter.sim.inprocess import LinkSettings
+from service.core.calibration import apply_calibration
+from service.core.check import CheckConfig, CheckReport, StandstillCheck
+from service.core.params import ActuatorParams, actuator_from_description
+from service.core.presets import project_config
+from service.core.types import Outcome
+from service.runner import run_check
+
+from .test_flow_consistency import DriftLink
+
+pytestmark = pytest.mark.slow
+
+SEED = 2026
+PLANTS = 10
+"""Commissioned plants (families in turn; a plant whose commissioning is refused is
+replaced by the next draw)."""
+CASES = 3
+"""Drifting and healthy checks per plant."""
+RATE_PA_S = 2.0e4
+ONSET_S = 0.3
+STILL_M = 5e-6
+"""The motion guard's threshold: a piston that moved less never slid."""
+SETTINGS = LinkSettings(active_integration_dt_s=2e-4, idle_integration_dt_s=1e-3)
+"""As the commissioning's checks run (``bench.accuracy._link``)."""
+
+
+@dataclass(frozen=True)
+class Plant:
+    family: str
+    mp: Any
+    """The ``MismatchedPlant``: the truth and its datasheet description."""
+    params: ActuatorParams
+    config: CheckConfig
+    """Uncalibrated (the datasheet's quality)."""
+    cal_params: ActuatorParams
+    cal_config: CheckConfig
+    sigma_kg_s: float
+    drifts: tuple[tuple[float, int, tuple[str, float, float]], ...]
+    """(y0, seed, (chamber, onset, Pa/s))."""
+    healthy: tuple[tuple[float, int], ...]
+
+
+@dataclass(frozen=True)
+class Run:
+    report: CheckReport
+    check: StandstillCheck
+    moved_m: float
+    """The true piston's largest displacement from y0 while the service had the valves."""
+
+
+def _check(
+    mp: Any,
+    y0: float,
+    seed: int,
+    config: CheckConfig,
+    params: ActuatorParams,
+    drift: tuple[str, float, float] | None = None,
+) -> Run:
+    link = DriftLink(
+        mp.config, y0, seed, description=mp.description, drift=drift, settings=SETTINGS
+    )
+    seen: list[StandstillCheck] = []
+    rep = run_check(link, config, "self_check", f"d{seed}", params=params, on_step=seen.append)
+    assert seen and link.truth
+    return Run(rep, seen[-1], max(d for _, _, d in link.truth))
+
+
+def _plants() -> list[Plant]:
+    rng = np.random.default_rng(SEED)
+    out: list[Plant] = []
+    k = 0
+    while len(out) < PLANTS:
+        assert k < 3 * PLANTS, "the commissioning refused too many plants"
+        family = ("reference", "c63", "c80")[k % 3]
+        k += 1
+        mp = _draw(family, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
+        params = actuator_from_description(mp.description)
+        config = project_config()
+        cal, _, _ = _commission(mp, rng, params, config)
+        if cal is None:
+            continue
+        assert cal.leak_baseline_sigma_kg_s is not None
+        cal_params, cal_config = apply_calibration(params, config, cal)
+        h = 0.95 * mp.config.cylinder.half_stroke_m
+
+        def y0(h: float = h) -> float:
+            return float(rng.uniform(-h, h))
+
+        drifts = tuple(
+            (
+                y0(),
+                int(rng.integers(1 << 30)),
+                (
+                    "pn"[(CASES * len(out) + j) % 2],
+                    ONSET_S,
+                    RATE_PA_S if rng.random() < 0.5 else -RATE_PA_S,
+                ),
+            )
+            for j in range(CASES)
+        )  # P and N in turn over all the drifts
+        healthy = tuple((y0(), int(rng.integers(1 << 30))) for _ in range(CASES))
+        out.append(Plant(family, mp, params, config, cal_params, cal_config,
+                         cal.leak_baseline_sigma_kg_s, drifts, healthy))  # fmt: skip
+    return out
+
+
+@pytest.fixture(scope="module")
+def plants() -> list[Plant]:
+    return _plants()
+
+
+def _caught(r: Run) -> bool:
+    """Ended, as a sensor fault or the model not explaining the data, before the piston
+    slid."""
+    rep = r.report
+    return (
+        rep.outcome is Outcome.ABORTED
+        and (rep.reason.startswith("sensor:") or rep.reason_code == "model_invalid")
+        and r.moved_m <= STILL_M
+    )
+
+
+def test_a_drifting_sensor_is_survived_once_calibrated(plants: list[Plant]) -> None:
+    """Measured (seed 2026, 30 drifts on 10 plants, 15 P and 15 N): calibrated, 20 of 30
+    end before the piston moves, 15 of them by the guard (``sensor:``; the true piston never
+    moved) and 5 by the validity gate (``model_invalid``); of the 10 misses (their largest
+    |φ|/allowance 0.39–0.97) 6 are on the two plants whose baseline σ is 1.2–1.3e-5 kg/s,
+    the other 4 off centre, where the allowance's thermal and leak terms grow; they slide
+    the piston by up to 0.8 mm (4.5 mm in one the motion guard ended). Uncalibrated, the
+    guard trips on none, 10 of 30 end before the piston moves and 19 slide it. No drift
+    ends in a FAULT verdict either way."""
+    t0 = time.perf_counter()
+    cal: list[Run] = []
+    uncal: list[Run] = []
+    for pl in plants:
+        for y0, seed, drift in pl.drifts:
+            cal.append(_check(pl.mp, y0, seed, pl.cal_config, pl.cal_params, drift))
+            uncal.append(_check(pl.mp, y0, seed, pl.config, pl.params, drift))
+    n = len(cal)
+
+    def guard(runs: list[Run]) -> list[Run]:
+        return [r for r in runs if r.report.reason.startswith("sensor:")]
+
+    caught, caught_u = sum(map(_caught, cal)), sum(map(_caught, uncal))
+    print(
+        f"\n{n} drifts of {RATE_PA_S / 1e3:g} kPa/s from {ONSET_S} s"
+        f" ({time.perf_counter() - t0:.1f} s): calibrated {caught}/{n} caught"
+        f" ({len(guard(cal))} by the guard), max displacement"
+        f" {max(r.moved_m for r in cal) * 1e6:.0f} µm; uncalibrated {caught_u}/{n}"
+        f" ({len(guard(uncal))} by the guard), {sum(r.moved_m > STILL_M for r in uncal)} slid"
+    )
+    for r in cal + uncal:
+        assert r.report.outcome is not Outcome.FAULT, r.report.reason  # never a verdict
+    # the guard ends a check before the true piston moves, and it names the sensor
+    assert len(guard(cal)) >= 12, len(guard(cal))  # measured 15/30
+    assert all(r.moved_m <= STILL_M for r in guard(cal)), [r.moved_m for r in guard(cal)]
+    assert all(r.check.consistency is not None and r.check.consistency.peak_ratio > 1.0
+               for r in guard(cal))  # fmt: skip
+    assert caught >= 17, f"{caught}/{n}"  # measured 20/30
+    assert caught >= caught_u + 6, (caught, caught_u)  # measured 20 against 10
+    assert len(guard(uncal)) <= 2  # measured 0: the datasheet's null flows hide the drift
+
+
+def test_healthy_calibrated_checks_never_trip_it(plants: list[Plant]) -> None:
+    """Measured (seed 2026, 30 checks on the same 10 calibrated plants): no trip, the largest
+    |φ|/allowance 0.36."""
+    peaks = []
+    for pl in plants:
+        for y0, seed in pl.healthy:
+            r = _check(pl.mp, y0, seed, pl.cal_config, pl.cal_params)
+            rep, fc = r.report, r.check.consistency
+            assert "that the measured force does not show" not in rep.reason, (
+                pl.family, y0, rep.reason,
+            )  # fmt: skip
+            assert fc is not None and fc.m.baseline_kg_s is not None
+            assert fc.evaluations > 20
+            assert r.moved_m <= STILL_M
+            peaks.append(fc.peak_ratio)
+    print(f"\n{len(peaks)} healthy calibrated checks: largest |φ|/allowance {max(peaks):.2f}")
+    assert len(peaks) >= 30
+    assert max(peaks) < 0.8, sorted(peaks)[-5:]
