@@ -11,7 +11,8 @@ cost ≈ 50 µs of physics per 1 ms tick).
 
 Per actuator it declares:
 
-* liveliness token ``plant/<aid>`` (last, once everything else is ready);
+* liveliness token ``plant/<aid>`` (last, once everything else is ready; on stop it goes
+  first, and the data flows on for ``shutdown_grace_s``);
 * publishers ``pressure`` (REAL_TIME, BLOCK, not express: the loop's input; the
   check needs every sample, a lost one is a ``seq`` gap, and a run of them aborts it),
   ``position`` and ``window`` (INTERACTIVE_HIGH; window BLOCK, it must arrive);
@@ -274,6 +275,11 @@ class AdapterSettings:
         bare Zenoh ping-pong times it. Off, only the time at which the loop takes the
         command (``latency_drain``, up to a tick later) is measured; on, every
         command also wakes a Zenoh thread that takes the GIL.
+    shutdown_grace_s : float, s
+        On stop, the liveliness tokens go first and the plant goes on publishing this
+        long before the adapter closes: a service sees the actuators leave while their
+        data is still fresh (a check ends "disappeared", not "stale"), and its release
+        reaches the adapter before the valves go back to the plant's controller.
     """
 
     actuators: tuple[ActuatorSpec, ...]
@@ -286,6 +292,7 @@ class AdapterSettings:
     max_lag_s: float = 0.5
     report_interval_s: float = 10.0
     measure_latency: bool = False
+    shutdown_grace_s: float = 0.2
 
     def __post_init__(self) -> None:
         PlantKeys(self.prefix)
@@ -298,6 +305,8 @@ class AdapterSettings:
             raise ValueError("position_rate_hz must be >= 50 Hz (PROTOCOL.md)")
         if self.max_lag_s <= 0:
             raise ValueError("max_lag_s must be > 0")
+        if not 0.0 <= self.shutdown_grace_s <= 5.0:
+            raise ValueError("shutdown_grace_s must be within [0, 5] s")
         if not self.report_interval_s > 0:
             raise ValueError("report_interval_s must be > 0")
 
@@ -601,11 +610,10 @@ class PlantAdapter:
         back to the plant's controller, undeclare the rest. The session stays open."""
         if not self._open:
             return
+        self.withdraw()
         self._open = False
-        undeclare(*(s.token for s in self.served))
         for s in self.served:
-            # The withdrawn token tells the service; the valves go back to the plant.
-            s.token = None
+            # The withdrawn token told the service; the valves go back to the plant.
             s.core.release("adapter shutting down")
             s.core.outbox.clear()
         self._queries.put(None)
@@ -618,6 +626,13 @@ class PlantAdapter:
             undeclare(*s.decls, *s.pubs.values())
             s.decls, s.pubs, s.put_pressure = [], {}, None
         log.info("adapter closed")
+
+    def withdraw(self) -> None:
+        """Undeclare the liveliness tokens (the service sees the actuators go), and nothing
+        else: the plant still publishes and still takes commands until :meth:`close`."""
+        undeclare(*(s.token for s in self.served))
+        for s in self.served:
+            s.token = None
 
     def __enter__(self) -> PlantAdapter:
         return self.open()
@@ -1137,13 +1152,22 @@ class PlantAdapter:
         win_wall, win_sim, busy = clock(), t_sim0, 0.0
         win_cpu = (time.thread_time(), time.process_time())
         ticks = self._ticks_us
-        while not stop.is_set():
+        grace_end: float | None = None  # set on stop: the tokens are gone, data still flows
+        while True:
+            if grace_end is None and stop.is_set():
+                self.withdraw()
+                grace_end = clock() + self.settings.shutdown_grace_s
+            if grace_end is not None and clock() >= grace_end:
+                break
             t_next = float(self._due.min())
             wall = self._epoch + t_next
             now = clock()
             if wall > now:
-                if stop.wait(wall - now):
-                    break
+                if grace_end is None:
+                    if stop.wait(wall - now):
+                        continue
+                else:
+                    time.sleep(wall - now)
                 now = clock()
             else:
                 lag = now - wall
