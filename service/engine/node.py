@@ -173,6 +173,9 @@ class ZenohNode:
         """Calls its function once the result of a check is stored durably (the history's
         :meth:`~service.engine.history.History.when_recorded`): a result is published
         only then, so a crash never leaves a published result the store has not."""
+        self.on_appeared: Callable[[str], None] = lambda aid: None
+        """Called once the registry holds a newly present actuator (the fleet's ownership
+        claims an actuator only then, so a check it accepts is never "unknown")."""
         self.answers: Callable[[str], bool] = lambda aid: True
         """Whether this instance speaks for an actuator (its check and latest-result
         queries, its health); in a fleet, :meth:`~service.engine.ownership.Ownership.answers`:
@@ -363,6 +366,7 @@ class ZenohNode:
             gen = self.registry.appeared(aid)
             if gen is None:
                 return
+            self.on_appeared(aid)
             log.info("actuator %s present; fetching its description", aid)
             self._start_fetch(aid, gen)
         else:

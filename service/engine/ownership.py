@@ -705,6 +705,12 @@ class Ownership:
         return {aid}
 
     # ------------------------------------------------------------ deciding
+    def _registered(self, aid: str) -> bool:
+        """The registry holds ``aid`` as present: its token reached the node too (the node
+        pokes once it does), so a check this instance accepts is never "unknown"."""
+        rec = self.registry.get(aid)
+        return rec is not None and rec.present
+
     def _reconcile(self, aids: set[str] | None) -> None:
         with self._lock:
             members = dict(self._snap.members)
@@ -731,7 +737,7 @@ class Ownership:
                 members,
                 self._lease_holders.get(aid, ()),
                 self._claims.get(aid),
-                present=aid in self._present,
+                present=aid in self._present and self._registered(aid),
                 running=aid in running,
                 busy=aid in busy,
                 settle_s=self.settle_s,

@@ -206,6 +206,7 @@ class StandstillService:
         )
         self.lifecycle.gate = self.ownership
         self.node.answers = self.ownership.answers
+        self.node.on_appeared = self.ownership.poke
         EngineApi(LocalPort(self), self.node, self.ownership).install()
         for ext in self.extensions:
             if hasattr(ext, "attach"):
