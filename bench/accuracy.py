@@ -479,6 +479,13 @@ def _decisions(rows: list[dict[str, Any]], calibrated: bool) -> dict[str, Any]:
             if r["leak_l_min"] == q
         ]
         out[f"leak_{q:g}_detected"] = _rate(hits)
+        # stopped by the flow-consistency guard as "leak or sensor", naming the chamber
+        out[f"leak_{q:g}_named_leak_or_sensor"] = sum(
+            1 for r in rs
+            if r["leak_l_min"] == q and r["outcome"] == "aborted"
+            and r["reason_code"] == "leak_or_sensor"
+            and f"or {str(r['leak_side']).upper()} leaking" in r["reason"]
+        )  # fmt: skip
         errs = [
             (r[f"leak_{r['leak_side']}_l_min"] - q, r[f"leak_{r['leak_side']}_u95_l_min"])
             for r in leak_rows
@@ -707,7 +714,8 @@ def main(argv: list[str] | None = None) -> int:
             v, n = d[f"leak_{q:g}_detected"]
             print(f"  leak {q:g} l/min detected:       {_fmt(v, 100, 1)} % of {n}; |error| median "
                   f"{_fmt(d[f'leak_{q:g}_error_median_l_min'], 1, 2)} l/min, covered "
-                  f"{_fmt(d[f'leak_{q:g}_covered'], 100, 0)} %")  # fmt: skip
+                  f"{_fmt(d[f'leak_{q:g}_covered'], 100, 0)} %; stopped as leak or sensor "
+                  f"naming it: {d[f'leak_{q:g}_named_leak_or_sensor']}")  # fmt: skip
     print("\nModel validity (plants outside the model)")
     for case, v in stats["validity"].items():
         print(f"  {case:<24} n={v['n']}: model invalid {v['model_invalid']}, ok {v['ok']} "

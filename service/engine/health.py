@@ -11,8 +11,11 @@
                           aborted after driving the valves (force bound, motion,
                           no convergence, model invalid ...: the stated parameters
                           need attention); or the last check found a chamber
-                          leaking (the leak check); or the self-calibration found
-                          the plant drifted (:mod:`service.engine.selfcal`)
+                          leaking (the leak check), or stopped on a chamber losing
+                          gas beyond the leak limit or a reading drifting (they look
+                          alike: ``reason_code`` ``leak_or_sensor``); or the
+                          self-calibration found the plant drifted
+                          (:mod:`service.engine.selfcal`)
 ``OFF_SPEC``              not used by this service
 ========================  ==========================================================
 
@@ -96,6 +99,11 @@ def after_check(
     n = aborts_in_a_row
     if drove and not interrupted and not result.refused:
         n += 1
+        if result.reason_code == "leak_or_sensor":
+            # a chamber losing gas beyond the leak limit, or a reading drifting: the
+            # pressures cannot tell them apart, and either one needs a person
+            return Health("MAINTENANCE_REQUIRED", f"leak or drifting pressure sensor: "
+                          f"{result.reason}", cid), n  # fmt: skip
         if n >= policy.maintenance_after_aborts:
             return (
                 Health(

@@ -118,7 +118,10 @@ def test_a_drifting_reading_trips_it_within_two_periods(chamber: str, rate: floa
     assert trip is not None
     period = project_config().excitation.period_s
     assert 1.0 < trip.t <= 1.0 + 2.0 * period + 0.02, trip
-    assert trip.code is None and trip.why.startswith("sensor:"), trip.why
+    assert trip.why.startswith("sensor:"), trip.why
+    # a chamber that reads as losing gas beyond the leak limit may be leaking: said, coded
+    assert trip.code in (None, "leak_or_sensor"), trip
+    assert (trip.code == "leak_or_sensor") == ("loses gas as a leak of" in trip.why)
     up = "P" if (chamber == "p") == (rate > 0) else "N"
     assert f"the {up} reading drifting up" in trip.why
 
@@ -165,8 +168,10 @@ def test_a_leak_at_the_limit_is_allowed_and_one_beyond_it_is_not(
     assert 0.2 < fc.peak_ratio < 1.0  # the leak term carries it
     fc = _guard(params)
     trip = _synthetic(fc, params, y=y, extra_kg_s=leak(beyond * L_MIN))
-    assert trip is not None and trip.code is None, trip
-    assert f"{chamber.upper()} leaking beyond the limit" in trip.why
+    assert trip is not None and trip.code == "leak_or_sensor", trip  # a leak, or a drift
+    assert f"or {chamber.upper()} leaking: it loses gas as a leak of" in trip.why, trip.why
+    lost = float(trip.why.split("as a leak of ")[1].split(" l/min")[0])
+    assert 0.5 * beyond <= lost <= 1.5 * beyond, (lost, beyond)  # the loss it names
 
 
 def test_a_valve_off_its_table_is_a_model_fault_not_a_sensor_fault() -> None:
@@ -260,7 +265,8 @@ def test_a_drift_the_datasheet_allowance_hides_trips_it_once_calibrated(
     assert fc.peak_ratio < 0.5
     fc = _guard(params, _calibrated())
     trip = _synthetic(fc, params, drift=drift, extra_kg_s=_null)
-    assert trip is not None and trip.code is None and trip.why.startswith("sensor:"), trip
+    assert trip is not None and trip.code in (None, "leak_or_sensor"), trip
+    assert trip.why.startswith("sensor:"), trip
     period = project_config().excitation.period_s
     assert 1.0 < trip.t <= 1.0 + 2.0 * period + 0.02, trip
 

@@ -17,7 +17,7 @@ The same drifts uncalibrated are run for comparison.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -205,3 +205,38 @@ def test_healthy_calibrated_checks_never_trip_it(plants: list[Plant]) -> None:
     print(f"\n{len(peaks)} healthy calibrated checks: largest |φ|/allowance {max(peaks):.2f}")
     assert len(peaks) >= 30
     assert max(peaks) < 0.8, sorted(peaks)[-5:]
+
+
+def test_a_leak_beyond_the_limit_is_named_not_taken_for_a_sensor(plants: list[Plant]) -> None:
+    """A 5 l/min leak out of P or N (limit 1 l/min) on the same calibrated plants: the
+    pressures fall as a drifting reading would make them, so the guard may stop the check,
+    but then naming the leak it would be (``reason_code`` ``leak_or_sensor``, the chamber
+    and its loss in l/min); otherwise the check ends ok with its leak check flagging that
+    chamber (or the validity gate stops it). Never a position FAULT, never a sensor in
+    doubt without the leak named, and the piston never moves. Measured (seed 2026): 20
+    leaks, 7 stopped naming the leak, 13 ok and flagged, 0 model invalid."""
+    rng = np.random.default_rng(SEED + 1)
+    named = flagged = invalid = 0
+    for pl in plants:
+        for side in "pn":
+            mp = replace(pl.mp, config=pl.mp.config.with_changes(
+                **{f"leaks__fitting_{side}_l_min": 5.0}))  # fmt: skip
+            h = 0.9 * mp.config.cylinder.half_stroke_m
+            r = _check(mp, float(rng.uniform(-h, h)), int(rng.integers(1 << 30)),
+                       pl.cal_config, pl.cal_params)  # fmt: skip
+            rep = r.report
+            assert r.moved_m <= STILL_M, (pl.family, side, r.moved_m)
+            assert rep.outcome is not Outcome.FAULT, rep.reason
+            if rep.reason.startswith("sensor:"):
+                assert rep.reason_code == "leak_or_sensor", rep.reason
+                assert f"or {side.upper()} leaking: it loses gas as a leak of" in rep.reason
+                named += 1
+            elif rep.outcome is Outcome.OK:
+                assert rep.leak.get("leaking") and side in str(rep.leak["leaking_chambers"])
+                flagged += 1
+            else:
+                assert rep.reason_code == "model_invalid", rep.reason
+                invalid += 1
+    print(f"\n{2 * len(plants)} leaks of 5 l/min: {named} stopped naming the leak, "
+          f"{flagged} ok and flagged, {invalid} model invalid")
+    assert named + flagged >= 2 * len(plants) - 3

@@ -157,3 +157,31 @@ def test_an_invalid_description_needs_maintenance_until_fixed() -> None:
     assert after_description(aborts, None, transient=False) is None
     failed = Health("FAILURE", "self-check fault: residual", "c-1")
     assert after_description(failed, None, transient=False) is None
+
+
+
+def test_a_check_that_found_a_leak_needs_maintenance() -> None:
+    from service.core.results import LeakCheckResult
+
+    r = LeakCheckResult.with_leak(result("ok"), {
+        "leak_p_l_min": 0.1, "leak_n_l_min": 4.8, "leak_p_u95_l_min": 0.6,
+        "leak_n_u95_l_min": 1.2, "leak_pressure_p_pa": 3.0e5, "leak_pressure_n_pa": 3.0e5,
+        "leak_limit_l_min": 1.0, "leaking": True, "leaking_chambers": "n",
+    })  # fmt: skip
+    h, n = check(INITIAL, r, n=2)
+    assert h.status == "MAINTENANCE_REQUIRED" and n == 0
+    assert h.reason.startswith("leak: chamber N 4.80 ± 1.20 l/min (limit 1)"), h.reason
+
+
+def test_a_leak_or_a_drifting_reading_needs_maintenance_at_once() -> None:
+    """Stopped because a chamber lost gas beyond the leak limit, or its reading drifted
+    (the pressures cannot tell them apart): either one needs a person, the first time."""
+    why = "sensor: ... or N leaking: it loses gas as a leak of 4.9 l/min would ..."
+    r = result("aborted", why, reason_code="leak_or_sensor")
+    h, n = check(INITIAL, r, n=0)
+    assert h.status == "MAINTENANCE_REQUIRED" and h.check_id == "c-1"
+    assert h.reason == f"leak or drifting pressure sensor: {why}"
+    assert n == 1  # it still counts as an abort after driving the valves
+    before = Health("NORMAL", "homed", "c-0")
+    h, n = check(before, r, interrupted=True)  # stopped from outside: it found nothing
+    assert h.status == "NORMAL" and n == 0

@@ -500,6 +500,20 @@ class FlowConsistency:
                 "model_invalid",
             )
         up, down = ("P", "N") if phi > 0.0 else ("N", "P")
+        # the gas the down chamber loses, if its reading is right (eq. 1): a leak that size
+        v_p, v_n = self.m.volumes(self._y)
+        u_down, v_down = (u_n, v_n) if phi > 0.0 else (u_p, v_p)
+        lost = -u_down * v_down / self._krt
+        if lost > self.m.leak_kg_s:
+            return (
+                f"sensor: {what}, while both chambers answer the excitation alike: the {up} "
+                f"reading drifting up or the {down} one down, or {down} leaking: it loses gas "
+                f"as a leak of {lost / _KG_S_PER_L_MIN:.1f} l/min would (the limit is "
+                f"{self.m.leak_kg_s / _KG_S_PER_L_MIN:g} l/min); the pressures alone cannot "
+                "tell them apart, and a drifting reading would take the true force away "
+                "from F0",
+                "leak_or_sensor",
+            )
         return (
             f"sensor: {what}, while both chambers answer the excitation alike: the {up} "
             f"reading drifting up or the {down} one down (or {down} leaking beyond the "

@@ -527,7 +527,9 @@ class StandstillCheck:
             trip = fc.verdict()
             if trip is not None:
                 why, code = trip
-                if code is None:  # a sensor in doubt: never drive on with it
+                if code is None or code == "leak_or_sensor":
+                    # a sensor in doubt: never drive on with it
+                    self.reason_code = code
                     self.abort(why, restore=False)
                 else:
                     self.reason_code = code
