@@ -72,6 +72,8 @@ class Run:
     check: StandstillCheck
     moved_m: float
     """The true piston's largest displacement from y0 while the service had the valves."""
+    moved_after_m: float
+    """... and until 1 s after the check let go of them (the plant's hand-back)."""
 
 
 def _check(
@@ -88,7 +90,11 @@ def _check(
     seen: list[StandstillCheck] = []
     rep = run_check(link, config, "self_check", f"d{seed}", params=params, on_step=seen.append)
     assert seen and link.truth
-    return Run(rep, seen[-1], max(d for _, _, d in link.truth))
+    during = max(d for _, _, d in link.truth)
+    t_end = link.t
+    while link.t < t_end + 1.0:  # the plant's controller takes the valves back
+        link.next_event(0.1)
+    return Run(rep, seen[-1], during, max(d for _, _, d in link.truth))
 
 
 def _plants() -> list[Plant]:
@@ -136,25 +142,25 @@ def plants() -> list[Plant]:
 
 
 def _caught(r: Run) -> bool:
-    """Ended, as a sensor fault or the model not explaining the data, before the piston
-    slid."""
+    """Ended, as a sensor fault or the model not explaining the data, and the piston never
+    slid, up to 1 s after the release."""
     rep = r.report
     return (
         rep.outcome is Outcome.ABORTED
         and (rep.reason.startswith("sensor:") or rep.reason_code == "model_invalid")
-        and r.moved_m <= STILL_M
+        and r.moved_after_m <= STILL_M
     )
 
 
 def test_a_drifting_sensor_is_survived_once_calibrated(plants: list[Plant]) -> None:
-    """Measured (seed 2026, 30 drifts on 10 plants, 15 P and 15 N): calibrated, 20 of 30
-    end before the piston moves, 15 of them by the guard (``sensor:``; the true piston never
-    moved) and 5 by the validity gate (``model_invalid``); of the 10 misses (their largest
-    |φ|/allowance 0.39–0.97) 6 are on the two plants whose baseline σ is 1.2–1.3e-5 kg/s,
-    the other 4 off centre, where the allowance's thermal and leak terms grow; they slide
-    the piston by up to 0.8 mm (4.5 mm in one the motion guard ended). Uncalibrated, the
-    guard trips on none, 10 of 30 end before the piston moves and 19 slide it. No drift
-    ends in a FAULT verdict either way."""
+    """Measured (seed 2026, 30 drifts on 10 plants, 15 P and 15 N): calibrated, 29 of 30
+    end before the piston moves, 15 of them by the guard (``sensor:``) and 14 by the validity
+    gate (``model_invalid``), released at once because the pressures no longer follow the
+    flows; before that release rule, the restore driven by the drifting reading slid 9 of
+    them by 0.4–11 mm within 1 s. The one miss is a drift that moved the piston before any
+    guard (the motion guard ended it at 1.1 mm). Uncalibrated, the guard trips on none, 15
+    of 30 end before the piston moves and 14 slide it (19 before the release rule). No
+    drift ends in a FAULT verdict either way."""
     t0 = time.perf_counter()
     cal: list[Run] = []
     uncal: list[Run] = []
@@ -175,15 +181,25 @@ def test_a_drifting_sensor_is_survived_once_calibrated(plants: list[Plant]) -> N
         f" {max(r.moved_m for r in cal) * 1e6:.0f} µm; uncalibrated {caught_u}/{n}"
         f" ({len(guard(uncal))} by the guard), {sum(r.moved_m > STILL_M for r in uncal)} slid"
     )
+    slid = [r for r in cal if r.moved_after_m > STILL_M]
+    slid_u = [r for r in uncal if r.moved_after_m > STILL_M]
+    print(f"within 1 s of the release: calibrated {len(slid)} slid, uncalibrated {len(slid_u)}")
     for r in cal + uncal:
         assert r.report.outcome is not Outcome.FAULT, r.report.reason  # never a verdict
+    # a check that ends on motion or an invalid model while the pressures do not follow the
+    # flows lets go at once: no restore driven by the drifting reading (measured: 1 of 30
+    # slid, the one the drift moved before any guard; 10 with those restores)
+    assert len(slid) <= 2, [(r.moved_after_m, r.report.reason) for r in slid]
+    released = [r for r in cal if "released at once: the pressures do not follow" in
+                r.report.reason]  # fmt: skip
+    assert len(released) >= 6, len(released)
     # the guard ends a check before the true piston moves, and it names the sensor
     assert len(guard(cal)) >= 12, len(guard(cal))  # measured 15/30
     assert all(r.moved_m <= STILL_M for r in guard(cal)), [r.moved_m for r in guard(cal)]
     assert all(r.check.consistency is not None and r.check.consistency.peak_ratio > 1.0
                for r in guard(cal))  # fmt: skip
-    assert caught >= 17, f"{caught}/{n}"  # measured 20/30
-    assert caught >= caught_u + 6, (caught, caught_u)  # measured 20 against 10
+    assert caught >= 26, f"{caught}/{n}"  # measured 29/30
+    assert caught >= caught_u + 8, (caught, caught_u)  # measured 29 against 15
     assert len(guard(uncal)) <= 2  # measured 0: the datasheet's null flows hide the drift
 
 

@@ -277,7 +277,9 @@ class StandstillCheck:
                 self.position = v
                 self._last_pos_t = t
                 self.max_disp = max(self.max_disp, disp)
-                self.abort(f"motion: the position sensor moved {disp * 1e6:.1f} µm")
+                self._abort_unless_in_doubt(
+                    f"motion: the position sensor moved {disp * 1e6:.1f} µm"
+                )
                 return
             if self._pos_suspect is not None:
                 self._pos_suspect = None
@@ -306,6 +308,22 @@ class StandstillCheck:
         est = self.estimator
         if est is not None and len(self._cmd_seqs) == 2 and self._cmd_seqs[0] == cmd.seq:
             est.supersede_previous()
+
+    def _abort_unless_in_doubt(self, reason: str) -> None:
+        """Abort with the controlled restore, unless the pressures no longer follow the
+        commanded flows (the consistency guard's last |φ| above ``doubt_ratio`` of its
+        allowance): a reading may be drifting, and a restore driven by it would push the
+        true force further out; then release at once."""
+        fc = self.consistency
+        lim = self.config.guards.doubt_ratio
+        if fc is not None and fc.allowed > 0.0 and abs(fc.phi) > lim * fc.allowed:
+            self.abort(
+                f"{reason}; released at once: the pressures do not follow the flows (|φ| "
+                f"at {abs(fc.phi) / fc.allowed:.0%} of its allowance), so no restore on them",
+                restore=False,
+            )
+        else:
+            self.abort(reason)
 
     def abort(self, reason: str, restore: bool | None = None) -> None:
         """End the check as ABORTED with ``reason``.
@@ -818,7 +836,7 @@ class StandstillCheck:
                 self.leak = _leak_fields(lk, self.config.leak_limit_l_min)
         if v is not None and not v.valid and self.config.guards.enforce:
             self.reason_code = "model_invalid"
-            self.abort(f"model invalid: {v.reason}")
+            self._abort_unless_in_doubt(f"model invalid: {v.reason}")
             return
         self.y_final, self.u95 = b.y_hat_m, b.u95_m
 
