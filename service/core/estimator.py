@@ -69,6 +69,7 @@ __all__ = [
     "Validity",
     "ValidityLimits",
     "LeakEstimate",
+    "baseline_leaks",
     "phi",
     "student_t975",
 ]
@@ -265,6 +266,14 @@ def _near(q: float, a: float, kn: float) -> float:
     if a <= 0.0 or kn <= 0.0:
         return 0.0
     return a / (max(q, 0.0) + a / kn)
+
+
+def baseline_leaks(
+    a_kg_s: tuple[float, float], slope_kg_s_m3: float, v_p: float, v_n: float
+) -> tuple[float, float]:
+    """A calibration's leak baseline at these chamber volumes: the healthy plant's apparent
+    leak out of each chamber, ``L_i = a_i + b·V_i`` kg/s (:mod:`~service.core.calibration`)."""
+    return a_kg_s[0] + slope_kg_s_m3 * v_p, a_kg_s[1] + slope_kg_s_m3 * v_n
 
 
 def phi(q: float, qc: float) -> float:
@@ -1174,10 +1183,7 @@ class PycnometerEstimator:
                 if k == 0:
                     noise[i] = student_t975(len(recs) - 2) * se
         base = (
-            (
-                st.leak_baseline_kg_s[0] + st.leak_baseline_slope_kg_s_m3 * vols[0],
-                st.leak_baseline_kg_s[1] + st.leak_baseline_slope_kg_s_m3 * vols[1],
-            )
+            baseline_leaks(st.leak_baseline_kg_s, st.leak_baseline_slope_kg_s_m3, *vols)
             if st.leak_baseline_sigma_kg_s is not None
             else (0.0, 0.0)
         )

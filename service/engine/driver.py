@@ -94,13 +94,8 @@ class DriverSettings:
     """Abort (overload) when more than this fraction of the last ``held_window`` samples
     fell in holds."""
     held_window: int = 1000
-    held_window_min: int = 1000
-    """The held fraction is judged once this many samples are in (over those so far).
-    200 stopped checks behind from their start sooner (two slid 31 and 39 mm on a host
-    overloaded by benchmarks, 360 of 589 and 270 of 347 samples held), but a plant whose
-    clock falls behind the wall then read as held too and the demo's healthy self-check
-    aborted in 2 of 4 CI runs: judging lateness by a clock-rate-free measure is left to
-    do (docs/performance.md)."""
+    """Judged once this many samples are in (judging from 200 stopped checks behind from
+    their start sooner, but read a plant clock behind the wall as holds: docs/performance.md)."""
     frozen_s: float = 0.02
     """Abort (sensor) when one chamber's reading stays bit-for-bit the same this long while
     the check drives the chambers (at least 3 samples)."""
@@ -434,11 +429,11 @@ class CheckDriver:
                 f"(limit {st.max_hold_s * 1e3:.0f} ms)"
             )
         elif (
-            (n := len(self._held_ring)) >= st.held_window_min
-            and self._held_n > st.max_held_fraction * n
+            len(self._held_ring) >= self._held_window
+            and self._held_n > st.max_held_fraction * self._held_window
         ):
             why = (
-                f"{self._held_n} of the last {n} samples fell in holds "
+                f"{self._held_n} of the last {self._held_window} samples fell in holds "
                 f"(limit {st.max_held_fraction:.0%})"
             )
         if why is None:

@@ -168,11 +168,11 @@ class ZenohNode:
         self.api_handlers: dict[str, Callable[[zenoh.Query], None]] = {}
         """Extra queryables ``diag/service/<instance>/api/<op>`` (the service's own API)."""
         self.when_durable: Callable[[str, Callable[[], None]], None] = lambda cid, fn: fn()
-        self.wait_accepted: Callable[[str], bool] = lambda cid: True
-        """Returns once an accepted check is recorded (the history sets it)."""
         """Calls its function once the result of a check is stored durably (the history's
         :meth:`~service.engine.history.History.when_recorded`): a result is published
         only then, so a crash never leaves a published result the store has not."""
+        self.wait_accepted: Callable[[str], bool] = lambda cid: True
+        """Returns once an accepted check is recorded (the history sets it)."""
         self.on_appeared: Callable[[str], None] = lambda aid: None
         """Called once the registry holds a newly present actuator (the fleet's ownership
         claims an actuator only then, so a check it accepts is never "unknown")."""

@@ -22,7 +22,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from ..estimator import DescriptionQuality
+from ..estimator import DescriptionQuality, baseline_leaks
 from ..params import ActuatorParams
 from .config import CheckConfig, GuardSettings
 
@@ -205,11 +205,11 @@ class ConsistencyModel:
         """The unexplained pressure rate (u_P, u_N) the calibration's baseline makes at
         these volumes, Pa/s: an apparent leak ``L_i = a_i + b·V_i`` out of chamber i is
         ``−k r T/V_i · L_i`` (eq. 1); (0, 0) without a baseline."""
-        b = self.baseline_kg_s
-        if b is None:
+        if self.baseline_kg_s is None:
             return 0.0, 0.0
-        slope, krt = self.baseline_slope_kg_s_m3, self.krt
-        return -krt / v_p * (b[0] + slope * v_p), -krt / v_n * (b[1] + slope * v_n)
+        l_p, l_n = baseline_leaks(self.baseline_kg_s, self.baseline_slope_kg_s_m3, v_p, v_n)
+        krt = self.krt
+        return -krt / v_p * l_p, -krt / v_n * l_n
 
     @property
     def krt(self) -> float:

@@ -545,13 +545,9 @@ class StandstillCheck:
             trip = fc.verdict()
             if trip is not None:
                 why, code = trip
-                if code is None or code == "leak_or_sensor":
-                    # a sensor in doubt: never drive on with it
-                    self.reason_code = code
-                    self.abort(why, restore=False)
-                else:
-                    self.reason_code = code
-                    self.abort(why)
+                self.reason_code = code
+                # a sensor in doubt (or a leak it may be): never drive on with it
+                self.abort(why, restore=None if code == "model_invalid" else False)
                 if self.finished:
                     return None
         if self.phase in (_PRESSURISE, _EXCITE):
