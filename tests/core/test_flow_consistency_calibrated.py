@@ -152,15 +152,16 @@ def _caught(r: Run) -> bool:
     )
 
 
-def test_a_drifting_sensor_is_survived_once_calibrated(plants: list[Plant]) -> None:
+def test_a_drifting_sensor_is_survived_calibrated_or_not(plants: list[Plant]) -> None:
     """Measured (seed 2026, 30 drifts on 10 plants, 15 P and 15 N): calibrated, 29 of 30
     end before the piston moves, 15 of them by the guard (``sensor:``) and 14 by the validity
-    gate (``model_invalid``), released at once because the pressures no longer follow the
-    flows; before that release rule, the restore driven by the drifting reading slid 9 of
-    them by 0.4–11 mm within 1 s. The one miss is a drift that moved the piston before any
-    guard (the motion guard ended it at 1.1 mm). Uncalibrated, the guard trips on none, 15
-    of 30 end before the piston moves and 14 slide it (19 before the release rule). No
-    drift ends in a FAULT verdict either way."""
+    gate (``model_invalid``); uncalibrated, the guard trips on none (the datasheet's null
+    flows hide a 20 kPa/s drift) and the validity gate ends 28. Every check that ends
+    ``model_invalid`` lets go at once: a restore would follow the readings the model does
+    not explain. With the restore on them (before this rule), 13 of the 30 uncalibrated
+    slid by 0.4–15 mm within 1 s of the release (and 9 calibrated, before the ``doubt_ratio``
+    rule). The one that slides either way is a drift that moved the piston 1.1 mm between
+    two position samples, before any guard could see it. No drift ends in a FAULT."""
     t0 = time.perf_counter()
     cal: list[Run] = []
     uncal: list[Run] = []
@@ -186,20 +187,19 @@ def test_a_drifting_sensor_is_survived_once_calibrated(plants: list[Plant]) -> N
     print(f"within 1 s of the release: calibrated {len(slid)} slid, uncalibrated {len(slid_u)}")
     for r in cal + uncal:
         assert r.report.outcome is not Outcome.FAULT, r.report.reason  # never a verdict
-    # a check that ends on motion or an invalid model while the pressures do not follow the
-    # flows lets go at once: no restore driven by the drifting reading (measured: 1 of 30
-    # slid, the one the drift moved before any guard; 10 with those restores)
+        if r.report.reason_code == "model_invalid":
+            # no restore on pressures the model does not explain
+            assert r.check.restore_info.get("kind") != "controlled", r.report.reason
+            assert "released at once" in r.report.reason, r.report.reason
     assert len(slid) <= 2, [(r.moved_after_m, r.report.reason) for r in slid]
-    released = [r for r in cal if "released at once: the pressures do not follow" in
-                r.report.reason]  # fmt: skip
-    assert len(released) >= 6, len(released)
+    assert len(slid_u) <= 2, [(r.moved_after_m, r.report.reason) for r in slid_u]
     # the guard ends a check before the true piston moves, and it names the sensor
     assert len(guard(cal)) >= 12, len(guard(cal))  # measured 15/30
     assert all(r.moved_m <= STILL_M for r in guard(cal)), [r.moved_m for r in guard(cal)]
     assert all(r.check.consistency is not None and r.check.consistency.peak_ratio > 1.0
                for r in guard(cal))  # fmt: skip
     assert caught >= 26, f"{caught}/{n}"  # measured 29/30
-    assert caught >= caught_u + 8, (caught, caught_u)  # measured 29 against 15
+    assert caught_u >= 26, f"{caught_u}/{n}"  # measured 28/30
     assert len(guard(uncal)) <= 2  # measured 0: the datasheet's null flows hide the drift
 
 

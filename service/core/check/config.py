@@ -76,11 +76,12 @@ class GuardSettings:
     volumes, sensor drift and span) and the sensor noise enter the consistency guard's
     allowance at this many σ."""
     doubt_ratio: float = 0.3
-    """A check that ends on motion or an invalid model while the consistency guard's last
-    |φ| is above this fraction of its allowance is released at once, without the
-    controlled restore: the pressures do not follow the flows, and a restore driven by a
-    drifting reading would push the true force further out (on 30 seeded 20 kPa/s drifts
-    on calibrated datasheet plants, such restores slid 9 pistons by 0.4–11 mm within 1 s)."""
+    """A check that ends on motion while the consistency guard's last |φ| is above this
+    fraction of its allowance is released at once, without the controlled restore: the
+    pressures do not follow the flows, and a restore driven by a drifting reading would
+    push the true force further out (on 30 seeded 20 kPa/s drifts on calibrated datasheet
+    plants, such restores slid 9 pistons by 0.4–11 mm within 1 s). A check that ends
+    ``model_invalid`` is always released at once (``machine._NO_RESTORE_INVALID``)."""
 
 
 @dataclass(frozen=True)

@@ -61,6 +61,15 @@ __all__ = ["StandstillCheck"]
 
 _RESTORE_SETTLE_S = 0.05
 """The restore holds p_T0 this long after its ramp before the check finishes."""
+_NO_RESTORE_INVALID = (
+    "released at once: the model does not explain the pressures, so no restore on them"
+)
+"""Why a check that ends "model invalid" lets go without the controlled restore: the
+restore would follow the very readings the model does not explain (a drifting sensor
+looks so), and one driven by a drifting reading pushes the true force out (on 30 seeded
+20 kPa/s drifts on uncalibrated datasheet plants such restores slid 13 pistons by
+0.4-15 mm within 1 s; released at once, 29 of 30 stay put). The adapter's own hand-back
+(PROTOCOL.md) takes the chambers back."""
 # module-level aliases: an enum member lookup costs more than a global on the hot path
 _BASELINE, _PRESSURISE, _EXCITE = Phase.BASELINE, Phase.PRESSURISE, Phase.EXCITE
 _RESTORE, _DONE, _ABORTED = Phase.RESTORE, Phase.DONE, Phase.ABORTED
@@ -310,8 +319,8 @@ class StandstillCheck:
             est.supersede_previous()
 
     def _abort_unless_in_doubt(self, reason: str) -> None:
-        """Abort with the controlled restore, unless the pressures no longer follow the
-        commanded flows (the consistency guard's last |φ| above ``doubt_ratio`` of its
+        """Abort (on motion) with the controlled restore, unless the pressures no longer
+        follow the commanded flows (the consistency guard's last |φ| above ``doubt_ratio`` of its
         allowance): a reading may be drifting, and a restore driven by it would push the
         true force further out; then release at once."""
         fc = self.consistency
@@ -546,8 +555,11 @@ class StandstillCheck:
             if trip is not None:
                 why, code = trip
                 self.reason_code = code
-                # a sensor in doubt (or a leak it may be): never drive on with it
-                self.abort(why, restore=None if code == "model_invalid" else False)
+                # a sensor in doubt (or a leak it may be), or pressures the model does not
+                # explain: never drive on with them (no restore either)
+                if code == "model_invalid":
+                    why = f"{why}; {_NO_RESTORE_INVALID}"
+                self.abort(why, restore=False)
                 if self.finished:
                     return None
         if self.phase in (_PRESSURISE, _EXCITE):
@@ -832,7 +844,7 @@ class StandstillCheck:
                 self.leak = _leak_fields(lk, self.config.leak_limit_l_min)
         if v is not None and not v.valid and self.config.guards.enforce:
             self.reason_code = "model_invalid"
-            self._abort_unless_in_doubt(f"model invalid: {v.reason}")
+            self.abort(f"model invalid: {v.reason}; {_NO_RESTORE_INVALID}", restore=False)
             return
         self.y_final, self.u95 = b.y_hat_m, b.u95_m
 
