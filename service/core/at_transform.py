@@ -37,7 +37,8 @@ def at_matrix(y: float, s: float, v0: float) -> NDArray[np.float64]:
               \quad \det\Lambda = 2V_0/(V_P V_N) \ne 0 \ (eq. 17)
     """
     vp, vn = v0 + s * y, v0 - s * y
-    return v0 * np.array([[1.0 / vp, -1.0 / vn], [1.0 / vp, 1.0 / vn]])
+    m: NDArray[np.float64] = v0 * np.array([[1.0 / vp, -1.0 / vn], [1.0 / vp, 1.0 / vn]])
+    return m
 
 
 def at_transform(q_p: Num, q_n: Num, y: Num, s: float, v0: float) -> tuple[Num, Num]:
