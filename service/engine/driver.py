@@ -23,8 +23,8 @@ Real time is judged by the plant clock, never by arrival alone:
   would reach the plant after its own deadline is not sent (the hold goes on);
 * the check aborts for **overload** (with the controlled restore, never ok)
   when the holds no longer look like stalls: one longer than ``max_hold_s``, or
-  more than ``max_held_fraction`` of the recent samples held or left unanswered
-  for ``unanswered_s`` — the loop cannot keep real time.
+  more than ``max_held_fraction`` of the recent samples held — the loop cannot
+  keep real time.
 
 A pressure sensor that **freezes or saturates** repeats one reading bit for bit.
 While the check drives the chambers (pressurise, excite, restore) their pressures
@@ -92,13 +92,7 @@ class DriverSettings:
     """Abort (overload) when the valves have held this long without a live command."""
     max_held_fraction: float = 0.25
     """Abort (overload) when more than this fraction of the last ``held_window`` samples
-    fell in holds, or came more than ``unanswered_s`` after the last sent command's
-    sample (whichever is sooner: the command deadline may be longer)."""
-    unanswered_s: float = 0.02
-    """A sample this long (plant time) after the sample of the last command sent counts
-    towards ``max_held_fraction`` even while that command is still applied: the loop is
-    that far behind (with the 50 ms deadline, 60 ms stalls every 100 ms hold only 10 % of
-    the samples, but leave 40 % unanswered for 20 ms)."""
+    fell in holds."""
     held_window: int = 1000
     """Judged once this many samples are in (judging from 200 stopped checks behind from
     their start sooner, but read a plant clock behind the wall as holds: docs/performance.md)."""
@@ -335,11 +329,6 @@ class CheckDriver:
         on_step = self._on_step
         last_sent = self._last_sent
         expiry = last_sent.t + last_sent.valid_for_s if last_sent is not None else math.inf
-        behind = (
-            min(expiry, last_sent.t + self._settings.unanswered_s)
-            if last_sent is not None
-            else math.inf
-        )
         cmd_held = False
         held_ring = self._held_ring
         for s in batch:
@@ -363,9 +352,8 @@ class CheckDriver:
                     self._late_max = late
                 if s.t > self._last_t:
                     self._last_t = s.t
-                late_or_held = s.t >= behind
-                held_ring.append(late_or_held)
-                if late_or_held:
+                held_ring.append(held)
+                if held:
                     self._held_n += 1
                 if len(held_ring) > self._held_window and held_ring.popleft():
                     self._held_n -= 1
@@ -445,8 +433,7 @@ class CheckDriver:
             and self._held_n > st.max_held_fraction * self._held_window
         ):
             why = (
-                f"{self._held_n} of the last {self._held_window} samples fell in holds or "
-                f"went unanswered for {st.unanswered_s * 1e3:.0f} ms "
+                f"{self._held_n} of the last {self._held_window} samples fell in holds "
                 f"(limit {st.max_held_fraction:.0%})"
             )
         if why is None:

@@ -73,8 +73,7 @@ def test_a_stall_is_ridden_through(stall_ms: int) -> None:
     assert rep.outcome is Outcome.OK, rep.reason
     assert poller.bursts and max(poller.bursts) >= stall_ms - 1
     held = rep.counters["held_samples"]
-    deadline_ms = project_config().valid_for_periods  # at 1 kHz
-    assert held == pytest.approx(max(stall_ms - deadline_ms, 0), abs=3)  # past the deadline
+    assert held == pytest.approx(max(stall_ms - 20, 0), abs=3)  # past the 20 ms deadline
     assert rep.y_hat_m is not None and abs(rep.y_hat_m - y0) < 3e-4
     assert rep.uncertainty_m is not None and abs(rep.y_hat_m - y0) < 2 * rep.uncertainty_m
     # only the newest command went out: the others were superseded or fell in the hold

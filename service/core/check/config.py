@@ -129,14 +129,8 @@ class CheckConfig:
     """Time bound of the restore after an abort (plant time); then release regardless."""
     systematic_uncertainty_m: float = 1.5e-4
     """Model-error floor of the 95 % interval (valve table, thermal model), m."""
-    valid_for_periods: float = 50.0
-    """Valve command deadline in sample periods (PROTOCOL.md: the adapter applies a command
-    until ``t + valid_for_s``, then holds). 50 at 1 kHz rides through the 10–40 ms stalls of
-    a small host with the last command still applied: in-process on the reference bench,
-    with 30 or 40 ms stalls every 0.3 s, 0 held samples instead of 58–114 per check and the
-    same errors (max |F − F0| 28–32 N against 22–25 N); on 16 mismatched-plant checks with
-    40 ms stalls, 0 held samples instead of 1768, max |F − F0| 41 N against 58 N. A stall
-    longer than the deadline is still ridden through as a hold."""
+    valid_for_periods: float = 20.0
+    """Valve command deadline in sample periods."""
     differentiator: Literal["levant", "linear"] = "levant"
     """The paper's sliding-mode differentiator, or a linear second-order one."""
     differentiator_margin: float = 3.0
