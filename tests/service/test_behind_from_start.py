@@ -1,0 +1,65 @@
+"""A loop behind from its first sample (issue 8, open): the hazard, reproduced in-process.
+
+The driver reads lateness against the best delay seen in the check, ``min(now − t)``, so
+a check whose every sample is answered late from the very first reads as on time: no
+hold, no command dropped, no overload. Its commands reach the valves late, and the
+full-gain force loop (C1 = 80 s⁻¹) is unstable beyond ≈ 10 ms of such delay: the force
+runs away faster than its guard, which looks ahead only by the lateness it can see.
+
+Seeded mismatched plants of the three families, every sample handed to the driver 17 ms
+after the plant made it (``LagPoller``), the plant integrated 1 s past the release.
+Measured: 9 of 9 end aborted (force), never ok, but 2 of 9 pistons slide (0.9 and
+1.8 mm). Strict xfail until the service measures the loop's delay without the plant's
+clock (an experiment, a probe of the valves during the blind ramp, is on the branch
+``probe-experiment``: it stops these, at a cost on healthy checks and drifts).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.accuracy import _draw, _link
+from service.core.params import actuator_from_description
+from service.core.presets import project_config
+from service.core.types import Outcome
+from service.engine.driver import CheckDriver, CheckJob, DriverEvent, SlotFinished
+from tests.service.test_riding_stalls import LagPoller
+
+pytestmark = pytest.mark.slow
+
+
+def _moved(mp: object, yf: float, lag: float) -> tuple[float, SlotFinished]:
+    params = actuator_from_description(mp.description)  # type: ignore[attr-defined]
+    h = mp.config.cylinder.half_stroke_m  # type: ignore[attr-defined]
+    link = _link(mp, yf * h, 7)
+    y0 = link.true_y
+    job = CheckJob("lag", params.aid, "self_check", params, project_config())
+    poller = LagPoller(link, 0.0, lag)
+    done: list[SlotFinished] = []
+
+    def emit(ev: DriverEvent) -> None:
+        if isinstance(ev, SlotFinished):
+            done.append(ev)
+
+    driver = CheckDriver(poller, job, emit, poller.clock)
+    while not driver.ended:
+        driver.step()
+    t_end = link.t
+    while link.t < t_end + 1.0:  # the plant's controller takes the valves back
+        link.next_event(0.1)
+    return abs(link.true_y - y0), done[0]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 8: a loop behind from its start reads on time")
+def test_a_loop_behind_from_its_start_never_moves_the_piston() -> None:
+    rng = np.random.default_rng(3)
+    plants = [_draw(f, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
+              for f in ("reference", "c63", "c80")]  # fmt: skip
+    moved = []
+    for mp in plants:
+        for yf in (-0.8, 0.0, 0.8):
+            m, fin = _moved(mp, yf, 0.017)
+            assert fin.report.outcome is not Outcome.OK, fin.report.reason  # never ok
+            moved.append(m)
+    assert max(moved) <= 5e-6, [round(m * 1e6) for m in moved]
