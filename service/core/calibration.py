@@ -490,7 +490,7 @@ def calibrate_full(
         )
     y = enc + v["o"]
     rms = float(np.sqrt(np.mean(((lr - model(v)) / _dlogrho_dy(y, cylinder)) ** 2)))
-    base = _leak_baseline(points, cylinder)
+    base = _leak_baseline(points, cylinder, (priors.qc_p, priors.qc_n))
     return Calibration(
         ratio_error=v["r"],
         dead_volume_error_m3=0.5 * (v["dp"] + v["dn"]),
@@ -527,23 +527,42 @@ def _phi(q: float | None, qc: float) -> float:
     return qc / (max(q, 0.0) + qc)
 
 
+NEAR_NEUTRAL_PHI = 0.2
+"""A chamber whose valve works this near neutral in a calibration check (``φ(Q) =
+Q_c/(Q + Q_c)`` of the check's flow amplitude above it: Q below 4 Q_c at the estimate's
+amplitude, 2 Q_c at the leak stage's half of it) stays out of the leak baseline's fit."""
+
+
 def _leak_baseline(
-    points: Sequence[CalibrationPoint], cylinder: CylinderParams
+    points: Sequence[CalibrationPoint],
+    cylinder: CylinderParams,
+    qc: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[float | None, float | None, float | None, float]:
     """The healthy plant's apparent leak of each chamber: ``a_i + b·V_i`` fitted to the
     calibration's checks (the thermal model's and the tables' own mass-balance error grows
     with the chamber's volume; b is common to both chambers), and the σ of a prediction
     (the residual spread, with a floor of 0.05 l/min, inflated by the fit's own
-    uncertainty). (None, None, None, 0) with fewer than two checks."""
+    uncertainty). (None, None, None, 0) with fewer than two checks.
+
+    A chamber whose valve worked near neutral in that check (``φ(Q_i)`` above
+    :data:`NEAR_NEUTRAL_PHI` with the valves' ``qc``) is left out: the tables' error on the
+    mean flow changes fastest there (a point within a tenth of the half-stroke of an end
+    has it), and one such value pulls the line and doubles the residual spread that every
+    check's leak interval carries."""
     rows: list[tuple[int, float, float]] = []
     s = cylinder.piston_area_m2
     for p in points:
         if p.leak_p_kg_s is None or p.leak_n_kg_s is None:
             continue
         vp, vn = cylinder.v_p0 + s * p.y_hat_m, cylinder.v_n0 - s * p.y_hat_m
-        rows += [(0, vp, p.leak_p_kg_s), (1, vn, p.leak_n_kg_s)]
+        for side, v, q, leak in (
+            (0, vp, p.q_p_kg_s, p.leak_p_kg_s),
+            (1, vn, p.q_n_kg_s, p.leak_n_kg_s),
+        ):
+            if _phi(q, qc[side]) <= NEAR_NEUTRAL_PHI:
+                rows.append((side, v, leak))
     n = len(rows)
-    if n < 4:
+    if n < 4 or {side for side, _, _ in rows} != {0, 1}:
         return None, None, None, 0.0
     a = np.zeros((n, 3))
     yv = np.zeros(n)

@@ -520,6 +520,10 @@ class PycnometerEstimator:
         self._c_hat = self._c_nom
         self._q_hist.clear()
         self._periods: list[float] = []
+        self._periods_raw: list[float] = []
+        """The same periods' estimates before the projection onto the stroke (a check at an
+        end stop may read beyond it: its raw volume ratio keeps that for a calibration)."""
+        self._unclipped = math.nan
         self._records: list[_Record] = []
         self._all_records: list[_Record] = []
         self._pa = [0.0, 0.0, 0.0]
@@ -896,7 +900,8 @@ class PycnometerEstimator:
             x = _lstsq3(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
             if x is None:
                 return None
-            return self._clip((x[2] * vs - self._vp0) / self._s)
+            self._unclipped = (x[2] * vs - self._vp0) / self._s
+            return self._clip(self._unclipped)
         x = _lstsq3(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
         if x is None:
             return None
@@ -909,7 +914,8 @@ class PycnometerEstimator:
         rhs = math.hypot(r3, s3)
         resid = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4) / rhs if rhs > 0 else math.inf
         self._fit = (resid, complex(x1, x2))
-        return self._clip((x3 * vs - self._vp0) / self._s)
+        self._unclipped = (x3 * vs - self._vp0) / self._s
+        return self._clip(self._unclipped)
 
     def _thermal(self, v: float, p: float, htc_scale: float = 1.0) -> complex:
         """θ of eq. (5) for a chamber of volume v at pressure p."""
@@ -927,12 +933,15 @@ class PycnometerEstimator:
             y = self._demodulate(*z)
             if y is not None:
                 self._periods.append(y)
+                self._periods_raw.append(self._unclipped)
                 if self._detrend:
                     self._keep_record(y, z)
             return
         x = _solve2(self._pa, self._pb)
         if x is not None:
-            self._periods.append(self._clip((x[1] * self._vsum - self._vp0) / self.model.s))
+            raw = (x[1] * self._vsum - self._vp0) / self.model.s
+            self._periods.append(self._clip(raw))
+            self._periods_raw.append(raw)
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
 
@@ -965,6 +974,7 @@ class PycnometerEstimator:
 
     def discard_periods(self) -> None:
         self._periods.clear()
+        self._periods_raw.clear()
         self._records.clear()
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
@@ -1023,7 +1033,14 @@ class PycnometerEstimator:
         nn_p, nn_n = q.near_neutral(qp, qn)
         mean_fit = mean  # the batch's own estimate (the thermal variants compare with it)
         g_fit = g
-        rho_raw = vp / vn / (st.calibration_ratio or 1.0)
+        # the tables' own ratio, from the estimate before its projection onto the stroke
+        raw = self._periods_raw
+        mean_raw = sum(raw) / len(raw) if len(raw) == n else mean
+        vp_raw = self._vp0 + s * mean_raw
+        vn_raw = self._vsum - vp_raw
+        if vp_raw <= 0.0 or vn_raw <= 0.0:
+            vp_raw, vn_raw = vp, vn
+        rho_raw = vp_raw / vn_raw / (st.calibration_ratio or 1.0)
         if st.calibrated:
             # the calibration's near-neutral correction at this check's flows
             bp, bn = st.calibration_beta

@@ -117,12 +117,20 @@ class ExcitationSettings:
         Peak rate of a smooth (half-cosine) ramp from the window's mean pressure
         to A0 before the sine starts. ``None`` is the paper: eq. 57 from
         activation, whatever the mean pressure then is.
+    estimate_amplitude_pa : float or None, Pa
+        A second, larger amplitude for the pycnometer's estimate (a two-level check,
+        ``docs/estimator.md``): the sine starts at ``amplitude_pa``, whose periods give the
+        leak check (the tables' error on the mean flows grows with the amplitude); once
+        they are done it blends to this amplitude over one period, and the final ŷ is the
+        batch of the periods after (the small chamber's valve then works further from
+        neutral). ``None``: one level throughout.
     """
 
     a0_pa: float = 3.0e5
     amplitude_pa: float = 0.5e5
     omega_rad_s: float = 6.0 * math.pi
     ramp_rate_pa_s: float | None = None
+    estimate_amplitude_pa: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("a0_pa", "amplitude_pa", "omega_rad_s"):
@@ -131,6 +139,9 @@ class ExcitationSettings:
                 raise ParameterError(f"{name} must be finite and > 0, got {v!r}")
         if self.amplitude_pa >= self.a0_pa:
             raise ParameterError("amplitude_pa must be below a0_pa")
+        ea = self.estimate_amplitude_pa
+        if ea is not None and not (math.isfinite(ea) and 0.0 < ea < self.a0_pa):
+            raise ParameterError("estimate_amplitude_pa must be None or in (0, a0_pa)")
         if self.ramp_rate_pa_s is not None and not (
             math.isfinite(self.ramp_rate_pa_s) and self.ramp_rate_pa_s > 0
         ):
@@ -139,6 +150,17 @@ class ExcitationSettings:
     @property
     def period_s(self) -> float:
         return 2.0 * math.pi / self.omega_rad_s
+
+    @property
+    def two_level(self) -> bool:
+        """The check runs a leak stage at ``amplitude_pa`` and an estimate stage at
+        ``estimate_amplitude_pa``."""
+        return self.estimate_amplitude_pa is not None
+
+    @property
+    def peak_amplitude_pa(self) -> float:
+        """The largest amplitude of the check (for margins and floors)."""
+        return max(self.amplitude_pa, self.estimate_amplitude_pa or 0.0)
 
 
 @dataclass(frozen=True)

@@ -73,14 +73,22 @@ def project_config() -> CheckConfig:
     A0 = 2 bar rather than the paper's 3: the ramp heats the gas less, and the leftover
     temperature difference between a small and a large chamber (the small one cools
     faster) is what biases every estimator here towards the centre; it halves the bias
-    at the stroke ends (0.18 → 0.10 mm at ±22 mm) and shortens the check."""
+    at the stroke ends (0.18 → 0.10 mm at ±22 mm) and shortens the check.
+
+    Two levels: the periods at 0.35 bar give the leak check (the tables' error on the mean
+    flows grows with the amplitude), then 0.7 bar for ŷ (the small chamber's valve further
+    from neutral, where the tables' error on the flow amplitude is smaller and smoother)."""
     base = tuned_config("eq58")
     omega = 2.0 * math.pi * 6.0
     return base.with_(
         estimator="pycnometer",
         pycnometer=PycnometerSettings(lockin_omega_rad_s=omega, detrend=True, min_mass_kg=4e-6),
         excitation=ExcitationSettings(
-            a0_pa=2.0e5, amplitude_pa=0.35e5, omega_rad_s=omega, ramp_rate_pa_s=6.0e5
+            a0_pa=2.0e5,
+            amplitude_pa=0.35e5,
+            omega_rad_s=omega,
+            ramp_rate_pa_s=6.0e5,
+            estimate_amplitude_pa=0.7e5,
         ),
         min_excite_s=0.0,
         settle_periods=4,

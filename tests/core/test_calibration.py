@@ -98,3 +98,38 @@ def test_calibration_record_round_trip_and_validation() -> None:
     del bad["offset_m"]
     with pytest.raises(ParameterError, match="lacks"):
         calibration_from_dict(bad)
+
+
+def test_leak_baseline_leaves_out_a_chamber_near_neutral() -> None:
+    """A chamber whose valve worked near neutral (φ(Q) above NEAR_NEUTRAL_PHI) does not pull
+    the baseline: a line a_i + b·V_i through the others, with their own spread."""
+    from service.core.calibration import NEAR_NEUTRAL_PHI, _leak_baseline
+
+    cyl = actuator_from_description(describe(reference_bench())).cylinder
+    s = cyl.piston_area_m2
+    qc = 1.6e-4
+    a_p, a_n, b = 1.0e-5, -0.5e-5, 0.02  # kg/s, kg/s, kg/s per m³
+
+    def pt(y: float, kink: float = 0.0) -> CalibrationPoint:
+        vp, vn = cyl.v_p0 + s * y, cyl.v_n0 - s * y
+        # flow amplitudes ∝ the chamber's volume: the small chamber's valve nears neutral
+        qp, qn = 2e-3 * vp / (vp + vn) * 2, 2e-3 * vn / (vp + vn) * 2
+        near = qc / (qp + qc) > NEAR_NEUTRAL_PHI
+        return CalibrationPoint(
+            y, 1e-4, y, leak_p_kg_s=a_p + b * vp + (kink if near else 0.0),
+            leak_n_kg_s=a_n + b * vn, q_p_kg_s=qp, q_n_kg_s=qn,
+        )  # fmt: skip
+
+    ys = (-0.0245, -0.01, 0.01, 0.02)
+    pts = [pt(y, kink=4e-5) for y in ys]
+    qs = [p.q_p_kg_s for p in pts]
+    near = [q is not None and qc / (q + qc) > NEAR_NEUTRAL_PHI for q in qs]
+    assert near == [True, False, False, False]  # the − end: valve P near neutral
+    bp, bn, sd, slope = _leak_baseline(pts, cyl, (qc, qc))
+    assert bp == pytest.approx(a_p, abs=1e-9) and bn == pytest.approx(a_n, abs=1e-9)
+    assert slope == pytest.approx(b, rel=1e-6)
+    floor = 0.05 / 60.0e3 * 1.185 * (1.0 + 3.0 / 7.0) ** 0.5  # 0.05 l/min, 7 values
+    assert sd is not None and sd == pytest.approx(floor, rel=0.05)  # the kink is not in it
+    # without the valves' Q_c every value counts, and the kink shows in the spread
+    bp0, _, sd0, _ = _leak_baseline(pts, cyl)
+    assert sd0 is not None and sd0 > 5.0 * sd and bp0 != pytest.approx(a_p, abs=1e-7)

@@ -96,3 +96,29 @@ def test_common_valve_gain_cancels_differential_shifts(model: ZeroSpeedModel) ->
     assert abs(common - nominal) < 0.05e-3
     expected = model.length * 0.06 / 2.0
     assert abs(diff - nominal) == pytest.approx(expected, rel=0.25)
+
+
+def test_raw_volume_ratio_is_not_projected_onto_the_stroke() -> None:
+    """At an end stop a valve error can put the estimate beyond the stroke: ŷ is projected
+    onto it, but the raw volume ratio a calibration fits keeps where the tables put it."""
+    from plant_adapter.sim.characterise import describe
+
+    base = reference_bench()
+    h = base.cylinder.half_stroke_m
+    clipped = 0
+    for gp, gn in ((0.03, -0.03), (-0.03, 0.03)):
+        cfg = base.with_valve_gain_errors(p=gp, n=gn)
+        cyl = actuator_from_description(describe(cfg)).cylinder
+        s = cyl.piston_area_m2
+        link = SimLink(cfg, y0=h, seed=4, description=None)
+        rep = run_check(link, project_config(), "self_check", "t")
+        assert rep.outcome is Outcome.OK, rep.reason
+        assert rep.y_hat_m is not None and rep.y_hat_m <= h
+        raw = rep.budget["volume_ratio_raw"]
+        y_raw = (cyl.v_n0 * raw - cyl.v_p0) / (s * (1.0 + raw))  # the ratio's own position
+        if rep.y_hat_m == pytest.approx(h, abs=1e-9):
+            clipped += 1
+            assert y_raw > h + 1e-4  # beyond the stroke, where the tables put it
+        else:
+            assert y_raw == pytest.approx(rep.y_hat_m, abs=1e-6)
+    assert clipped == 1  # one sign reads beyond +h

@@ -55,7 +55,7 @@ from .guards import (
     limit_pressurisation,
 )
 from .report import PHASE_CODES, TRACE_FIELDS, CheckReport
-from .trajectory import half_cosine, ramp_duration, sine
+from .trajectory import half_cosine, ramp_duration, two_level_sine
 
 __all__ = ["StandstillCheck"]
 
@@ -133,9 +133,9 @@ class StandstillCheck:
         dt = 1.0 / fs
         # Derivative bounds (Lipschitz constants of the differentiated signals):
         # p_T: |p̈_T| ≈ A ω² on the sine plus the ramp's curvature; F: C1 times its slew.
-        l_pt = config.differentiator_margin * max(ex.amplitude_pa * ex.omega_rad_s**2, 1e6)
+        l_pt = config.differentiator_margin * max(ex.peak_amplitude_pa * ex.omega_rad_s**2, 1e6)
         l_f = config.differentiator_margin * max(
-            params.cylinder.piston_area_m2 * ex.amplitude_pa * ex.omega_rad_s**2, 1e5
+            params.cylinder.piston_area_m2 * ex.peak_amplitude_pa * ex.omega_rad_s**2, 1e5
         )
         self.diff_f: Differentiator
         self.diff_pt: Differentiator
@@ -209,6 +209,11 @@ class StandstillCheck:
         self.u95: float | None = None
         self._started_excite_t = 0.0
         self._exit_at_tau: float | None = None
+        self._switch_te: float | None = None
+        """A two-level check: the excitation time at which the estimate stage's amplitude
+        blends in (None: still in the leak stage, or one level)."""
+        self._stage_leak: LeakEstimate | None = None
+        """A two-level check's leak, from its leak stage."""
         self._crit_avg = 0.0
         # restore (after success, or after an abort while the data still flows)
         self._restore_tau0 = 0.0
@@ -687,7 +692,14 @@ class StandstillCheck:
         if self.phase is _PRESSURISE:
             return half_cosine(self.p_t0, ex.a0_pa, self._ramp_dur, tau)
         if self.phase is _EXCITE:
-            return sine(ex.a0_pa, ex.amplitude_pa, ex.omega_rad_s, tau - self._ramp_dur)
+            return two_level_sine(
+                ex.a0_pa,
+                ex.amplitude_pa,
+                ex.estimate_amplitude_pa or ex.amplitude_pa,
+                ex.omega_rad_s,
+                tau - self._ramp_dur,
+                self._switch_te,
+            )
         if self.phase is _RESTORE:
             return half_cosine(
                 self._restore_from, self.p_t0, self._restore_dur, tau - self._restore_tau0
@@ -766,6 +778,23 @@ class StandstillCheck:
                 # may stretch a period in plant time)
                 done_settle = self._period_index >= self._batch_from + cfg.settle_periods
             timed_out = excite_t >= cfg.max_excite_s
+            if (
+                done_settle
+                and not timed_out
+                and ex.two_level
+                and self._switch_te is None
+                and cfg.stop_on_convergence
+                and isinstance(est, PycnometerEstimator)
+            ):
+                # the leak stage is done: the validity gate on it (a check the model does
+                # not explain ends here, as a one-level check would), its leak, then the
+                # estimate stage at the larger amplitude, blended in over this period; its
+                # batch starts at the next
+                if not self._end_leak_stage(est):
+                    return
+                self._switch_te = self._period_index * period
+                self._batch_from = self._period_index + 1
+                done_settle = False
             if self._exit_at_tau is None and (
                 (cfg.stop_on_convergence and done_settle) or timed_out
             ):
@@ -829,6 +858,24 @@ class StandstillCheck:
         spread = (max(vals) - min(vals)) / 2.0 if len(vals) > 1 else 0.0
         self.u95 = math.hypot(spread, self.config.systematic_uncertainty_m)
 
+    def _end_leak_stage(self, est: PycnometerEstimator) -> bool:
+        """A two-level check's leak stage is done: its budget, validity gate and leak check,
+        as a one-level check's end (False: the model does not explain it, the check ends)."""
+        b = est.budget()
+        if b is not None:
+            self.budget = b.to_dict()
+        v = est.validity(self.config.validity)
+        if v is not None:
+            self.validity = v.to_dict()
+        self._stage_leak = est.leak()
+        if self.config.leak_check and self._stage_leak is not None:
+            self.leak = _leak_fields(self._stage_leak, self.config.leak_limit_l_min)
+        if v is not None and not v.valid and self.config.guards.enforce:
+            self.reason_code = "model_invalid"
+            self.abort(f"model invalid: {v.reason}; {_NO_RESTORE_INVALID}", restore=False)
+            return False
+        return True
+
     def _finish_pycnometer(self, est: PycnometerEstimator) -> None:
         """The final estimate with its budget, the validity gate and the leak check."""
         b = est.budget()
@@ -839,7 +886,7 @@ class StandstillCheck:
         if v is not None:
             self.validity = v.to_dict()
         if self.config.leak_check:
-            lk = est.leak()
+            lk = self._stage_leak if self._switch_te is not None else est.leak()
             if lk is not None:
                 self.leak = _leak_fields(lk, self.config.leak_limit_l_min)
         if v is not None and not v.valid and self.config.guards.enforce:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["ramp_duration", "half_cosine", "sine"]
+__all__ = ["ramp_duration", "half_cosine", "sine", "two_level_sine"]
 
 
 def ramp_duration(p0: float, p1: float, peak_rate: float) -> float:
@@ -35,3 +35,20 @@ def half_cosine(p0: float, p1: float, dur: float, tau: float) -> tuple[float, fl
 def sine(a0: float, amplitude: float, omega: float, te: float) -> tuple[float, float]:
     """Eq. 57: ``p_T^d = A0 + A sin(ωt)`` and its slope."""
     return a0 + amplitude * math.sin(omega * te), amplitude * omega * math.cos(omega * te)
+
+
+def two_level_sine(
+    a0: float, a_first: float, a_second: float, omega: float, te: float, t_switch: float | None
+) -> tuple[float, float]:
+    """Eq. 57 at two amplitudes: ``a_first`` until ``t_switch``, then a half-cosine blend to
+    ``a_second`` over one period, ``a_second`` after (``t_switch`` None: ``a_first``
+    throughout). The blend keeps p_T^d and its slope continuous."""
+    period = 2.0 * math.pi / omega
+    if t_switch is None or te <= t_switch:
+        return sine(a0, a_first, omega, te)
+    x = min((te - t_switch) / period, 1.0)
+    da = a_second - a_first
+    amp = a_first + da * 0.5 * (1.0 - math.cos(math.pi * x))
+    damp = da * 0.5 * math.pi / period * math.sin(math.pi * x) if x < 1.0 else 0.0
+    sw, cw = math.sin(omega * te), math.cos(omega * te)
+    return a0 + amp * sw, amp * omega * cw + damp * sw
