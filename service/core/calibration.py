@@ -490,7 +490,7 @@ def calibrate_full(
         )
     y = enc + v["o"]
     rms = float(np.sqrt(np.mean(((lr - model(v)) / _dlogrho_dy(y, cylinder)) ** 2)))
-    base = _leak_baseline(points, cylinder, (priors.qc_p, priors.qc_n))
+    base = _leak_baseline(points, cylinder)
     return Calibration(
         ratio_error=v["r"],
         dead_volume_error_m3=0.5 * (v["dp"] + v["dn"]),
@@ -548,7 +548,9 @@ def _leak_baseline(
     :data:`NEAR_NEUTRAL_PHI` with the valves' ``qc``) is left out: the tables' error on the
     mean flow changes fastest there (a point within a tenth of the half-stroke of an end
     has it), and one such value pulls the line and doubles the residual spread that every
-    check's leak interval carries."""
+    check's leak interval carries. (The service's fit passes no ``qc`` while its check has one
+    level and its plan's outer points stay a quarter stroke from the ends: there it was not
+    measured.)"""
     rows: list[tuple[int, float, float]] = []
     s = cylinder.piston_area_m2
     for p in points:

@@ -16,9 +16,9 @@ cannot (the valve ratio and the dead volumes from the position, eq. 6 of
 :mod:`~service.core.estimator`):
 
 * absolute sensor (trusted at commissioning: the fit's offset prior is 0): one check in each
-  of four bands of the stroke, the outer two within a tenth of the half-stroke of the end
-  stops (where the small chamber's valve works nearest neutral and the valves' error on
-  ŷ changes fastest), the inner two at 30–60 % of each half;
+  of four bands of the stroke, the outer two within a quarter stroke of the end stops (with
+  the two-level check, ``docs/estimator.md``, within a tenth of the half-stroke measured
+  better; at one level worse);
 * incremental encoder: the two end stops (they give the encoder offset and the dead-volume
   split, which no check inside the stroke can tell apart) and one check in each half.
 
@@ -140,10 +140,10 @@ def targets(sensor_kind: str) -> tuple[Target, ...]:
             Target("end stop +", 1.0, 1.0, 1, "move the piston to its + end stop (y > 0)"),
         )
     return (
-        Target("− end", -1.0, -0.9, 0, "move the piston to 90–100 % of the − half-stroke"),
-        Target("− middle", -0.6, -0.3, 0, "move the piston to 30–60 % of the − half-stroke"),
-        Target("+ middle", 0.3, 0.6, 0, "move the piston to 30–60 % of the + half-stroke"),
-        Target("+ end", 0.9, 1.0, 0, "move the piston to 90–100 % of the + half-stroke"),
+        Target("− end", -1.0, -0.75, 0, "move the piston within a quarter stroke of the − end"),
+        Target("− middle", -0.55, -0.15, 0, "move the piston to 15–55 % of the − half-stroke"),
+        Target("+ middle", 0.15, 0.55, 0, "move the piston to 15–55 % of the + half-stroke"),
+        Target("+ end", 0.75, 1.0, 0, "move the piston within a quarter stroke of the + end"),
     )
 
 

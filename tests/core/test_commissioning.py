@@ -96,7 +96,7 @@ def incremental() -> Commissioned:
 def test_targets_of_each_sensor_kind() -> None:
     abs_t = targets("absolute")
     assert [(t.lo, t.hi, t.end_stop) for t in abs_t] == [
-        (-1.0, -0.9, 0), (-0.6, -0.3, 0), (0.3, 0.6, 0), (0.9, 1.0, 0)
+        (-1.0, -0.75, 0), (-0.55, -0.15, 0), (0.15, 0.55, 0), (0.75, 1.0, 0)
     ]  # fmt: skip
     inc_t = targets("incremental")
     assert [(t.lo, t.hi, t.end_stop) for t in inc_t] == [
@@ -116,22 +116,22 @@ def test_plan_progress_and_next_step_of_an_absolute_sensor(absolute: Commissione
     pl = plan(params, [])
     assert pl.sensor_kind == "absolute" and pl.points == 0 and not pl.complete
     assert pl.next_instruction == (
-        "move the piston to 90–100 % of the − half-stroke, then run a self-check there"
+        "move the piston within a quarter stroke of the − end, then run a self-check there"
     )
-    # −23.75 mm is −0.95 h: the − end; 0 is no target; +10 mm (0.4 h) is + middle
-    pts = [("a", _pt(-0.95 * h)), ("b", _pt(0.0)), ("c", _pt(0.4 * h))]
+    # −20 mm is −0.8 h: the − end; 0 is no target; +5 mm (0.2 h) is + middle
+    pts = [("a", _pt(-0.8 * h)), ("b", _pt(0.0)), ("c", _pt(0.2 * h))]
     pl = plan(params, pts)
     done = {s.target.name: (s.check_id, s.position_m) for s in pl.steps if s.check_id}
-    assert done == {"− end": ("a", pytest.approx(-0.02375)), "+ middle": ("c", pytest.approx(0.01))}
+    assert done == {"− end": ("a", pytest.approx(-0.02)), "+ middle": ("c", pytest.approx(0.005))}
     assert pl.points == 3 and not pl.complete
-    assert pl.next_instruction.startswith("move the piston to 30–60 % of the − half-stroke")
+    assert pl.next_instruction.startswith("move the piston to 15–55 % of the − half-stroke")
     # the newest point of a target counts
-    pts += [("d", _pt(-0.45 * h)), ("e", _pt(0.95 * h)), ("f", _pt(-0.92 * h))]
+    pts += [("d", _pt(-0.3 * h)), ("e", _pt(0.9 * h)), ("f", _pt(-0.9 * h))]
     pl = plan(params, pts)
     assert [s.check_id for s in pl.steps] == ["f", "d", "c", "e"]
     assert pl.complete and pl.next_instruction == "all points collected: the calibration is fitted"
     d = pl.to_dict()
-    assert d["complete"] and d["points"] == 6 and d["steps"][0]["range"] == [-1.0, -0.9]
+    assert d["complete"] and d["points"] == 6 and d["steps"][0]["range"] == [-1.0, -0.75]
     assert [s["done"] for s in d["steps"]] == [True] * 4
 
 
@@ -226,8 +226,8 @@ def test_point_from_result_refuses_what_cannot_serve(over: dict[str, Any]) -> No
 
 
 def test_point_from_a_simulated_check(absolute: Commissioned) -> None:
-    _, p = absolute.points[1]  # − middle: −11.25 mm (the band's middle, −0.45 h)
-    assert p.encoder_m == pytest.approx(-0.01125)
+    _, p = absolute.points[1]  # − middle: −8.75 mm
+    assert p.encoder_m == pytest.approx(-0.00875)
     assert p.volume_ratio is not None and 0.3 < p.volume_ratio < 0.7
     assert p.sigma_m is not None and 1e-5 < p.sigma_m < 2e-4
     assert p.q_p_kg_s is not None and p.q_n_kg_s is not None and p.q_n_kg_s > p.q_p_kg_s
@@ -332,9 +332,7 @@ def test_a_changed_valve_disagrees_and_a_refit_says_it_drifted(absolute: Commiss
         assert p is not None
         new_pts.append(p)
     zs = [disagreement(c.cal, c.params, p) for p in new_pts]
-    # the inner points by far; the outer ones, within a tenth of the half-stroke of the
-    # ends where ŷ is least sensitive to the ratio (measured 2.8-2.9 σ), still beyond 2.5 σ
-    assert min(zs[1], zs[2]) > 10.0 and min(zs) > 2.5, zs
+    assert min(zs) > 3.0, zs
     refit = fit(c.params, new_pts)
     true_new = (1 + GAIN_P - 0.08) / (1 + GAIN_N) - 1.0  # ≈ −0.021
     assert abs(refit.ratio_error - true_new) < 2.0 * refit.sigma_ratio
