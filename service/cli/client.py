@@ -452,6 +452,22 @@ def _wait_check(api: Api, c: httpx.Client, cid: str, timeout_s: float = 120.0) -
     raise ClientError(f"{cid} had not ended after {timeout_s:.0f} s", EXIT_TIMEOUT)
 
 
+def _settled(
+    api: Api, c: httpx.Client, base: str, cid: str, timeout_s: float = 30.0
+) -> dict[str, Any]:
+    """The commissioning status once the service has taken ``cid``'s result: its point is
+    in the plan and the fit it may complete is decided (the self-calibration works on a
+    thread of its own, after the result is visible)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st: dict[str, Any] = api.request(c, "GET", base)
+        if (cid not in st.get("pending_checks", ()) and not st.get("deciding")) or (
+            time.monotonic() > deadline
+        ):
+            return st
+        time.sleep(0.1)
+
+
 def cmd_commission(args: argparse.Namespace, api: Api) -> int:
     """Guide a person through an actuator's commissioning (module docstring, REST
     ``/api/v1/actuators/{aid}/commissioning``)."""
@@ -470,7 +486,7 @@ def cmd_commission(args: argparse.Namespace, api: Api) -> int:
             st = api.request(c, "POST", f"{base}/points", json={"at": args.at})
             res = _wait_check(api, c, st["check_id"])
             console.print(f"{st['check_id']}: {summary(res)}")
-            st = api.request(c, "GET", base)
+            st = _settled(api, c, base, st["check_id"])
             print(json.dumps(st, indent=2)) if args.json else _show_plan(console, st)
             return EXIT_OK if res.get("outcome") == "ok" else EXIT_ABORTED
         if args.restart or not st.get("session"):
@@ -492,7 +508,7 @@ def cmd_commission(args: argparse.Namespace, api: Api) -> int:
             console.print(f"{st['check_id']} running …")
             res = _wait_check(api, c, st["check_id"])
             console.print(f"{st['check_id']}: {summary(res)}")
-            st = api.request(c, "GET", base)
+            st = _settled(api, c, base, st["check_id"])
         _show_plan(console, st)
         return EXIT_OK if st.get("calibration") else EXIT_ABORTED
 

@@ -95,6 +95,9 @@ class _Actuator:
     note: str = ""
     starting: int = 0
     """Commissioning points whose check is being started (their ``declared`` not set yet)."""
+    deciding: int = 0
+    """Results taken whose point and fit are not decided yet (``status`` says
+    ``deciding``: a plan that reads complete may still get its calibration)."""
 
 
 class SelfCalibration:
@@ -206,6 +209,18 @@ class SelfCalibration:
                 return
             st.points.append((r.check_id, p))
             del st.points[:-MAX_POINTS]
+            st.deciding += 1  # in the same hold of the lock as the check's pending entry
+        try:
+            self._decide(aid, st, p, r.check_id)
+        finally:
+            with self._lock:
+                st.deciding -= 1
+
+    def _decide(self, aid: str, st: _Actuator, p: CalibrationPoint, check_id: str) -> None:
+        """A new point: fit (commissioning, or the first self-calibration), or judge the
+        calibration in force by it."""
+        svc = self._svc
+        assert svc is not None
         params = svc.actuator_params(aid)
         if params is None:
             return
@@ -224,7 +239,7 @@ class SelfCalibration:
             return
         st.disagree += 1
         log.info("check %s of %s disagrees with calibration v%d by %.1f σ (%d in a row)",
-                 r.check_id, aid, version, z, st.disagree)  # fmt: skip
+                 check_id, aid, version, z, st.disagree)  # fmt: skip
         if st.disagree >= REFIT_AFTER:
             self._refit(aid, st, params, cal)
 
@@ -430,6 +445,7 @@ class SelfCalibration:
                 "aid": aid,
                 "session": st.session,
                 "pending_checks": sorted(st.declared),
+                "deciding": st.deciding > 0,
                 "note": st.note,
                 "drift": st.drift,
                 "last_disagreement_sigma": st.last_z,

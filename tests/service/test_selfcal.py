@@ -349,3 +349,41 @@ def test_commissioning_refusals(fake: FakePort) -> None:
     fake.finish(cid, "ok", **plan_check("absolute", 0))
     # the default action is the status
     assert fake.call("commissioning", {"aid": ABS})["aid"] == ABS
+
+
+def test_the_status_says_while_a_fit_is_being_decided(fake: FakePort) -> None:
+    """The self-calibration takes results on its own thread: between a point joining a
+    complete plan and its fit, the status reads complete without a calibration. It says
+    ``deciding`` then (the CLI's guided plan waits for it: without that, a fresh-clone run
+    of ``test_the_guided_plan_ends_with_a_calibration`` exited "aborted" once)."""
+    assert fake.selfcal is not None
+    hist = fake.selfcal._history  # noqa: SLF001 - the History extension it fits through
+    assert hist is not None
+    gate, entered = threading.Event(), threading.Event()
+    fit = hist.fit_calibration
+
+    def slow_fit(*a: Any, **k: Any) -> Any:
+        entered.set()
+        assert gate.wait(10.0)
+        return fit(*a, **k)
+
+    hist.fit_calibration = slow_fit  # type: ignore[method-assign]
+    status(fake, ENC, action="start")
+    at = ("end_stop_minus", "inside", "inside", "end_stop_plus")
+    for k in range(3):
+        cid = status(fake, ENC, action="point", at=at[k])["check_id"]
+        fake.finish(cid, "ok", **plan_check("incremental", k))
+    cid = status(fake, ENC, action="point", at=at[3])["check_id"]
+    # the fake's finish waits for the self-calibration: end the last check beside the test
+    last = threading.Thread(target=fake.finish, args=(cid, "ok"),
+                            kwargs=plan_check("incremental", 3))  # fmt: skip
+    last.start()
+    assert entered.wait(10.0)
+    st = status(fake, ENC)
+    assert st["plan"]["complete"] and st["calibration"] is None
+    assert st["deciding"] is True and st["pending_checks"] == []
+    gate.set()
+    last.join(10.0)
+    assert fake.selfcal.flush()
+    st = status(fake, ENC)
+    assert st["deciding"] is False and st["calibration"]["version"] == 1
