@@ -519,11 +519,10 @@ class PycnometerEstimator:
         self._phi = 1.0
         self._c_hat = self._c_nom
         self._q_hist.clear()
-        self._periods: list[float] = []
         self._periods_raw: list[float] = []
-        """The same periods' estimates before the projection onto the stroke (a check at an
-        end stop may read beyond it: its raw volume ratio keeps that for a calibration)."""
-        self._unclipped = math.nan
+        """Each period's estimate before its projection onto the stroke (:meth:`_clip`): a
+        check at an end stop may read beyond it, and its raw volume ratio keeps that for a
+        calibration (:attr:`_periods` are the projected ones)."""
         self._records: list[_Record] = []
         self._all_records: list[_Record] = []
         self._pa = [0.0, 0.0, 0.0]
@@ -657,9 +656,9 @@ class PycnometerEstimator:
                 n_upd = self._n_upd + 1
                 self._n_upd = n_upd
                 if lock_y is None or not n_upd % self._lockin_every:
-                    y = self._demodulate(*self._amplitudes())
-                    if y is not None:
-                        self._lock_y = lock_y = y
+                    raw = self._demodulate(*self._amplitudes())
+                    if raw is not None:
+                        self._lock_y = lock_y = self._clip(raw)
                         self._estimating = True
                 if lock_y is not None:
                     self._y = lock_y
@@ -869,7 +868,8 @@ class PycnometerEstimator:
         y_at: float | None = None,
         p_last: tuple[float, float] | None = None,
     ) -> float | None:
-        """ŷ from the complex amplitudes (eq. 3) of M_P, M_N, Δp_P, Δp_N: the 3-unknown least
+        """ŷ, not yet projected onto the stroke (:meth:`_clip`), from the complex amplitudes
+        (eq. 3) of M_P, M_N, Δp_P, Δp_N: the 3-unknown least
         squares of eq. (4), ``x = (Re c/c_nom, Im c/c_nom, V_P/V_Σ)``. Its fit (the spare
         residual relative to the right-hand side, and ĉ) is kept in ``_fit``.
 
@@ -900,8 +900,7 @@ class PycnometerEstimator:
             x = _lstsq3(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
             if x is None:
                 return None
-            self._unclipped = (x[2] * vs - self._vp0) / self._s
-            return self._clip(self._unclipped)
+            return (x[2] * vs - self._vp0) / self._s
         x = _lstsq3(p1, p2, p3, q1, q2, q3, r1, r2, r3, s1, s2, s3)
         if x is None:
             return None
@@ -914,8 +913,7 @@ class PycnometerEstimator:
         rhs = math.hypot(r3, s3)
         resid = math.sqrt(e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4) / rhs if rhs > 0 else math.inf
         self._fit = (resid, complex(x1, x2))
-        self._unclipped = (x3 * vs - self._vp0) / self._s
-        return self._clip(self._unclipped)
+        return (x3 * vs - self._vp0) / self._s
 
     def _thermal(self, v: float, p: float, htc_scale: float = 1.0) -> complex:
         """θ of eq. (5) for a chamber of volume v at pressure p."""
@@ -930,18 +928,15 @@ class PycnometerEstimator:
         """Close a batch (one excitation period): store its own estimate."""
         if self._lockin_on and self._hist:
             z = self._amplitudes()
-            y = self._demodulate(*z)
-            if y is not None:
-                self._periods.append(y)
-                self._periods_raw.append(self._unclipped)
+            raw = self._demodulate(*z)
+            if raw is not None:
+                self._periods_raw.append(raw)
                 if self._detrend:
-                    self._keep_record(y, z)
+                    self._keep_record(self._clip(raw), z)
             return
         x = _solve2(self._pa, self._pb)
         if x is not None:
-            raw = (x[1] * self._vsum - self._vp0) / self.model.s
-            self._periods.append(self._clip(raw))
-            self._periods_raw.append(raw)
+            self._periods_raw.append((x[1] * self._vsum - self._vp0) / self.model.s)
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
 
@@ -972,8 +967,12 @@ class PycnometerEstimator:
         self._records.append(rec)
         self._all_records.append(rec)
 
+    @property
+    def _periods(self) -> list[float]:
+        """The periods' estimates projected onto the stroke."""
+        return [self._clip(v) for v in self._periods_raw]
+
     def discard_periods(self) -> None:
-        self._periods.clear()
         self._periods_raw.clear()
         self._records.clear()
         self._pa = [0.0, 0.0, 0.0]
@@ -1034,8 +1033,7 @@ class PycnometerEstimator:
         mean_fit = mean  # the batch's own estimate (the thermal variants compare with it)
         g_fit = g
         # the tables' own ratio, from the estimate before its projection onto the stroke
-        raw = self._periods_raw
-        mean_raw = sum(raw) / len(raw) if len(raw) == n else mean
+        mean_raw = sum(self._periods_raw) / n
         vp_raw = self._vp0 + s * mean_raw
         vn_raw = self._vsum - vp_raw
         if vp_raw <= 0.0 or vn_raw <= 0.0:
@@ -1119,7 +1117,7 @@ class PycnometerEstimator:
             for r in recs:
                 y = self._demodulate(*r.z, htc_scale=scale, y_at=r.y, p_last=r.p_last)
                 if y is not None:
-                    ys.append(y)
+                    ys.append(self._clip(y))
             if ys:
                 dev = max(dev, abs(sum(ys) / len(ys) - mean))
         return dev

@@ -19,11 +19,12 @@ from service.core.check import CheckReport
 from service.core.params import actuator_from_description
 from service.core.presets import preset
 from service.core.types import PositionSample, PressureSample, ValveCommand, WindowState
-from service.engine.driver import CheckDriver, CheckJob, DriverEvent, SlotFinished
+from service.engine.driver import CheckJob
 from service.link import ActuatorLink, Event, LinkPoller, PollingLink, SideEvent
 from service.protocol.keys import DiagKeys, PlantKeys, validate_prefix, validate_selector
 from service.protocol.zenoh_config import ZenohOptions, build_config, options_from_args
 from service.runner import RunSettings, run_check
+from tests.support.drive import drive
 
 
 def test_keys_follow_the_protocol_and_the_prefixes() -> None:
@@ -189,16 +190,7 @@ def test_driver_processes_every_sample_of_a_burst_but_commands_only_the_newest()
     assert isinstance(poller, PollingLink)
     params = actuator_from_description(link.describe())
     job = CheckJob("burst", params.aid, "homing", params, preset("project", "eq58"))
-    done: list[SlotFinished] = []
-
-    def emit(ev: DriverEvent) -> None:
-        if isinstance(ev, SlotFinished):
-            done.append(ev)
-
-    driver = CheckDriver(poller, job, emit, poller.clock)
-    while not driver.ended:
-        driver.step()
-    (fin,) = done
+    fin = drive(poller, job)
     rep: CheckReport = fin.report
     assert rep.outcome.value == "ok", rep.reason
     assert rep.y_hat_m is not None and abs(rep.y_hat_m - link.true_y) <= 0.3e-3

@@ -23,8 +23,9 @@ from bench.accuracy import _draw, _link
 from service.core.params import actuator_from_description
 from service.core.presets import project_config
 from service.core.types import Outcome
-from service.engine.driver import CheckDriver, CheckJob, DriverEvent, SlotFinished
+from service.engine.driver import CheckJob, SlotFinished
 from tests.service.test_riding_stalls import LagPoller
+from tests.support.drive import drive
 
 pytestmark = pytest.mark.slow
 
@@ -35,20 +36,11 @@ def _moved(mp: object, yf: float, lag: float) -> tuple[float, SlotFinished]:
     link = _link(mp, yf * h, 7)
     y0 = link.true_y
     job = CheckJob("lag", params.aid, "self_check", params, project_config())
-    poller = LagPoller(link, 0.0, lag)
-    done: list[SlotFinished] = []
-
-    def emit(ev: DriverEvent) -> None:
-        if isinstance(ev, SlotFinished):
-            done.append(ev)
-
-    driver = CheckDriver(poller, job, emit, poller.clock)
-    while not driver.ended:
-        driver.step()
+    fin = drive(LagPoller(link, 0.0, lag), job)
     t_end = link.t
     while link.t < t_end + 1.0:  # the plant's controller takes the valves back
         link.next_event(0.1)
-    return abs(link.true_y - y0), done[0]
+    return abs(link.true_y - y0), fin
 
 
 @pytest.mark.xfail(strict=True, reason="issue 8: a loop behind from its start reads on time")

@@ -19,8 +19,9 @@ from plant_adapter.sim.inprocess import SimLink
 from service.core.params import actuator_from_description
 from service.core.presets import project_config
 from service.core.types import Outcome, PressureSample
-from service.engine.driver import CheckDriver, CheckJob, DriverEvent, SlotFinished
+from service.engine.driver import CheckDriver, CheckJob, SlotFinished
 from service.link import LinkPoller, SideEvent
+from tests.support.drive import drive
 
 pytestmark = pytest.mark.slow
 
@@ -52,16 +53,7 @@ def _run(y0: float, stalled: Callable[[float], bool]) -> tuple[SimLink, SlotFini
     params = actuator_from_description(link.describe())
     job = CheckJob("st", params.aid, "homing", params, project_config())
     poller = StallPoller(link, stalled)
-    done: list[SlotFinished] = []
-
-    def emit(ev: DriverEvent) -> None:
-        if isinstance(ev, SlotFinished):
-            done.append(ev)
-
-    driver = CheckDriver(poller, job, emit, poller.clock)
-    while not driver.ended:
-        driver.step()
-    return link, done[0], poller
+    return link, drive(poller, job), poller
 
 
 @pytest.mark.parametrize("stall_ms", [10, 40, 120])

@@ -55,7 +55,7 @@ from .guards import (
     limit_pressurisation,
 )
 from .report import PHASE_CODES, TRACE_FIELDS, CheckReport
-from .trajectory import half_cosine, ramp_duration, two_level_sine
+from .trajectory import half_cosine, ramp_duration, sine, two_level_sine
 
 __all__ = ["StandstillCheck"]
 
@@ -325,9 +325,9 @@ class StandstillCheck:
 
     def _abort_unless_in_doubt(self, reason: str) -> None:
         """Abort (on motion) with the controlled restore, unless the pressures no longer
-        follow the commanded flows (the consistency guard's last |φ| above ``doubt_ratio`` of its
-        allowance): a reading may be drifting, and a restore driven by it would push the
-        true force further out; then release at once."""
+        follow the commanded flows (the consistency guard's last |φ| above ``doubt_ratio``
+        of its allowance): a reading may be drifting, and a restore driven by it would push
+        the true force further out; then release at once."""
         fc = self.consistency
         lim = self.config.guards.doubt_ratio
         if fc is not None and fc.allowed > 0.0 and abs(fc.phi) > lim * fc.allowed:
@@ -563,8 +563,9 @@ class StandstillCheck:
                 # a sensor in doubt (or a leak it may be), or pressures the model does not
                 # explain: never drive on with them (no restore either)
                 if code == "model_invalid":
-                    why = f"{why}; {_NO_RESTORE_INVALID}"
-                self.abort(why, restore=False)
+                    self._abort_invalid(why)
+                else:
+                    self.abort(why, restore=False)
                 if self.finished:
                     return None
         if self.phase in (_PRESSURISE, _EXCITE):
@@ -692,6 +693,8 @@ class StandstillCheck:
         if self.phase is _PRESSURISE:
             return half_cosine(self.p_t0, ex.a0_pa, self._ramp_dur, tau)
         if self.phase is _EXCITE:
+            if self._switch_te is None:  # one level, or still the leak stage
+                return sine(ex.a0_pa, ex.amplitude_pa, ex.omega_rad_s, tau - self._ramp_dur)
             return two_level_sine(
                 ex.a0_pa,
                 ex.amplitude_pa,
@@ -864,17 +867,26 @@ class StandstillCheck:
         b = est.budget()
         if b is not None:
             self.budget = b.to_dict()
+        self._stage_leak = est.leak()
+        return self._gate(est, self._stage_leak if self.config.leak_check else None)
+
+    def _gate(self, est: PycnometerEstimator, leak: LeakEstimate | None) -> bool:
+        """The validity gate and the leak check of what ``est`` has seen (False: the model
+        does not explain it, and the check ends ``model_invalid``)."""
         v = est.validity(self.config.validity)
         if v is not None:
             self.validity = v.to_dict()
-        self._stage_leak = est.leak()
-        if self.config.leak_check and self._stage_leak is not None:
-            self.leak = _leak_fields(self._stage_leak, self.config.leak_limit_l_min)
+        if leak is not None:
+            self.leak = _leak_fields(leak, self.config.leak_limit_l_min)
         if v is not None and not v.valid and self.config.guards.enforce:
-            self.reason_code = "model_invalid"
-            self.abort(f"model invalid: {v.reason}; {_NO_RESTORE_INVALID}", restore=False)
+            self._abort_invalid(f"model invalid: {v.reason}")
             return False
         return True
+
+    def _abort_invalid(self, why: str) -> None:
+        """End ``model_invalid``, released at once (:data:`_NO_RESTORE_INVALID`)."""
+        self.reason_code = "model_invalid"
+        self.abort(f"{why}; {_NO_RESTORE_INVALID}", restore=False)
 
     def _finish_pycnometer(self, est: PycnometerEstimator) -> None:
         """The final estimate with its budget, the validity gate and the leak check."""
@@ -882,16 +894,10 @@ class StandstillCheck:
         if b is None:
             return
         self.budget = b.to_dict()
-        v = est.validity(self.config.validity)
-        if v is not None:
-            self.validity = v.to_dict()
+        lk = None
         if self.config.leak_check:
             lk = self._stage_leak if self._switch_te is not None else est.leak()
-            if lk is not None:
-                self.leak = _leak_fields(lk, self.config.leak_limit_l_min)
-        if v is not None and not v.valid and self.config.guards.enforce:
-            self.reason_code = "model_invalid"
-            self.abort(f"model invalid: {v.reason}; {_NO_RESTORE_INVALID}", restore=False)
+        if not self._gate(est, lk):
             return
         self.y_final, self.u95 = b.y_hat_m, b.u95_m
 
