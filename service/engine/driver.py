@@ -96,6 +96,10 @@ class DriverSettings:
     held_window: int = 1000
     """Judged once this many samples are in (judging from 200 stopped checks behind from
     their start sooner, but read a plant clock behind the wall as holds: docs/performance.md)."""
+    handback_silence_s: float = 0.5
+    """PROTOCOL.md: with no command for this long the adapter hands the valves back. A
+    driver not stepped this long (a stopped or starved process) aborts stale before it
+    judges the samples that piled up (the adapter drove them, not the check)."""
     frozen_s: float = 0.02
     """Abort (sensor) when one chamber's reading stays bit-for-bit the same this long while
     the check drives the chambers (at least 3 samples)."""
@@ -261,6 +265,21 @@ class CheckDriver:
         pressure, side = self.link.drain()
         if now is None:
             now = self._clock()
+        stalled = now - self._last_poll
+        if (
+            self.state == _RUNNING
+            and not check.finished
+            and stalled >= self._settings.handback_silence_s
+        ):
+            # the driver itself was not stepped (the process stopped or starved): its commands
+            # stopped as long, and the adapter has taken the valves back; the samples that
+            # piled up are no longer the check's to judge
+            check.abort(
+                f"stale: the service was not stepped for {stalled:.2f} s (its commands "
+                "stopped; the adapter takes the valves back after "
+                f"{self._settings.handback_silence_s:.1f} s)",
+                restore=False,
+            )
         n = 0
         if pressure:
             n = self._process(pressure, side, now)
