@@ -267,7 +267,11 @@ class RealTimeLoop:
             hook = self.step_hook
             for s in list(slots.values()):
                 try:
-                    n += s.step(now)
+                    # each driver reads the clock after its own drain: a `now` read before
+                    # an earlier slot's step would make samples that arrived meanwhile look
+                    # early and set the lateness floor too low (every later command then
+                    # reads as too late: an overload abort with the loop on time)
+                    n += s.step()
                     if hook is not None:
                         hook(s)
                 except Exception as exc:  # noqa: BLE001 - one check's bug never stops the loop

@@ -19,6 +19,7 @@ from __future__ import annotations
 import itertools
 import json
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -52,11 +53,15 @@ class Gate:
         self._passes: int | None = None  # None: open
         self._waiting = False
         self.fail_for: str | None = None  # a check id whose next step raises (a bug)
+        self.only: str | None = None  # hold after this check's steps alone (None: any)
 
     def hook(self, driver: object) -> None:
-        if self.fail_for is not None and getattr(driver, "check_id", None) == self.fail_for:
+        cid = getattr(driver, "check_id", None)
+        if self.fail_for is not None and cid == self.fail_for:
             self.fail_for = None
             raise RuntimeError("injected bug in a check's step")
+        if self.only is not None and cid != self.only:
+            return
         with self._cond:
             while self._passes == 0:
                 self._waiting = True
@@ -114,6 +119,7 @@ def rig() -> Iterator[Rig]:
     settings = Settings(
         instance="rt-channels",
         check={"window_timeout_s": 20.0, "silence_timeout_s": 20.0},
+        engine={"ramp_s": 0.0},  # two checks at once take the loop without waiting
     )
     with (
         StandstillService(settings, peer_config(listen=[port]), step_hook=gate.hook) as svc,
@@ -424,5 +430,50 @@ def test_a_bug_in_one_checks_step_ends_that_check_and_the_loop_runs_on(
         assert cmd is not None and cmd["seq"] == 3
         assert other.end(cid2, T0 + 3.5 * DT).result.reason == "window revoked by the plant"
     finally:
+        rig.gate.open()
+        other.close()
+
+
+def test_a_check_stepped_after_a_slow_neighbour_reads_its_own_clock(
+    rig: Rig, plant: FakePlant
+) -> None:
+    """Two checks in one loop iteration: the second one's samples may arrive while the
+    first one steps (a stall there). Its lateness is read against the clock at its own
+    drain, never a time read before it: an early-looking sample would set the floor too
+    low, and every later command would read as too late (an overload abort with the loop
+    on time: the demo's cyl-drifted, 219 commands too late, 1 sent)."""
+    stall_s = 0.3
+    cid_a = plant.start()  # held after the first check's step
+    _grant(plant)  # a runs too, on no samples: its step is the stall's place
+    other = FakePlant(rig, f"fake-{next(_aids)}")
+    try:
+        rig.gate.only = cid_a  # the second check steps freely, after the first
+        assert rig.svc.wait_actuator(other.aid, 20.0)
+        cid_b = rig.svc.start_check(other.aid, "homing")
+        deadline = time.monotonic() + 20.0
+        while not other.requested.is_set():  # one loop iteration per step, until b runs
+            assert time.monotonic() < deadline, "the second check never entered the loop"
+            assert rig.gate.step()
+        for pub in other.pubs.values():
+            _wait_matching(pub)
+        # held after a, in an iteration whose clock was read before this stall
+        time.sleep(stall_s)  # the stall is the point: a slow neighbour's step
+        _grant(other)
+        for k in range(1, 4):
+            other.pressure(k)
+        other.batch()  # b drains them in that same iteration, after a
+        # from here the plant's clock goes on with the wall's: samples on time
+        for k in range(4, 7):
+            other.pressure(k)
+        other.batch()
+        rig.gate.only = None
+        r = other.end(cid_b, T0 + 6.5 * DT).result
+        c = r.counters
+        assert r.reason == "window revoked by the plant" and c["link_pressure"] == 6, c
+        # on time: far below the stall (a clock read before it gave the stall as lateness)
+        assert c["link_lateness_max_us"] < 0.5 * stall_s * 1e6, c
+        assert plant.end(cid_a, T0 + DT).result.reason == "window revoked by the plant"
+    finally:
+        rig.gate.only = None
         rig.gate.open()
         other.close()
