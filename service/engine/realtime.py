@@ -191,8 +191,27 @@ class RealTimeLoop:
             self._thread = None
 
     def submit(self, job: CheckJob) -> None:
-        """Start ``job`` at the loop's next iteration (thread-safe)."""
-        self._inbox.append(("start", job))
+        """Start ``job`` at the loop's next iteration (thread-safe).
+
+        Its channels are declared, its window asked for and its check built here, on the
+        caller's thread: 3-18 ms on this host, which in the loop held every running
+        check's next command (bench.fleet: the late ticks at each admission)."""
+        st = self.settings
+        try:
+            link = ZenohChannels(
+                self.session, self.keys, job.aid, st.express_valves, st.channel_capacity
+            )
+            drv = DriverSettings(st.live_rate_hz, max_hold_s=st.max_hold_s)
+            slot = CheckDriver(link, job, self._emit, self._clock, drv)
+        except Exception as exc:  # noqa: BLE001 - a failed declaration ends that check only
+            log.exception("check %s could not start", job.check_id)
+            report = CheckReport.aborted(
+                job.check_id, job.aid, job.kind, job.params.position_sensor.kind,
+                f"cannot run: {type(exc).__name__}: {exc}",
+            )
+            self._emit(SlotFinished(job.check_id, job.aid, report, {}, {}))
+            return
+        self._inbox.append(("start", slot))
         self._wake.set()
 
     def submit_cancel(self, check_id: str, reason: str, restore: bool = True) -> None:
@@ -211,24 +230,9 @@ class RealTimeLoop:
     # --------------------------------------------------------------- loop
     def _handle(self, kind: str, arg: Any, now: float) -> None:
         if kind == "start":
-            job: CheckJob = arg
-            st = self.settings
-            try:
-                link = ZenohChannels(
-                    self.session, self.keys, job.aid, st.express_valves, st.channel_capacity
-                )
-                drv = DriverSettings(st.live_rate_hz, max_hold_s=st.max_hold_s)
-                slot = CheckDriver(link, job, self._emit, self._clock, drv)
-            except Exception as exc:  # noqa: BLE001 - a failed declaration ends that check only
-                log.exception("check %s could not start", job.check_id)
-                report = CheckReport.aborted(
-                    job.check_id, job.aid, job.kind, job.params.position_sensor.kind,
-                    f"cannot run: {type(exc).__name__}: {exc}",
-                )
-                self._emit(SlotFinished(job.check_id, job.aid, report, {}, {}))
-                return
-            self._slots[job.check_id] = slot
-            self._emit(SlotStarted(job.check_id, job.aid))
+            slot: CheckDriver = arg  # built by submit()
+            self._slots[slot.check_id] = slot
+            self._emit(SlotStarted(slot.check_id, slot.aid))
         elif kind == "cancel":
             check_id, reason, restore = arg
             s = self._slots.get(check_id)
