@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sqlite3
 from pathlib import Path
@@ -23,6 +24,7 @@ from service.engine.store import (
     encode_trace,
     iso_utc,
     parse_iso,
+    trace_json,
 )
 
 T0 = 1_790_000_000.0  # a fixed Unix time
@@ -323,3 +325,15 @@ def test_trace_codec_round_trip_with_nan() -> None:
     assert back["t"] == [0.0, 1.0] and math.isnan(back["x"][0]) and back["x"][1] == 2.5
     big = trace(5000)
     assert len(encode_trace(big)) < len(repr(big)) / 2  # compressed
+
+
+@pytest.mark.parametrize("n", [0, 1, 255, 256, 257, 1661])
+def test_the_piecewise_trace_json_is_json_dumps_byte_for_byte(n: int) -> None:
+    rng = np.random.default_rng(n)
+    body: dict[str, list[float | None]] = {
+        "t": [float(x) for x in rng.normal(size=n)],
+        'q"\\u': [None if i % 7 == 0 else float(x) for i, x in enumerate(rng.normal(size=n))],
+        "e": [],
+    }
+    assert trace_json(body, chunk=256) == json.dumps(body, separators=(",", ":"))
+    assert trace_json(body, chunk=1) == json.dumps(body, separators=(",", ":"))
