@@ -408,6 +408,10 @@ def _row(
         "queued": queued,
         "aborted": len(aborted),
         "abort_reasons": reasons,
+        "aborted_checks": [
+            {"aid": r["aid"], "check_id": r["check_id"], "reason": r.get("reason", "")}
+            for r in aborted
+        ],
         "refused": refused,
         "ok_but_wrong": wrong_ok,
         "offset_err_p95_mm": (_pct(errs, 95) or 0.0) * 1e3 if errs else None,
