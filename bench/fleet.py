@@ -548,6 +548,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     if args.profile:
+        if not Path(sys.executable).with_name("py-spy").exists():
+            ap.error("--profile needs py-spy beside this Python: pip install py-spy")
         for n in args.n:
             path = OUT / f"fleet_profile_{n}.txt"
             row = run_fleet(n, args.seed, args.timeout_s, profile=path)
