@@ -18,7 +18,10 @@ clock (lateness, command deadlines, overload: :mod:`service.engine.driver`).
 
 Nothing on the hot path allocates more than the sample it handles; live
 samples are emitted at ``live_rate_hz`` and everything else (results, store,
-health) happens off the loop, where the events go.
+health) happens off the loop, where the events go. A check's channels and driver
+are built by :meth:`RealTimeLoop.submit` on the caller's thread, and each driver
+reads the clock after its own drain (both measured as sources of late commands:
+``docs/performance.md``).
 """
 
 from __future__ import annotations
