@@ -285,7 +285,7 @@ def phi(q: float, qc: float) -> float:
 class Budget:
     """The 95 % interval of ŷ and its terms (m; the σ terms are 1 σ, the others 95 %).
 
-    ``u95 = √(noise95² + (2σ_sys)² + thermal95² + floor²)`` with
+    ``u95 = √(noise95² + (2σ_sys)² + thermal95² + floor² + settling95²)`` with
     ``σ_sys² = valves² + dead_volume² + sensors² + calibration²``.
     """
 
@@ -310,6 +310,10 @@ class Budget:
     thermal, floor): its weight in a calibration."""
     sensitivity_m: float
     """∂y/∂ln ρ at ŷ (eq. 6), m."""
+    settling95_m: float = 0.0
+    """How far ŷ moved across the batch beyond what its noise explains (the least-squares
+    line over the periods, less twice its σ): the gas still settling, whose settled value
+    may lie as far again."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready, for the result's ``budget``."""
@@ -324,6 +328,7 @@ class Budget:
             "calibration_m": self.calibration_m,
             "thermal95_m": self.thermal95_m,
             "floor_m": self.floor_m,
+            "settling95_m": self.settling95_m,
             "u95_m": self.u95_m,
             "periods": self.periods,
             "flow_amplitude_p_kg_s": self.flow_amplitude_kg_s[0],
@@ -1081,11 +1086,21 @@ class PycnometerEstimator:
         scale = 0.0 if st.calibrated else st.scale_floor
         floor = math.hypot(st.floor_m, scale * (mean - self.model.y_c))
         sigma_sys = math.sqrt(valves**2 + dead**2 + sensors**2 + calib**2)
-        u95 = math.sqrt(noise**2 + (2.0 * sigma_sys) ** 2 + thermal**2 + floor**2)
+        # ŷ still moving across the batch beyond what its noise explains (the gas settling):
+        # the settled value may lie as far again
+        drift, drift_sd = _drift(self._records)
+        settling = math.sqrt(max(drift * drift - (2.0 * drift_sd) ** 2, 0.0))
+        u95 = math.sqrt(
+            noise**2 + (2.0 * sigma_sys) ** 2 + thermal**2 + floor**2 + settling**2
+        )
         # what the calibration's valve model cannot follow counts as this check's own noise
         unmodelled = st.calibrated_valve_residual * g_fit * math.hypot(nn_p, nn_n)
         sigma_fit = math.sqrt(
-            (noise / 2.0) ** 2 + (thermal / 2.0) ** 2 + (floor / 2.0) ** 2 + unmodelled**2
+            (noise / 2.0) ** 2
+            + (thermal / 2.0) ** 2
+            + (floor / 2.0) ** 2
+            + (settling / 2.0) ** 2
+            + unmodelled**2
         )
         return Budget(
             y_hat_m=mean,
@@ -1097,6 +1112,7 @@ class PycnometerEstimator:
             calibration_m=calib,
             thermal95_m=thermal,
             floor_m=floor,
+            settling95_m=settling,
             calibrated=st.calibrated,
             periods=n,
             flow_amplitude_kg_s=(qp, qn),
@@ -1249,8 +1265,12 @@ class ValidityLimits:
     """Largest common lag of ĉ (valve dynamics, heat exchange)."""
     max_drift_sigma: float = 6.0
     """ŷ may move across the batch by at most this many of its own standard deviations ..."""
-    min_drift_m: float = 1.0e-4
-    """... and at least this far before the gate calls it motion."""
+    min_drift_m: float = 1.5e-4
+    """... and at least this far before the gate calls it motion. Below it the drift
+    widens the interval (``Budget.settling95_m``). At 0.1 mm, healthy checks over Zenoh
+    ended model invalid on 0.10–0.12 mm of settling (fleet bench, fault suite); in-process
+    healthy checks move 0.002–0.07 mm, and 20 kPa/s sensor drifts on datasheet plants
+    0.18–1.15 mm."""
 
 
 def _gas_exp(temp: float, a: float, b: float, k: float) -> float:
