@@ -536,27 +536,18 @@ def profile_table(path: Path, top: int = 25) -> str:
     return "\n".join(out)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, nargs="+", default=[1, 10, 20, 50])
+def add_run_arguments(ap: argparse.ArgumentParser, n: list[int]) -> None:
+    """The options every fleet-style benchmark takes (``n``: the default rows)."""
+    ap.add_argument("--n", type=int, nargs="+", default=n)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--ping-s", type=float, default=3.0, help="ping-pong duration per row")
     ap.add_argument("--timeout-s", type=float, default=180.0)
-    ap.add_argument("--profile", action="store_true",
-                    help="sample the service with py-spy (its own run: py-spy costs CPU) and "
-                    "print where its time goes; writes bench/out/fleet_profile_<n>.txt")
-    args = ap.parse_args(argv)
+
+
+def run_rows(args: argparse.Namespace, name: str) -> list[dict[str, Any]]:
+    """Each row of ``args.n`` with its ping-pong, printed as it ends; then the table,
+    ``bench/out/<name>.json`` and ``<name>.png``."""
     OUT.mkdir(parents=True, exist_ok=True)
-    if args.profile:
-        if not Path(sys.executable).with_name("py-spy").exists():
-            ap.error("--profile needs py-spy beside this Python: pip install py-spy")
-        for n in args.n:
-            path = OUT / f"fleet_profile_{n}.txt"
-            row = run_fleet(n, args.seed, args.timeout_s, profile=path)
-            print(f"N = {n}: {row['ok']} ok, service CPU {row['service_cpu_per_actuator']} "
-                  "core per actuator (with py-spy attached)")
-            print(profile_table(path))
-        return 0
     rows = []
     for n in args.n:
         row = run_fleet(n, args.seed, args.timeout_s)
@@ -565,11 +556,33 @@ def main(argv: list[str] | None = None) -> int:
         print(table([row]).splitlines()[-1 - bool(row["abort_reasons"])], flush=True)
     print()
     print(table(rows))
-    (OUT / "fleet.json").write_text(
+    (OUT / f"{name}.json").write_text(
         json.dumps([{k: v for k, v in r.items() if k != "latencies_s"} for r in rows], indent=2)
     )
-    figure(rows, OUT / "fleet.png")
-    print(f"\nwrote {OUT / 'fleet.json'} and {OUT / 'fleet.png'}")
+    figure(rows, OUT / f"{name}.png")
+    print(f"\nwrote {OUT / f'{name}.json'} and {OUT / f'{name}.png'}")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_run_arguments(ap, [1, 10, 20, 50])
+    ap.add_argument("--profile", action="store_true",
+                    help="sample the service with py-spy (its own run: py-spy costs CPU) and "
+                    "print where its time goes; writes bench/out/fleet_profile_<n>.txt")
+    args = ap.parse_args(argv)
+    if args.profile:
+        if not Path(sys.executable).with_name("py-spy").exists():
+            ap.error("--profile needs py-spy beside this Python: pip install py-spy")
+        OUT.mkdir(parents=True, exist_ok=True)
+        for n in args.n:
+            path = OUT / f"fleet_profile_{n}.txt"
+            row = run_fleet(n, args.seed, args.timeout_s, profile=path)
+            print(f"N = {n}: {row['ok']} ok, service CPU {row['service_cpu_per_actuator']} "
+                  "core per actuator (with py-spy attached)")
+            print(profile_table(path))
+        return 0
+    run_rows(args, "fleet")
     return 0
 
 

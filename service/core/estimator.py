@@ -1088,7 +1088,7 @@ class PycnometerEstimator:
         sigma_sys = math.sqrt(valves**2 + dead**2 + sensors**2 + calib**2)
         # ŷ still moving across the batch beyond what its noise explains (the gas settling):
         # the settled value may lie as far again
-        drift, drift_sd = _drift(self._records)
+        drift, drift_sd = _drift(recs)
         settling = math.sqrt(max(drift * drift - (2.0 * drift_sd) ** 2, 0.0))
         u95 = math.sqrt(
             noise**2 + (2.0 * sigma_sys) ** 2 + thermal**2 + floor**2 + settling**2

@@ -137,8 +137,9 @@ class RealTimeLoop:
     keys : PlantKeys
         Plant key builder.
     emit : callable
-        Receives every :class:`EngineEvent`; called from the loop thread, so it must
-        only hand the event on (e.g. append to a queue).
+        Receives every :class:`EngineEvent`; called from the loop thread (and from
+        :meth:`submit`'s caller for a check that cannot start), so it must only hand the
+        event on (e.g. append to a queue).
     settings : LoopSettings, optional
         Loop knobs.
     clock : callable
@@ -231,7 +232,7 @@ class RealTimeLoop:
         return len(self._slots) + sum(1 for k, _ in list(self._inbox) if k == "start")
 
     # --------------------------------------------------------------- loop
-    def _handle(self, kind: str, arg: Any, now: float) -> None:
+    def _handle(self, kind: str, arg: Any) -> None:
         if kind == "start":
             slot: CheckDriver = arg  # built by submit()
             self._slots[slot.check_id] = slot
@@ -263,7 +264,7 @@ class RealTimeLoop:
             now = clock()
             while inbox:
                 kind, arg = inbox.popleft()
-                self._handle(kind, arg, now)
+                self._handle(kind, arg)
             if not slots:
                 self._report(now, force=False)
                 wake.wait(st.idle_wait_s)
