@@ -14,7 +14,10 @@ fi
 stamp=".venv/.stamp-$(sha1sum pyproject.toml | cut -c1-12)"
 if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-  .venv/bin/python -m pip install -q -e '.[dev]'
+  # setuptools' note on editable installs ("folders with the same name as your package")
+  # is about this very layout, and only alarms a newcomer
+  PYTHONWARNINGS="${PYTHONWARNINGS:+$PYTHONWARNINGS,}ignore:Editable installation" \
+    .venv/bin/python -m pip install -q -e '.[dev]'
   rm -f .venv/.stamp-*
   touch "$stamp"
 fi
