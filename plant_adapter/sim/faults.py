@@ -54,7 +54,7 @@ __all__ = [
 ]
 
 Chamber = Literal["p", "n", "both"]
-SensorMode = Literal["freeze", "saturate", "drift", "nan"]
+SensorMode = Literal["freeze", "saturate", "drift", "offset", "nan"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -98,7 +98,8 @@ class SensorFault(_Timed):
 
     ``mode``: ``freeze`` repeats the reading of the onset; ``saturate`` clips the
     reading at ``value`` Pa (a sensor whose range ends there); ``drift`` adds
-    ``value`` Pa/s × (t − start); ``nan`` reads NaN (a broken wire or ADC).
+    ``value`` Pa/s × (t − start); ``offset`` adds ``value`` Pa; ``nan`` reads NaN (a
+    broken wire or ADC).
     """
 
     chamber: Chamber = "p"
@@ -108,8 +109,8 @@ class SensorFault(_Timed):
     def __post_init__(self) -> None:
         if self.chamber not in ("p", "n", "both"):
             raise ValueError("chamber must be 'p', 'n' or 'both'")
-        if self.mode not in ("freeze", "saturate", "drift", "nan"):
-            raise ValueError("mode must be freeze, saturate, drift or nan")
+        if self.mode not in ("freeze", "saturate", "drift", "offset", "nan"):
+            raise ValueError("mode must be freeze, saturate, drift, offset or nan")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -166,6 +167,8 @@ class SensorFaults:
                     out[k] = min(out[k], f.value)
                 elif f.mode == "drift":
                     out[k] = out[k] + f.value * (t - f.start_s)
+                elif f.mode == "offset":
+                    out[k] = out[k] + f.value
                 else:
                     out[k] = math.nan
         return out[0], out[1]

@@ -86,6 +86,10 @@ class CalibrationPoint:
     q_p_kg_s: float | None = None
     """The check's fundamental flow amplitude of chamber P (its valve's operating point)."""
     q_n_kg_s: float | None = None
+    stop_encoder_m: float | None = None
+    """With ``end_stop``: the encoder's reading at that end stop, taken in the same power
+    cycle with the piston against it, when the check itself ran off the stop (None: the
+    check ran at the stop, its own ``encoder_m``)."""
 
 
 @dataclass(frozen=True)
@@ -422,6 +426,11 @@ def calibrate_full(
             pri[name] = sd
     sc_arr = np.array(scale)
     stops = [(k, p.end_stop) for k, p in enumerate(points) if p.end_stop in (-1, 1)]
+    # the encoder at each end stop: the check's own reading, or one taken at the stop
+    stop_enc = {
+        k: points[k].stop_encoder_m if points[k].stop_encoder_m is not None else enc[k]
+        for k, _ in stops
+    }
 
     def unpack(x: np.ndarray) -> dict[str, float]:
         v = dict.fromkeys(("o", *order), 0.0)
@@ -441,7 +450,7 @@ def calibrate_full(
         v = unpack(x)
         out = list((lr - model(v)) / sig)
         for k, side in stops:
-            out.append((enc[k] + v["o"] - side * h) / priors.sigma_end_stop_m)
+            out.append((stop_enc[k] + v["o"] - side * h) / priors.sigma_end_stop_m)
         if priors.sigma_offset_m is not None:
             out.append(v["o"] / max(priors.sigma_offset_m, 1e-9))
         for name, sd in pri.items():
@@ -451,7 +460,7 @@ def calibrate_full(
     x0 = np.zeros(len(names))
     if stops:
         k, side = stops[0]
-        x0[0] = (side * h - enc[k]) / sc_arr[0]
+        x0[0] = (side * h - stop_enc[k]) / sc_arr[0]
     elif priors.sigma_offset_m is None:
         x0[0] = float(np.mean(np.array([p.y_hat_m for p in points]) - enc)) / sc_arr[0]
     sol = least_squares(resid, x0, method="lm")

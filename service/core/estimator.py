@@ -233,6 +233,10 @@ class DescriptionQuality:
     """Standard uncertainty of the P dead volume, m³."""
     dead_volume_n_m3: float = 0.0
     span_rel: float = 0.0
+    offset_pa: float = 0.0
+    """Standard uncertainty of each pressure sensor's offset, Pa."""
+    drift_pa_s: float = 0.0
+    """Standard uncertainty of each pressure sensor's offset drift, Pa/s."""
 
     def near_neutral(self, q_p: float, q_n: float) -> tuple[float, float]:
         """Each valve's near-neutral relative uncertainty at its flow amplitude (1 σ),
@@ -259,6 +263,8 @@ class DescriptionQuality:
             dead_volume_p_m3=u * c.dead_volume_p_m3,
             dead_volume_n_m3=u * c.dead_volume_n_m3,
             span_rel=params.pressure_sensors.span_uncertainty_rel,
+            offset_pa=params.pressure_sensors.offset_uncertainty_pa,
+            drift_pa_s=params.pressure_sensors.drift_uncertainty_pa_s,
         )
 
 
@@ -507,6 +513,10 @@ class PycnometerEstimator:
         f = max(st.thermal_htc_factor, 1.0)
         h0 = h or 0.0
         self._h_variants = (h0, h0 / f, h0 * f)
+        q = self.quality
+        self.wants_sensitivity = q.offset_pa > 0.0 or q.drift_pa_s > 0.0
+        """The check should :meth:`push_sensitivity` (a sensor offset the description
+        allows moves ŷ through the tables: :meth:`budget`)."""
         self.reset(y0)
 
     def reset(self, y0: float = 0.0) -> None:
@@ -558,6 +568,8 @@ class PycnometerEstimator:
         self._gn = 0
         self._gp = (0.0, 0.0)
         self._gp0 = (0.0, 0.0)
+        self._g = (0.0, 0.0)  # ∂q/∂p of each valve's table at its last command, kg/(s·Pa)
+        self._sens = [0.0, 0.0, 0.0, 0.0]  # Σ g_P q_P dt, Σ q_P² dt, Σ g_N q_N dt, Σ q_N² dt
 
     # -- the estimator interface used by the check ---------------------------------
     @property
@@ -586,6 +598,12 @@ class PycnometerEstimator:
         """Record the chamber mass flows commanded from now on (kg/s)."""
         self._q_hist.push(q_p, q_n)
 
+    def push_sensitivity(self, g_p: float, g_n: float) -> None:
+        """How each valve's tabled flow at its newest command changes with its chamber's
+        reading, ``∂q_i/∂p_i`` (kg/(s·Pa)): a reading off by δ makes the tables count
+        ``g·δ`` of flow the valve does not give (:meth:`budget`, the sensors term)."""
+        self._g = (g_p, g_n)
+
     def start(self, p_p: float, p_n: float) -> None:
         """Begin integrating: the pressures at the start of the excitation."""
         self._started = True
@@ -600,6 +618,12 @@ class PycnometerEstimator:
         if not self._started:
             return self._y
         q_p, q_n = self._q_hist.delayed()
+        if self.wants_sensitivity:
+            g, sn = self._g, self._sens
+            sn[0] += g[0] * q_p * dt
+            sn[1] += q_p * q_p * dt
+            sn[2] += g[1] * q_n * dt
+            sn[3] += q_n * q_n * dt
         m_p = self._m_p + q_p * dt
         m_n = self._m_n + q_n * dt
         self._m_p = m_p
@@ -979,6 +1003,7 @@ class PycnometerEstimator:
 
     def discard_periods(self) -> None:
         self._periods_raw.clear()
+        self._sens = [0.0, 0.0, 0.0, 0.0]
         self._records.clear()
         self._pa = [0.0, 0.0, 0.0]
         self._pb = [0.0, 0.0]
@@ -1008,7 +1033,8 @@ class PycnometerEstimator:
           ``calibrated_valve_residual`` of the near-neutral part), and the final ŷ carries
           the calibration's near-neutral correction;
         * dead volumes: ``√(((1−f)σ_P)² + (f σ_N)²)/S`` with ``f = V_P/V_Σ`` (uncalibrated);
-        * sensors: ``∂y/∂ln ρ·√2·span`` (a span error scales Δp like a valve error scales M);
+        * sensors: ``∂y/∂ln ρ·√2·span`` (a span error scales Δp like a valve error scales M),
+          and the offsets and drifts stated, read into the tables (:meth:`_offset_term`);
         * calibration: ``√(J C Jᵀ)`` with ``J = ∂y/∂(r, β_P, β_N, δ_P, δ_N)`` and C the
           calibration's covariance;
         * thermal: the largest change of ŷ with h divided or multiplied by
@@ -1080,6 +1106,7 @@ class PycnometerEstimator:
             dead = math.hypot((1.0 - f) * q.dead_volume_p_m3, f * q.dead_volume_n_m3) / s
             sensors = g * math.sqrt(2.0) * q.span_rel
             calib = 0.0
+        sensors = math.hypot(sensors, self._offset_term(g, recs, st.calibrated))
         thermal = self._thermal_bound(mean_fit) if self._thermal_on else 0.0
         # the scale floor (the thermal difference of a small and a large chamber, ∝ |y − y_c|)
         # is a scale error: a calibration's dead-volume terms absorb it
@@ -1120,6 +1147,24 @@ class PycnometerEstimator:
             sigma_fit_m=sigma_fit,
             sensitivity_m=g,
         )
+
+    def _offset_term(self, g: float, recs: list[_Record], calibrated: bool) -> float:
+        """The sensors' offsets on ŷ, m (1 σ): the tables give each valve's flow at the
+        *reading*, so a reading off by δ_i counts ``g_i δ_i`` of flow the valve does not
+        give, and the flow amplitude is off by ``s_i δ_i`` with ``s_i = Σ g_i q_i dt /
+        Σ q_i² dt`` over the batch: ``σ = ∂y/∂ln ρ·σ_δ·√(s_P² + s_N²)`` (eq. 6), with
+        ``σ_δ² = offset² + (drift·t)²`` at the batch's mean time since the start. A
+        calibration fitted with the offsets of its own checks absorbs a steady offset (its
+        valve ratio): calibrated, only the drift counts. (A constant 2.3 kPa on P moved ŷ
+        by 0.07–0.13 mm on the reference bench at +8 mm: ``docs/estimator.md``.)"""
+        q = self.quality
+        sn = self._sens
+        if not self.wants_sensitivity or sn[1] <= 0.0 or sn[3] <= 0.0:
+            return 0.0
+        t_b = sum(r.t for r in recs) / len(recs) if recs else self._t
+        drift = q.drift_pa_s * t_b
+        sig = drift if calibrated else math.hypot(q.offset_pa, drift)
+        return abs(g) * sig * math.hypot(sn[0] / sn[1], sn[2] / sn[3])
 
     def _thermal_bound(self, mean: float) -> float:
         """Largest |Δŷ| over the batch when h is divided or multiplied by the factor."""

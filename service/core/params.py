@@ -341,9 +341,11 @@ class PressureSensorParams:
     span_uncertainty_rel : float
         Relative span (gain) error of each sensor.
     offset_uncertainty_pa : float, Pa
-        Offset of each sensor (the check works on differences: it matters little).
+        Offset of each sensor. The valve tables are read at the reading, so an offset
+        acts like a valve gain error (the budget's sensors term carries it).
     drift_uncertainty_pa_s : float, Pa/s
-        Slow drift of each sensor's offset (removed with each lock-in period's trend).
+        Slow drift of each sensor's offset (the trend is removed with each lock-in
+        period's; the offset it builds up until the batch is in the budget).
     """
 
     span_uncertainty_rel: float = DEFAULT_SPAN_UNCERTAINTY_REL

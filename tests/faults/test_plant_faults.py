@@ -56,6 +56,8 @@ class Case:
     the piston sticks again)."""
     may_pass: bool = False
     """An ok outcome (with its offset within its uncertainty of the truth) is right too."""
+    stated_sensors: dict[str, float] | None = None
+    """The pressure sensors' quality the description states (else the exact plant's: 0)."""
 
 
 MODEL = ("model invalid", "not converged", "observability lost")
@@ -91,10 +93,26 @@ CASES = [
          "aborted after max_bad_samples (20) NaN samples, released at once",
          ("21 consecutive bad pressure samples",),
          sensors=(SensorFault(start_s=ONSET, chamber="p", mode="nan"),)),
-    Case("slowly drifting P sensor", "the P reading drifts by +1 kPa/s from the start",
-         "ok within its uncertainty (0.2 bar·s of drift is inside the model's tolerance)", (),
-         sensors=(SensorFault(start_s=0.0, chamber="p", mode="drift", value=1.0e3),),
-         onset=None),
+    *(
+        Case(f"slowly drifting {ch.upper()} sensor, {v:+.0f} kPa/s",
+             f"the {ch.upper()} reading drifts by {v:+.0f} kPa/s from the start; the description "
+             "states a drift of 0.5 kPa/s (1 σ)",
+             "ok within its uncertainty (the drift is twice what the description states, "
+             "and the interval carries it)", (),
+             sensors=(SensorFault(start_s=0.0, chamber=ch, mode="drift", value=v * 1e3),),
+             onset=None, stated_sensors={"drift_uncertainty_pa_s": 500.0})
+        for ch, v in (("p", 1.0), ("p", -1.0), ("n", -1.0))
+    ),
+    *(
+        Case(f"{ch.upper()} sensor offset {v:+.0f} kPa",
+             f"the {ch.upper()} reading is {v:+.0f} kPa off from the start; the description "
+             "states 1 kPa (1 σ)",
+             "ok within its uncertainty (the tables read at the wrong pressure: the interval "
+             "carries the stated offset)", (),
+             sensors=(SensorFault(start_s=0.0, chamber=ch, mode="offset", value=v * 1e3),),
+             onset=None, stated_sensors={"offset_uncertainty_pa": 1000.0})
+        for ch, v in (("p", -2.0), ("p", 2.0), ("n", 2.0))
+    ),
     Case("sticking valve", "valve P's spool moves only when the command is 0.3 V away",
          "aborted by the validity gate (the flows do not follow the table), or ok within "
          "its uncertainty", MODEL,
@@ -114,9 +132,12 @@ def _run(case: Case, seed: int, shared_sensor: bool = False) -> FaultRun:
     cfg = reference_bench().with_changes(**case.changes) if case.changes else reference_bench()
     plant = case.plant_faults + (case.sensors if shared_sensor else ())
     wire = WireFaults(sensors=() if shared_sensor else case.sensors, seed=seed)
+    desc = nominal_description() if case.changes or case.stated_sensors else None
+    if case.stated_sensors and desc is not None:
+        desc = {**desc, "pressure_sensors": {**desc["pressure_sensors"], **case.stated_sensors}}
     return run_faulty(
         y0=Y0, seed=seed, wire=wire, plant_faults=plant, config=cfg,
-        description=nominal_description() if case.changes else None, check_id=f"p{seed}",
+        description=desc, check_id=f"p{seed}",
     )
 
 

@@ -60,6 +60,7 @@ from .trajectory import half_cosine, ramp_duration, sine, two_level_sine
 __all__ = ["StandstillCheck"]
 
 _RESTORE_SETTLE_S = 0.05
+_DP_SENS = 1.0e3  # Pa: the step of the tables' ∂q/∂p (the sensors' offsets in the budget)
 """The restore holds p_T0 this long after its ramp before the check finishes."""
 _NO_RESTORE_INVALID = (
     "released at once: the model does not explain the pressures, so no restore on them"
@@ -110,6 +111,10 @@ class StandstillCheck:
             )
         else:
             self.observer = PaperObserver(self.model, config.gains, self.norm, y0=config.y0)
+        est = self.estimator
+        self._sensitive = (
+            est if isinstance(est, PycnometerEstimator) and est.wants_sensitivity else None
+        )
         self._q_prev = (0.0, 0.0)
         g = config.gains
         self._hold_gains = replace(
@@ -933,6 +938,16 @@ class StandstillCheck:
                 f_p, f_n = self.valve_p.flow(u_p, s.p_p), self.valve_n.flow(u_n, s.p_n)
             if est is not None:
                 est.push_flows(f_p, f_n)
+                sens = self._sensitive
+                if sens is not None:  # ∂q/∂p of the tables at these commands (budget)
+                    if held:
+                        sens.push_sensitivity(0.0, 0.0)
+                    else:
+                        d = _DP_SENS
+                        sens.push_sensitivity(
+                            (self.valve_p.flow(u_p, s.p_p + d) - f_p) / d,
+                            (self.valve_n.flow(u_n, s.p_n + d) - f_n) / d,
+                        )
             if fc is not None:
                 fc.push_flows(f_p, f_n, held)
         self.counters["commands"] += 1
