@@ -13,8 +13,9 @@ Studies, on seeded draws (``--seed``):
   samples; a 2 l/min leak; the exact description, the named case): error, 95 % interval,
   coverage, and the worst ``|error|/u95`` of an ok check;
 * **self-calibration** — per plant, the service's commissioning plan
-  (:mod:`service.core.commissioning`: four checks, the end stops for an encoder), the
-  service's own fit, then checks elsewhere: calibrated errors and coverage;
+  (:mod:`service.core.commissioning`: four checks; for an encoder the outer two anchored
+  at marked end stops), the service's own fit, then checks elsewhere: calibrated errors
+  and coverage;
 * **decisions** — on each self-calibrated plant with an absolute sensor: healthy sensors
   (false FAULT) and sensors biased by 0.5, 1 and 2 mm (missed FAULT); leaks of 1, 2 and
   5 l/min (at the check's 2 bar) in one chamber (detected) and none (false alarm);
@@ -259,25 +260,26 @@ def _commission(
 ) -> tuple[Any, list[dict[str, Any]], str]:
     """The service's commissioning on this plant: its plan's four points (a check that
     aborts is run again a little further in), its fit and its acceptance."""
-    from service.core.commissioning import acceptable, fit, point_from_result, targets
+    from service.core.commissioning import acceptable, anchor, fit, point_from_result, targets
 
     h = mp.config.cylinder.half_stroke_m
     kind = mp.config.sensors.position_kind
     rows: list[dict[str, Any]] = []
-    points = []
+    points: list[Any] = []
+    # an encoder's end stops are marked first: the encoder read with the piston against
+    # each (y = ±h; the plant's encoder reads y − its offset)
+    off = mp.config.sensors.incremental_offset_m
+    marks = {side: side * h - off for side in (-1, 1)} if kind == "incremental" else {}
     for t in targets(kind):
         for attempt in range(3):
-            if t.end_stop:
-                y0 = t.end_stop * h
-            else:
-                lo, hi = t.lo, t.hi
-                shrink = 0.15 * attempt * (hi - lo)
-                y0 = float(rng.uniform(lo + shrink, hi - shrink)) * h if hi > lo else lo * h
+            lo, hi = t.lo, t.hi
+            shrink = 0.15 * attempt * (hi - lo)
+            y0 = float(rng.uniform(lo + shrink, hi - shrink)) * h if hi > lo else lo * h
             r = _run(mp, y0, int(rng.integers(1 << 30)), config, params=params)
             rows.append(_row(r, study="commissioning", target=t.name, attempt=attempt))
-            p = point_from_result(r["result"], end_stop=t.end_stop)
+            p = point_from_result(r["result"])
             if p is not None:
-                points.append(p)
+                points.append(anchor(p, params, marks, [q.end_stop for q in points]))
                 break
     if len(points) < 2:
         return None, rows, "too few usable checks"

@@ -409,7 +409,7 @@ def _show_sample(bar: Progress, task: Any, s: Mapping[str, Any]) -> None:
 
 
 # ------------------------------------------------------------ commissioning
-_AT_OF_STOP = {-1: "end_stop_minus", 0: "inside", 1: "end_stop_plus"}
+_AT_OF_STOP = {-1: "end_stop_minus", 1: "end_stop_plus"}
 
 
 def _show_plan(console: Console, st: Mapping[str, Any]) -> None:
@@ -419,9 +419,9 @@ def _show_plan(console: Console, st: Mapping[str, Any]) -> None:
         t.add_column(col)
     for s in st["plan"]["steps"]:
         lo, hi = s["range"]
-        where = ("− end stop" if s["end_stop"] < 0 else "+ end stop") if s["end_stop"] else (
-            f"{lo:+.0%} … {hi:+.0%} of the half-stroke"
-        )
+        where = f"{lo:+.0%} … {hi:+.0%} of the half-stroke"
+        if s["end_stop"]:
+            where += f" (anchored at the {'−' if s['end_stop'] < 0 else '+'} end stop)"
         t.add_row(
             ("✓ " if s["done"] else "  ") + s["name"],
             where,
@@ -482,6 +482,10 @@ def cmd_commission(args: argparse.Namespace, api: Api) -> int:
             st = api.request(c, "POST", f"{base}/finish")
             print(json.dumps(st, indent=2)) if args.json else _show_plan(console, st)
             return EXIT_OK
+        if args.mark is not None:  # one end-stop mark, not interactive
+            st = api.request(c, "POST", f"{base}/stops", json={"at": args.mark})
+            print(json.dumps(st, indent=2)) if args.json else _show_plan(console, st)
+            return EXIT_OK
         if args.at is not None:  # one point, not interactive
             st = api.request(c, "POST", f"{base}/points", json={"at": args.at})
             res = _wait_check(api, c, st["check_id"])
@@ -495,16 +499,24 @@ def cmd_commission(args: argparse.Namespace, api: Api) -> int:
             _show_plan(console, st)
             todo = next(s for s in st["plan"]["steps"] if not s["done"])
             console.print(f"\nnext: {st['plan']['next']}", style="bold")
+            mark = st["plan"].get("next_action") == "mark"
             try:
-                answer = input("press Enter when the piston is there (q to stop): ").strip()
+                answer = input(
+                    "press Enter when the piston rests against the stop (q to stop): "
+                    if mark else "press Enter when the piston is there (q to stop): "
+                ).strip()
             except EOFError:
                 answer = "q"
             if answer.lower().startswith("q"):
                 console.print("stopped; run `standstill commission` again to go on")
                 return EXIT_INTERRUPTED
-            st = api.request(
-                c, "POST", f"{base}/points", json={"at": _AT_OF_STOP[int(todo["end_stop"])]}
-            )
+            if mark:  # the encoder read against the stop; no check runs
+                st = api.request(
+                    c, "POST", f"{base}/stops", json={"at": _AT_OF_STOP[int(todo["end_stop"])]}
+                )
+                console.print(st.get("note", ""))
+                continue
+            st = api.request(c, "POST", f"{base}/points", json={"at": "inside"})
             console.print(f"{st['check_id']} running …")
             res = _wait_check(api, c, st["check_id"])
             console.print(f"{st['check_id']}: {summary(res)}")
@@ -600,6 +612,11 @@ def add_client_parsers(sub: Any) -> None:
         "--at",
         choices=("inside", "end_stop_minus", "end_stop_plus"),
         help="run one point where the piston is now, without prompting",
+    )
+    p.add_argument(
+        "--mark",
+        choices=("end_stop_minus", "end_stop_plus"),
+        help="mark that end stop (the piston rests against it now), without prompting",
     )
     p.add_argument("--finish", action="store_true", help="fit from the points so far")
     _common(p)

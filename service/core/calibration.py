@@ -427,10 +427,10 @@ def calibrate_full(
     sc_arr = np.array(scale)
     stops = [(k, p.end_stop) for k, p in enumerate(points) if p.end_stop in (-1, 1)]
     # the encoder at each end stop: the check's own reading, or one taken at the stop
-    stop_enc = {
-        k: points[k].stop_encoder_m if points[k].stop_encoder_m is not None else enc[k]
-        for k, _ in stops
-    }
+    stop_enc: dict[int, float] = {}
+    for k, _ in stops:
+        m = points[k].stop_encoder_m
+        stop_enc[k] = float(enc[k]) if m is None else float(m)
 
     def unpack(x: np.ndarray) -> dict[str, float]:
         v = dict.fromkeys(("o", *order), 0.0)
@@ -499,7 +499,7 @@ def calibrate_full(
         )
     y = enc + v["o"]
     rms = float(np.sqrt(np.mean(((lr - model(v)) / _dlogrho_dy(y, cylinder)) ** 2)))
-    base = _leak_baseline(points, cylinder)
+    base = _leak_baseline(points, cylinder, (priors.qc_p, priors.qc_n))
     return Calibration(
         ratio_error=v["r"],
         dead_volume_error_m3=0.5 * (v["dp"] + v["dn"]),
@@ -557,9 +557,7 @@ def _leak_baseline(
     :data:`NEAR_NEUTRAL_PHI` with the valves' ``qc``) is left out: the tables' error on the
     mean flow changes fastest there (a point within a tenth of the half-stroke of an end
     has it), and one such value pulls the line and doubles the residual spread that every
-    check's leak interval carries. (The service's fit passes no ``qc`` while its check has one
-    level and its plan's outer points stay a quarter stroke from the ends: there it was not
-    measured.)"""
+    check's leak interval carries."""
     rows: list[tuple[int, float, float]] = []
     s = cylinder.piston_area_m2
     for p in points:

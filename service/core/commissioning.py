@@ -16,15 +16,21 @@ cannot (the valve ratio and the dead volumes from the position, eq. 6 of
 :mod:`~service.core.estimator`):
 
 * absolute sensor (trusted at commissioning: the fit's offset prior is 0): one check in each
-  of four bands of the stroke, the outer two within a quarter stroke of the end stops (with
-  the two-level check, ``docs/estimator.md``, within a tenth of the half-stroke measured
-  better; at one level worse);
-* incremental encoder: the two end stops (they give the encoder offset and the dead-volume
-  split, which no check inside the stroke can tell apart) and one check in each half.
+  of four bands of the stroke, the outer two within a tenth of the half-stroke of the end
+  stops (where the small chamber's valve works nearest neutral and the valves' error on
+  ŷ changes fastest), the inner two at 30–60 % of each half;
+* incremental encoder: the same four bands, the outer two *anchored* at their end stops:
+  the person moves the piston against the stop and the service reads the encoder there (a
+  mark, no check), then the check runs at 90–100 % of that half-stroke. The marks give the
+  encoder offset and the dead-volume split, which no check inside the stroke can tell
+  apart, while the checks stay off the stops, where the small chamber's valve works
+  deepest near neutral (``docs/estimator.md``: checks at the stops themselves left the
+  incremental plants' calibrated p95 at 0.22 mm, anchored 0.11 mm). A check at the stop
+  itself (the earlier plan) still serves as the anchored point of its band.
 
 **Good enough** (:func:`acceptable`): its own contribution to the interval of a check
 (:func:`contribution`) below a limit, its points consistent with it, and, for an
-encoder, an end stop.
+encoder, an end stop (a check there, or a mark).
 
 **Agreement** (:func:`disagreement`): a new check against the calibration's prediction at
 its position, in standard deviations (the check's own σ and the calibration's covariance
@@ -37,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -59,6 +65,7 @@ __all__ = [
     "Plan",
     "targets",
     "point_from_result",
+    "anchor",
     "plan",
     "fit",
     "acceptable",
@@ -79,8 +86,8 @@ class Target:
     """One point of the commissioning plan.
 
     ``lo``, ``hi`` bound the position as fractions of the half-stroke (y/half_stroke);
-    ``end_stop`` is −1 or +1 for a check at that end stop (the person moves the piston
-    there), 0 inside the stroke.
+    ``end_stop`` is −1 or +1 for a point anchored at that end stop (an encoder: the stop is
+    marked, then the check runs in the band), 0 otherwise.
     """
 
     name: str
@@ -108,6 +115,10 @@ class Plan:
     points: int
     complete: bool
     next_instruction: str
+    next_action: str = "point"
+    """What the next step asks of the person: ``mark`` an end stop, or run a ``point``."""
+    marks: tuple[int, ...] = ()
+    """The end stops (−1, +1) marked in this session."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -115,6 +126,8 @@ class Plan:
             "points": self.points,
             "complete": self.complete,
             "next": self.next_instruction,
+            "next_action": self.next_action,
+            "marks": list(self.marks),
             "steps": [
                 {
                     "name": s.target.name,
@@ -134,16 +147,18 @@ def targets(sensor_kind: str) -> tuple[Target, ...]:
     """The four commissioning points of an actuator with this position sensor."""
     if sensor_kind == "incremental":
         return (
-            Target("end stop −", -1.0, -1.0, -1, "move the piston to its − end stop (y < 0)"),
-            Target("− half", -0.8, -0.4, 0, "move the piston to 40–80 % of the − half-stroke"),
-            Target("+ half", 0.4, 0.8, 0, "move the piston to 40–80 % of the + half-stroke"),
-            Target("end stop +", 1.0, 1.0, 1, "move the piston to its + end stop (y > 0)"),
+            Target("− end", -1.0, -0.9, -1, "move the piston to 90–100 % of the − half-stroke "
+                   "(within a tenth of the half-stroke of the marked − end stop)"),
+            Target("− middle", -0.6, -0.3, 0, "move the piston to 30–60 % of the − half-stroke"),
+            Target("+ middle", 0.3, 0.6, 0, "move the piston to 30–60 % of the + half-stroke"),
+            Target("+ end", 0.9, 1.0, 1, "move the piston to 90–100 % of the + half-stroke "
+                   "(within a tenth of the half-stroke of the marked + end stop)"),
         )
     return (
-        Target("− end", -1.0, -0.75, 0, "move the piston within a quarter stroke of the − end"),
-        Target("− middle", -0.55, -0.15, 0, "move the piston to 15–55 % of the − half-stroke"),
-        Target("+ middle", 0.15, 0.55, 0, "move the piston to 15–55 % of the + half-stroke"),
-        Target("+ end", 0.75, 1.0, 0, "move the piston within a quarter stroke of the + end"),
+        Target("− end", -1.0, -0.9, 0, "move the piston to 90–100 % of the − half-stroke"),
+        Target("− middle", -0.6, -0.3, 0, "move the piston to 30–60 % of the − half-stroke"),
+        Target("+ middle", 0.3, 0.6, 0, "move the piston to 30–60 % of the + half-stroke"),
+        Target("+ end", 0.9, 1.0, 0, "move the piston to 90–100 % of the + half-stroke"),
     )
 
 
@@ -154,9 +169,13 @@ def _num(v: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def point_from_result(r: Mapping[str, Any], end_stop: int = 0) -> CalibrationPoint | None:
+def point_from_result(
+    r: Mapping[str, Any], end_stop: int = 0, stop_encoder_m: float | None = None
+) -> CalibrationPoint | None:
     """The calibration point of a result object (``CheckResult.to_json()``); None when the
-    check cannot serve (not ok, no estimate, no sensor value, no raw ratio)."""
+    check cannot serve (not ok, no estimate, no sensor value, no raw ratio). ``end_stop``
+    with ``stop_encoder_m``: the point is anchored at that stop's mark (None: the check ran
+    at the stop)."""
     if r.get("outcome") != "ok":
         return None
     y, u, e = _num(r.get("y_hat_m")), _num(r.get("uncertainty_m")), _num(r.get("sensor_value_m"))
@@ -181,7 +200,36 @@ def point_from_result(r: Mapping[str, Any], end_stop: int = 0) -> CalibrationPoi
         leak_n_kg_s=None if ln is None else ln / L_MIN_PER_KG_S,
         q_p_kg_s=_num(b.get("flow_amplitude_p_kg_s")),
         q_n_kg_s=_num(b.get("flow_amplitude_n_kg_s")),
+        stop_encoder_m=stop_encoder_m if end_stop in (-1, 1) else None,
     )
+
+
+def _stop_reading(p: CalibrationPoint) -> float:
+    """The encoder at the point's end stop: its mark, or its own reading (a check there)."""
+    return p.stop_encoder_m if p.stop_encoder_m is not None else p.encoder_m
+
+
+def anchor(
+    p: CalibrationPoint,
+    params: ActuatorParams,
+    marks: Mapping[int, float],
+    taken: Sequence[int] = (),
+) -> CalibrationPoint:
+    """``p`` anchored at a marked end stop when it lies in that stop's band of the plan
+    (within a tenth of the half-stroke of the mark, by the encoder) and no point of the
+    session is anchored there yet (``taken``); else ``p`` as it is. ``marks``: end stop
+    (−1, +1) → the encoder read with the piston against it, this power cycle."""
+    if p.end_stop or params.position_sensor.kind != "incremental":
+        return p
+    h = params.cylinder.half_stroke_m
+    for t in targets("incremental"):
+        side = t.end_stop
+        if not side or side in taken or side not in marks:
+            continue
+        pos = p.encoder_m + (side * h - marks[side])  # where the mark says it is
+        if t.lo * h <= pos <= t.hi * h:
+            return replace(p, end_stop=side, stop_encoder_m=marks[side])
+    return p
 
 
 def _position(p: CalibrationPoint, params: ActuatorParams, ref: float | None) -> float:
@@ -197,25 +245,34 @@ def _position(p: CalibrationPoint, params: ActuatorParams, ref: float | None) ->
 def plan(
     params: ActuatorParams,
     points: Sequence[tuple[str, CalibrationPoint]],
+    marks: Mapping[int, float] | None = None,
 ) -> Plan:
     """Which targets the points ``(check_id, point)`` cover (each point one target; the
-    newest point of a target counts) and what to do next."""
+    newest point of a target counts) and what to do next; ``marks`` are the session's
+    end-stop marks (:func:`anchor`)."""
     kind = params.position_sensor.kind
     h = params.cylinder.half_stroke_m
     tg = targets(kind)
+    marks = dict(marks or {})
     # an end stop's encoder reading gives the others' absolute positions
     ref = None
+    for side, e in marks.items():
+        ref = side * h - e
     for _, p in points:
         if p.end_stop in (-1, 1):
-            ref = p.end_stop * h - p.encoder_m
+            ref = p.end_stop * h - _stop_reading(p)
     done: dict[int, tuple[str, float]] = {}
     for cid, p in points:
-        # a point declared at an end stop is there (an absolute sensor's is its band's end)
-        pos = p.end_stop * h if p.end_stop in (-1, 1) else _position(p, params, ref)
+        # a point declared at an end stop is there (an absolute sensor's is its band's end);
+        # one anchored at a mark is where the mark says
+        if p.end_stop in (-1, 1):
+            pos = p.end_stop * h + (p.encoder_m - _stop_reading(p))
+        else:
+            pos = _position(p, params, ref)
         for i, t in enumerate(tg):
             if t.end_stop:
                 if p.end_stop == t.end_stop:
-                    done[i] = (cid, t.end_stop * h)
+                    done[i] = (cid, pos)
             elif (p.end_stop == 0 or kind == "absolute") and t.lo * h <= pos <= t.hi * h:
                 done[i] = (cid, pos)
     steps = tuple(
@@ -223,13 +280,18 @@ def plan(
         for i, t in enumerate(tg)
     )
     todo = [s for s in steps if s.check_id is None]
-    nxt = (
-        f"{todo[0].target.instruction}, then run a "
-        f"{'homing' if kind == 'incremental' else 'self-check'} there"
-        if todo
-        else "all points collected: the calibration is fitted"
-    )
-    return Plan(kind, steps, len(points), not todo, nxt)
+    action = "point"
+    if not todo:
+        nxt = "all points collected: the calibration is fitted"
+    elif kind == "incremental" and todo[0].target.end_stop and todo[0].target.end_stop not in marks:
+        sign = "−" if todo[0].target.end_stop < 0 else "+"
+        nxt = (f"move the piston against its {sign} end stop and mark it there (the service "
+               "reads the encoder; no check runs)")
+        action = "mark"
+    else:
+        nxt = (f"{todo[0].target.instruction}, then run a "
+               f"{'homing' if kind == 'incremental' else 'self-check'} there")
+    return Plan(kind, steps, len(points), not todo, nxt, action, tuple(sorted(marks)))
 
 
 def fit(
@@ -277,8 +339,9 @@ def acceptable(
     own contribution to the checks it was fitted on (:func:`contribution`, their median)
     below ``MAX_CALIBRATION_M``; its points consistent with it (none beyond 4 σ)."""
     if params.position_sensor.kind == "incremental" and cal.end_stops < 1:
-        return False, "an encoder's calibration needs a check at an end stop"
-    inside = [p for p in points if p.end_stop == 0]
+        return False, "an encoder's calibration needs an end stop (a check there, or a mark)"
+    # every point but a check at an end stop itself (an anchored one is inside the stroke)
+    inside = [p for p in points if p.end_stop == 0 or p.stop_encoder_m is not None]
     if inside:
         u = sorted(contribution(cal, params, p) for p in inside)[len(inside) // 2]
         if u > MAX_CALIBRATION_M:

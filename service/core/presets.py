@@ -75,10 +75,9 @@ def project_config() -> CheckConfig:
     faster) is what biases every estimator here towards the centre; it halves the bias
     at the stroke ends (0.18 → 0.10 mm at ±22 mm) and shortens the check.
 
-    One level: a two-level check (``estimate_amplitude_pa`` = 0.7 bar, the leak stage at
-    0.35 bar) halves the self-calibrated p95 on mismatched plants, but a P reading drifting
-    by 1 kPa/s then ends ok outside its interval (``docs/estimator.md``, last section), so
-    it stays off until the interval accounts for it."""
+    Two levels: the periods at 0.35 bar give the leak check (the tables' error on the mean
+    flows grows with the amplitude), then 0.7 bar for ŷ (the small chamber's valve further
+    from neutral, where the tables' error on the flow amplitude is smaller and smoother)."""
     base = tuned_config("eq58")
     omega = 2.0 * math.pi * 6.0
     return base.with_(
@@ -89,7 +88,7 @@ def project_config() -> CheckConfig:
             amplitude_pa=0.35e5,
             omega_rad_s=omega,
             ramp_rate_pa_s=6.0e5,
-            estimate_amplitude_pa=None,
+            estimate_amplitude_pa=0.7e5,
         ),
         min_excite_s=0.0,
         settle_periods=4,

@@ -494,13 +494,15 @@ class History:
         full: bool = False,
         end_stops: Mapping[str, int] | None = None,
         origin: str = "rest",
+        stop_encoders: Mapping[str, float] | None = None,
     ) -> CalibrationRecord:
         """Fit a calibration from stored uncalibrated ok checks of ``aid`` and put it in force.
 
         With ``full`` (the self-calibration, :mod:`service.engine.selfcal`): the full model
         with the description's priors (:func:`service.core.commissioning.fit`), from ok
         checks calibrated or not (each carries its raw volume ratio), ``end_stops`` saying
-        which checks were at an end stop (−1, +1), and only if the fit is good enough
+        which checks were at an end stop (−1, +1) or anchored at its mark (``stop_encoders``:
+        the encoder read at that stop), and only if the fit is good enough
         (:func:`~service.core.commissioning.acceptable`).
 
         Raises
@@ -511,7 +513,7 @@ class History:
             A check is not usable, or the fit is ill-conditioned.
         """
         if full:
-            return self._fit_full(aid, check_ids, end_stops or {}, origin)
+            return self._fit_full(aid, check_ids, end_stops or {}, origin, stop_encoders or {})
         svc, store = self._require()
         points = []
         for cid in check_ids:
@@ -567,7 +569,12 @@ class History:
         return added
 
     def _fit_full(
-        self, aid: str, check_ids: Sequence[str], end_stops: Mapping[str, int], origin: str
+        self,
+        aid: str,
+        check_ids: Sequence[str],
+        end_stops: Mapping[str, int],
+        origin: str,
+        stop_encoders: Mapping[str, float],
     ) -> CalibrationRecord:
         svc, store = self._require()
         params = svc.actuator_params(aid)
@@ -578,7 +585,12 @@ class History:
             rec = store.get(cid)
             if rec is None or rec.aid != aid:
                 raise UnknownCheck(f"no check {cid} of {aid}")
-            p = point_from_result(rec.result or {}, end_stop=int(end_stops.get(cid, 0)))
+            mark = stop_encoders.get(cid)
+            p = point_from_result(
+                rec.result or {},
+                end_stop=int(end_stops.get(cid, 0)),
+                stop_encoder_m=float(mark) if mark is not None else None,
+            )
             if p is None:
                 raise CalibrationRefused(
                     f"check {cid} did not end ok with a raw volume ratio", code="check_not_usable"
@@ -595,6 +607,9 @@ class History:
             "calibration": asdict(cal),
             "source_check_ids": list(check_ids),
             "end_stops": {k: int(v) for k, v in end_stops.items() if v},
+            "stop_encoders": {
+                k: float(v) for k, v in stop_encoders.items() if end_stops.get(k)
+            },
             "origin": origin,
         }
         added = store.add_calibration(

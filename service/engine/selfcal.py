@@ -29,8 +29,10 @@ bus on a thread of its own:
 
 **Commissioning.** A person guides it through REST (``/api/v1/actuators/{aid}/
 commissioning``) or ``standstill commission AID``: start a session (only its points
-count), then for each step of the plan move the piston where it says (an end stop
-included) and ask for a point (the service runs the check and remembers where it was);
+count), then for each step of the plan move the piston where it says and ask for a point
+(the service runs the check and remembers where it was); an encoder's end stops are
+*marked* first (``mark``: the service reads the encoder with the piston against the stop,
+and the plan's outer checks, at 90–100 % of each half-stroke, are anchored there);
 the calibration is fitted when the plan is complete (or on ``finish``). The operation is
 ``commissioning`` of the service's API (``diag/service/<instance>/api/commissioning``,
 :data:`ACTIONS`); :meth:`SelfCalibration.api` answers it in-process.
@@ -50,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 from ..core.calibration import Calibration, CalibrationPoint, calibration_from_dict
 from ..core.commissioning import (
     acceptable,
+    anchor,
     disagreement,
     drifted,
     plan,
@@ -78,7 +81,7 @@ REFIT_AFTER = 2
 """Checks in a row that disagree with the calibration before it is re-fitted."""
 DISAGREE_Z = 3.0
 """A check disagrees with the calibration beyond this many standard deviations."""
-ACTIONS = ("status", "start", "point", "finish", "cancel")
+ACTIONS = ("status", "start", "point", "mark", "finish", "cancel")
 """The actions of the ``commissioning`` operation."""
 _AT = {"inside": 0, "end_stop_minus": -1, "end_stop_plus": 1}
 
@@ -89,6 +92,8 @@ class _Actuator:
     session: bool = False
     session_started: float | None = None
     declared: dict[str, int] = field(default_factory=dict)
+    marks: dict[int, float] = field(default_factory=dict)
+    """The session's end-stop marks: −1/+1 → the encoder read against that stop."""
     disagree: int = 0
     last_z: float | None = None
     drift: str = ""
@@ -142,13 +147,17 @@ class SelfCalibration:
             return
         for aid in aids:
             stops: dict[str, int] = {}
+            enc: dict[str, float] = {}
             recs = store.calibrations(aid, CALIBRATION_KIND)
             if recs:
-                stops = {str(k): int(v) for k, v in (recs[0].data.get("end_stops") or {}).items()}
+                d = recs[0].data
+                stops = {str(k): int(v) for k, v in (d.get("end_stops") or {}).items()}
+                enc = {str(k): float(v) for k, v in (d.get("stop_encoders") or {}).items()}
             page = store.history(aid, outcome="ok", limit=MAX_POINTS)
             pts = []
             for rec in reversed(list(page.items)):
-                p = point_from_result(rec.result or {}, stops.get(rec.check_id, 0))
+                cid = rec.check_id
+                p = point_from_result(rec.result or {}, stops.get(cid, 0), enc.get(cid))
                 if p is not None:
                     pts.append((rec.check_id, p))
             if pts:
@@ -207,6 +216,10 @@ class SelfCalibration:
             p = point_from_result(r.to_json(), end_stop)
             if p is None:
                 return
+            params = svc.actuator_params(aid)
+            if st.session and st.marks and params is not None:
+                # in a marked stop's band: anchored at its mark (one point per stop)
+                p = anchor(p, params, st.marks, [q.end_stop for _, q in st.points])
             st.points.append((r.check_id, p))
             del st.points[:-MAX_POINTS]
             st.deciding += 1  # in the same hold of the lock as the check's pending entry
@@ -245,7 +258,7 @@ class SelfCalibration:
 
     def _maybe_fit(self, aid: str, st: _Actuator, params: Any) -> None:
         pts = st.points
-        pl = plan(params, pts)
+        pl = plan(params, pts, st.marks)
         if st.session and not pl.complete:
             st.note = pl.next_instruction
             return
@@ -283,9 +296,12 @@ class SelfCalibration:
         assert self._history is not None
         ids = [c for c, _ in use]
         stops = {c: p.end_stop for c, p in use if p.end_stop}
+        marks = {
+            c: p.stop_encoder_m for c, p in use if p.end_stop and p.stop_encoder_m is not None
+        }
         try:
             rec = self._history.fit_calibration(
-                aid, ids, full=True, end_stops=stops, origin=origin
+                aid, ids, full=True, end_stops=stops, origin=origin, stop_encoders=marks
             )
         except (CalibrationRefused, CheckRefused) as exc:
             st.note = f"not fitted: {exc}"
@@ -415,6 +431,27 @@ class SelfCalibration:
             out = self.status(aid)
             out["check_id"] = cid
             return out
+        if action == "mark":
+            at = str(args.get("at") or "")
+            side = _AT.get(at, 0)
+            if not side:
+                raise CheckRefused(
+                    "at must be end_stop_minus or end_stop_plus", code="bad_request"
+                )
+            if params.position_sensor.kind != "incremental":
+                raise CheckRefused(
+                    "an absolute sensor's commissioning marks no end stop", code="bad_request"
+                )
+            value = svc.read_position(aid)
+            with self._lock:
+                if not st.session:
+                    self._begin(st)
+                st.marks[side] = value
+                st.note = (
+                    f"{'−' if side < 0 else '+'} end stop marked: the encoder reads "
+                    f"{value * 1e3:+.3f} mm there"
+                )
+            return self.status(aid)
         if action == "finish":
             with self._lock:
                 use = list(st.points)
@@ -429,6 +466,7 @@ class SelfCalibration:
         """A new commissioning session: only its points count, and it clears a drift."""
         st.session, st.session_started = True, time.time()
         st.points = []
+        st.marks = {}
         st.drift, st.note = "", "commissioning started"
 
     def status(self, aid: str) -> dict[str, Any]:
@@ -441,6 +479,7 @@ class SelfCalibration:
         with self._lock:
             st = self._st(aid)
             pts = list(st.points)
+            marks = dict(st.marks)
             out: dict[str, Any] = {
                 "aid": aid,
                 "session": st.session,
@@ -450,14 +489,16 @@ class SelfCalibration:
                 "drift": st.drift,
                 "last_disagreement_sigma": st.last_z,
             }
-        out["plan"] = plan(params, pts).to_dict()
+        out["plan"] = plan(params, pts, marks).to_dict()
+        out["marks"] = {("end_stop_minus" if k < 0 else "end_stop_plus"): v
+                        for k, v in sorted(marks.items())}  # fmt: skip
         cur = svc.calibration(aid)
         out["calibration"] = (
             {"version": cur[0], **asdict(cur[1])} if cur is not None else None
         )
         out["points"] = [
             {"check_id": c, "sensor_value_m": p.encoder_m, "y_hat_m": p.y_hat_m,
-             "end_stop": p.end_stop}
+             "end_stop": p.end_stop, "stop_sensor_value_m": p.stop_encoder_m}
             for c, p in pts
         ]  # fmt: skip
         return out

@@ -19,6 +19,7 @@ import contextlib
 import logging
 import os
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -27,10 +28,10 @@ import zenoh
 
 from ..core.calibration import Calibration
 from ..core.check import CheckConfig
-from ..core.errors import UnknownCheck
+from ..core.errors import CheckRefused, SampleError, UnknownCheck
 from ..core.params import ActuatorParams
 from ..core.results import CheckResult
-from ..protocol.codec import DropCounter
+from ..protocol.codec import DropCounter, decode_position
 from ..protocol.zenoh_config import ZenohOptions, build_config, log_listening
 from ..settings import Settings
 from . import health as policy
@@ -311,6 +312,50 @@ class StandstillService:
         self, aid: str, timeout_s: float, present: bool = True, described: bool = True
     ) -> bool:
         return self.registry.wait_actuator(aid, timeout_s, present, described)
+
+    def read_position(
+        self, aid: str, samples: int = 10, timeout_s: float = 1.0, steady_m: float = 5e-6
+    ) -> float:
+        """The actuator's position sensor now, m: the median of ``samples`` readings of
+        ``plant/<aid>/position`` (PROTOCOL.md: at least 50 Hz). Commissioning marks an end
+        stop with it.
+
+        Raises
+        ------
+        CheckRefused
+            ``no_position``: fewer than 3 valid readings within ``timeout_s``; ``moving``:
+            they spread by more than ``steady_m`` (the piston is not at rest).
+        """
+        assert self.node is not None
+        key = self.node.pkeys.position(aid)
+        sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
+        vals: list[float] = []
+        deadline = time.monotonic() + timeout_s
+        try:
+            while len(vals) < samples and time.monotonic() < deadline:
+                smp = sub.try_recv()
+                if smp is None:
+                    time.sleep(0.01)
+                    continue
+                try:
+                    vals.append(decode_position(smp.payload.to_bytes()).value)
+                except SampleError:
+                    self.drops.drop(key, "bad position sample")
+        finally:
+            sub.undeclare()  # type: ignore[no-untyped-call]
+        if len(vals) < 3:
+            raise CheckRefused(
+                f"{aid}: {len(vals)} position readings within {timeout_s:.1f} s",
+                code="no_position",
+            )
+        if max(vals) - min(vals) > steady_m:
+            raise CheckRefused(
+                f"{aid}: the position readings spread by {(max(vals) - min(vals)) * 1e6:.0f} µm "
+                "(the piston is not at rest)",
+                code="moving",
+            )
+        vals.sort()
+        return vals[len(vals) // 2]
 
     # -------------------------------------------------------- calibration
     def set_calibration(self, aid: str, version: int | None, cal: Calibration | None) -> None:

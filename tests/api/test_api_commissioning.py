@@ -55,15 +55,23 @@ def test_commissioning_an_encoder_over_rest(api: tuple[FakePort, TestClient]) ->
     assert st["aid"] == ENC and st["session"] is False and st["calibration"] is None
     assert st["drift"] == "" and st["check_id"] is None
     assert [(s["name"], s["range"], s["end_stop"], s["done"]) for s in st["plan"]["steps"]] == [
-        ("end stop −", [-1.0, -1.0], -1, False), ("− half", [-0.8, -0.4], 0, False),
-        ("+ half", [0.4, 0.8], 0, False), ("end stop +", [1.0, 1.0], 1, False),
+        ("− end", [-1.0, -0.9], -1, False), ("− middle", [-0.6, -0.3], 0, False),
+        ("+ middle", [0.3, 0.6], 0, False), ("+ end", [0.9, 1.0], 1, False),
     ]  # fmt: skip
+    assert st["plan"]["next_action"] == "mark"
     r = c.post(url, headers=AUTH)
     assert r.status_code == 201 and r.json()["session"] is True, r.text
-    at = ("end_stop_minus", "inside", "inside", "end_stop_plus")
     ids = []
     for k in range(4):
-        r = c.post(f"{url}/points", json={"at": at[k]}, headers=AUTH)
+        if k in (0, 3):  # the piston against the stop: the service reads the encoder
+            side = -1 if k == 0 else 1
+            fake.positions[ENC] = sim.stop_reading(side)
+            at = "end_stop_minus" if side < 0 else "end_stop_plus"
+            r = c.post(f"{url}/stops", json={"at": at}, headers=AUTH)
+            assert r.status_code == 200, r.text
+            assert r.json()["marks"][at] == sim.stop_reading(side)
+            assert r.json()["plan"]["next_action"] == "point"
+        r = c.post(f"{url}/points", json={"at": "inside"}, headers=AUTH)
         assert r.status_code == 202, r.text
         cid = r.json()["check_id"]
         assert r.json()["pending_checks"] == [cid]
@@ -75,7 +83,7 @@ def test_commissioning_an_encoder_over_rest(api: tuple[FakePort, TestClient]) ->
     assert st["session"] is False and st["plan"]["complete"]
     assert [s["check_id"] for s in st["plan"]["steps"]] == ids
     h = sim.params("incremental").cylinder.half_stroke_m
-    assert st["plan"]["steps"][0]["position_m"] == -h
+    assert st["plan"]["steps"][0]["position_m"] == pytest.approx(-0.95 * h, abs=2e-6)
     cal = st["calibration"]
     assert cal["version"] == 1 and cal["model"] == "full" and cal["end_stops"] == 2
     assert abs(cal["offset_m"] - sim.OFFSET) < max(3 * cal["sigma_offset_m"], 0.1e-3)
@@ -116,7 +124,9 @@ def test_a_fit_refused_at_finish_is_422(api: tuple[FakePort, TestClient]) -> Non
         r = c.post(f"{url}/points", json={"at": "inside"}, headers=AUTH)
         fake.finish(r.json()["check_id"], "ok", **_result("incremental", k))
     err = assert_error(c.post(f"{url}/finish", headers=AUTH), 422, "calibration_refused")
-    assert err["message"] == "not fitted: an encoder's calibration needs a check at an end stop"
+    assert err["message"] == (
+        "not fitted: an encoder's calibration needs an end stop (a check there, or a mark)"
+    )
     assert ENC not in fake.calibrations_set
 
 
@@ -148,6 +158,14 @@ def test_refusals(api: tuple[FakePort, TestClient]) -> None:
     for body in ({"at": "middle"}, {"at": "inside", "extra": 1}, [1]):
         assert_error(c.post(f"{url}/points", json=body, headers=AUTH), 422, "validation_error")
     assert fake.get_actuator(ABS).active_check_id is None
+    # end-stop marks: an encoder's only, with the sensor answering
+    for body in ({"at": "inside"}, {}, {"at": "end_stop_minus", "x": 1}):
+        assert_error(c.post(f"{url}/stops", json=body, headers=AUTH), 422, "validation_error")
+    mark = {"at": "end_stop_minus"}
+    assert_error(c.post(f"{url}/stops", json=mark, headers=AUTH), 422, "bad_request")
+    enc = URL.format(ENC)
+    assert_error(c.post(f"{enc}/stops", json=mark, headers=AUTH), 422, "no_position")
+    assert_error(c.post(f"{enc}/stops", json=mark, headers=READER), 403, "insufficient_scope")
     cid = fake.start_check(ABS, "self_check").check_id  # busy
     assert_error(c.post(f"{url}/points", json={"at": "inside"}, headers=AUTH), 409,
                  "check_already_running")  # fmt: skip

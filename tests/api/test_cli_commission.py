@@ -61,6 +61,9 @@ def test_the_guided_plan_ends_with_a_calibration(env: Env) -> None:
     try:
         assert proc.stdin is not None
         for k in range(4):  # Enter when the piston is there; the test ends the check
+            if k in (0, 3):  # first Enter against the end stop: its mark, no check
+                fake.positions[ENC] = sim.stop_reading(-1 if k == 0 else 1)
+                proc.stdin.write("\n")
             proc.stdin.write("\n")
             proc.stdin.flush()
             assert fake.wait_started(n + k + 1, 30.0), proc.poll()
@@ -79,10 +82,15 @@ def test_the_guided_plan_ends_with_a_calibration(env: Env) -> None:
         f"calibration v1 in force: valve ratio {cal.ratio_error:+.2%} ± {cal.sigma_ratio:.2%}, "
         "4 points, 2 at end stops"
     ) in out, out
-    assert "next: move the piston to its − end stop (y < 0), then run a homing there" in out
-    assert "next: move the piston to its + end stop (y > 0)" in out
+    assert (
+        "next: move the piston against its − end stop and mark it there (the service reads "
+        "the encoder; no check runs)"
+    ) in out
+    assert "next: move the piston against its + end stop and mark it there" in out
+    assert f"+ end stop marked: the encoder reads {sim.stop_reading(1) * 1e3:+.3f} mm" in out
+    assert "next: move the piston to 90–100 % of the − half-stroke" in out
     assert "[bold" not in out  # no markup shown as text
-    assert out.count("homing ok") == 4 and "✓ end stop +" in out
+    assert out.count("homing ok") == 4 and "✓ + end" in out
 
 
 def test_one_point_with_at_and_its_exit_code(env: Env) -> None:

@@ -23,6 +23,7 @@ from service.core.commissioning import (
     L_MIN_PER_KG_S,
     MAX_CALIBRATION_M,
     acceptable,
+    anchor,
     contribution,
     disagreement,
     drifted,
@@ -73,11 +74,14 @@ class Commissioned:
         h = self.params.cylinder.half_stroke_m
         self.h = h
         self.points: list[tuple[str, CalibrationPoint]] = []
+        # an encoder's end stops are marked first: the encoder against each (y − OFFSET)
+        self.marks = {side: side * h - OFFSET for side in (-1, 1)} if kind == "incremental" else {}
         for i, t in enumerate(targets(kind)):
-            y0 = t.end_stop * h if t.end_stop else 0.5 * (t.lo + t.hi) * h
-            res, _ = _check(self.cfg, y0, seed=10 + i)
-            p = point_from_result(res, t.end_stop)
+            res, _ = _check(self.cfg, 0.5 * (t.lo + t.hi) * h, seed=10 + i)
+            p = point_from_result(res)
             assert p is not None
+            p = anchor(p, self.params, self.marks, [q.end_stop for _, q in self.points])
+            assert p.end_stop == t.end_stop  # the outer two anchored at their marks
             self.points.append((f"c{i}", p))
         self.cal = fit(self.params, [p for _, p in self.points])
 
@@ -96,11 +100,11 @@ def incremental() -> Commissioned:
 def test_targets_of_each_sensor_kind() -> None:
     abs_t = targets("absolute")
     assert [(t.lo, t.hi, t.end_stop) for t in abs_t] == [
-        (-1.0, -0.75, 0), (-0.55, -0.15, 0), (0.15, 0.55, 0), (0.75, 1.0, 0)
+        (-1.0, -0.9, 0), (-0.6, -0.3, 0), (0.3, 0.6, 0), (0.9, 1.0, 0)
     ]  # fmt: skip
     inc_t = targets("incremental")
     assert [(t.lo, t.hi, t.end_stop) for t in inc_t] == [
-        (-1.0, -1.0, -1), (-0.8, -0.4, 0), (0.4, 0.8, 0), (1.0, 1.0, 1)
+        (-1.0, -0.9, -1), (-0.6, -0.3, 0), (0.3, 0.6, 0), (0.9, 1.0, 1)
     ]  # fmt: skip
     assert "end stop" in inc_t[0].instruction and "end stop" in inc_t[3].instruction
 
@@ -116,22 +120,22 @@ def test_plan_progress_and_next_step_of_an_absolute_sensor(absolute: Commissione
     pl = plan(params, [])
     assert pl.sensor_kind == "absolute" and pl.points == 0 and not pl.complete
     assert pl.next_instruction == (
-        "move the piston within a quarter stroke of the − end, then run a self-check there"
+        "move the piston to 90–100 % of the − half-stroke, then run a self-check there"
     )
-    # −20 mm is −0.8 h: the − end; 0 is no target; +5 mm (0.2 h) is + middle
-    pts = [("a", _pt(-0.8 * h)), ("b", _pt(0.0)), ("c", _pt(0.2 * h))]
+    # −23.75 mm is −0.95 h: the − end; 0 is no target; +10 mm (0.4 h) is + middle
+    pts = [("a", _pt(-0.95 * h)), ("b", _pt(0.0)), ("c", _pt(0.4 * h))]
     pl = plan(params, pts)
     done = {s.target.name: (s.check_id, s.position_m) for s in pl.steps if s.check_id}
-    assert done == {"− end": ("a", pytest.approx(-0.02)), "+ middle": ("c", pytest.approx(0.005))}
+    assert done == {"− end": ("a", pytest.approx(-0.02375)), "+ middle": ("c", pytest.approx(0.01))}
     assert pl.points == 3 and not pl.complete
-    assert pl.next_instruction.startswith("move the piston to 15–55 % of the − half-stroke")
+    assert pl.next_instruction.startswith("move the piston to 30–60 % of the − half-stroke")
     # the newest point of a target counts
-    pts += [("d", _pt(-0.3 * h)), ("e", _pt(0.9 * h)), ("f", _pt(-0.9 * h))]
+    pts += [("d", _pt(-0.45 * h)), ("e", _pt(0.95 * h)), ("f", _pt(-0.92 * h))]
     pl = plan(params, pts)
     assert [s.check_id for s in pl.steps] == ["f", "d", "c", "e"]
     assert pl.complete and pl.next_instruction == "all points collected: the calibration is fitted"
     d = pl.to_dict()
-    assert d["complete"] and d["points"] == 6 and d["steps"][0]["range"] == [-1.0, -0.75]
+    assert d["complete"] and d["points"] == 6 and d["steps"][0]["range"] == [-1.0, -0.9]
     assert [s["done"] for s in d["steps"]] == [True] * 4
 
 
@@ -145,26 +149,48 @@ def test_an_absolute_sensors_end_stop_point_counts_for_its_end(absolute: Commiss
     assert by["+ end"].check_id == "t" and by["+ end"].position_m == pytest.approx(h)
 
 
-def test_plan_of_an_encoder_places_points_by_an_end_stop(incremental: Commissioned) -> None:
+def test_plan_of_an_encoder_marks_its_end_stops_and_anchors_its_outer_checks(
+    incremental: Commissioned,
+) -> None:
     params, h = incremental.params, incremental.h
     off = 3e-3  # encoder = absolute − off
-    # before any end stop the (uncalibrated) estimate places a point: −0.6 h
-    mid = _pt(-0.6 * h - off - 0.3 * h, y_hat_m=-0.6 * h)
+    # before any mark the (uncalibrated) estimate places a point: −0.45 h
+    mid = _pt(-0.45 * h - off - 0.3 * h, y_hat_m=-0.45 * h)
     pl = plan(params, [("m", mid)])
-    assert pl.steps[1].check_id == "m" and pl.steps[1].position_m == pytest.approx(-0.6 * h)
-    assert pl.next_instruction == (
-        "move the piston to its − end stop (y < 0), then run a homing there"
+    assert pl.steps[1].check_id == "m" and pl.steps[1].position_m == pytest.approx(-0.45 * h)
+    assert pl.next_action == "mark" and pl.next_instruction == (
+        "move the piston against its − end stop and mark it there (the service reads the "
+        "encoder; no check runs)"
     )
-    # an end stop's reading places the others (the estimate no longer counts)
-    stop = _pt(-h - off, end_stop=-1)
-    plus = _pt(0.5 * h - off, y_hat_m=0.0)  # the estimate says 0; the encoder says +0.5 h
-    pl = plan(params, [("m", mid), ("s", stop), ("p", plus)])
+    # a mark places the points by the encoder (the estimate no longer counts) ...
+    marks = {-1: -h - off}
+    pl = plan(params, [("m", mid)], marks)
+    assert pl.steps[1].check_id is None  # by its encoder it is at −0.75 h
+    assert pl.next_action == "point" and pl.marks == (-1,)
+    assert pl.next_instruction.startswith("move the piston to 90–100 % of the − half-stroke")
+    # ... and anchors a check in its band, once
+    near = _pt(-0.95 * h - off)
+    a = anchor(near, params, marks)
+    assert a.end_stop == -1 and a.stop_encoder_m == -h - off
+    assert anchor(near, params, marks, taken=[-1]) == near  # the stop has its point already
+    assert anchor(_pt(-0.8 * h - off), params, marks) == _pt(-0.8 * h - off)  # off the band
+    assert anchor(near, params, {}) == near and anchor(near, absolute_params(), marks) == near
+    plus = _pt(0.45 * h - off, y_hat_m=0.0)  # the estimate says 0; the encoder says +0.45 h
+    pl = plan(params, [("m", mid), ("s", a), ("p", plus)], marks)
     by = {s.target.name: s for s in pl.steps}
-    assert by["end stop −"].check_id == "s" and by["end stop −"].position_m == -h
-    assert by["+ half"].check_id == "p" and by["+ half"].position_m == pytest.approx(0.5 * h)
-    assert by["− half"].check_id is None  # by its encoder it is at −0.9 h
-    assert by["end stop +"].check_id is None and not pl.complete
-    assert pl.next_instruction.startswith("move the piston to 40–80 % of the − half-stroke")
+    assert by["− end"].check_id == "s" and by["− end"].position_m == pytest.approx(-0.95 * h)
+    assert by["+ middle"].check_id == "p" and by["+ middle"].position_m == pytest.approx(0.45 * h)
+    assert by["− middle"].check_id is None and by["+ end"].check_id is None
+    assert pl.next_instruction.startswith("move the piston to 30–60 % of the − half-stroke")
+    assert plan(params, [("s", a)], marks).to_dict()["marks"] == [-1]
+    # a check at the stop itself (the earlier plan) still serves as its band's point
+    at_stop = _pt(h - off, end_stop=1)
+    pl = plan(params, [("t", at_stop)])
+    assert pl.steps[3].check_id == "t" and pl.steps[3].position_m == pytest.approx(h)
+
+
+def absolute_params():  # type: ignore[no-untyped-def]
+    return actuator_from_description(describe(_plant("absolute")))
 
 
 # ------------------------------------------------------------- point_from_result
@@ -226,8 +252,8 @@ def test_point_from_result_refuses_what_cannot_serve(over: dict[str, Any]) -> No
 
 
 def test_point_from_a_simulated_check(absolute: Commissioned) -> None:
-    _, p = absolute.points[1]  # − middle: −8.75 mm
-    assert p.encoder_m == pytest.approx(-0.00875)
+    _, p = absolute.points[1]  # − middle: −11.25 mm (the band's middle, −0.45 h)
+    assert p.encoder_m == pytest.approx(-0.01125)
     assert p.volume_ratio is not None and 0.3 < p.volume_ratio < 0.7
     assert p.sigma_m is not None and 1e-5 < p.sigma_m < 2e-4
     assert p.q_p_kg_s is not None and p.q_n_kg_s is not None and p.q_n_kg_s > p.q_p_kg_s
@@ -284,7 +310,8 @@ def test_the_encoder_plan_fits_the_offset_from_its_end_stops(incremental: Commis
     c = incremental
     cal, pts = c.cal, [p for _, p in c.points]
     pl = plan(c.params, c.points)
-    assert pl.complete and [s.position_m for s in pl.steps][::3] == [-c.h, c.h]
+    assert pl.complete
+    assert [s.position_m for s in pl.steps][::3] == pytest.approx([-0.95 * c.h, 0.95 * c.h])
     assert cal.end_stops == 2 and cal.points == 4
     assert abs(cal.ratio_error - TRUE_R) < 2.0 * cal.sigma_ratio
     assert abs(cal.offset_m - OFFSET) < max(3 * cal.sigma_offset_m, 0.1e-3), cal.offset_m
@@ -301,7 +328,7 @@ def test_acceptable_refuses_what_would_not_serve(
     inside = [p for _, p in incremental.points if p.end_stop == 0]
     cal = fit(incremental.params, inside)
     ok, why = acceptable(cal, incremental.params, inside)
-    assert not ok and why == "an encoder's calibration needs a check at an end stop"
+    assert not ok and why == "an encoder's calibration needs an end stop (a check there, or a mark)"
     # two points close together: the calibration would add too much to a check
     c = absolute
     close = [p for _, p in c.points[1:3]]
@@ -332,7 +359,9 @@ def test_a_changed_valve_disagrees_and_a_refit_says_it_drifted(absolute: Commiss
         assert p is not None
         new_pts.append(p)
     zs = [disagreement(c.cal, c.params, p) for p in new_pts]
-    assert min(zs) > 3.0, zs
+    # the inner points by far; the outer ones, within a tenth of the half-stroke of the
+    # ends where ŷ is least sensitive to the ratio (measured 2.8-2.9 σ), still beyond 2.5 σ
+    assert min(zs[1], zs[2]) > 10.0 and min(zs) > 2.5, zs
     refit = fit(c.params, new_pts)
     true_new = (1 + GAIN_P - 0.08) / (1 + GAIN_N) - 1.0  # ≈ −0.021
     assert abs(refit.ratio_error - true_new) < 2.0 * refit.sigma_ratio

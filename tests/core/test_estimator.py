@@ -118,7 +118,7 @@ def test_raw_volume_ratio_is_not_projected_onto_the_stroke() -> None:
         y_raw = (cyl.v_n0 * raw - cyl.v_p0) / (s * (1.0 + raw))  # the ratio's own position
         if rep.y_hat_m == pytest.approx(h, abs=1e-9):
             clipped += 1
-            assert y_raw > h + 1e-5  # beyond the stroke, where the tables put it
+            assert y_raw > h + 1e-4  # beyond the stroke, where the tables put it
         else:
             assert y_raw == pytest.approx(rep.y_hat_m, abs=1e-6)
     assert clipped == 1  # one sign reads beyond +h

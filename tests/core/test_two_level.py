@@ -51,12 +51,12 @@ def test_estimate_amplitude_is_validated() -> None:
 
 
 def test_project_check_estimates_at_the_larger_amplitude_and_keeps_the_leak_stage() -> None:
-    """The project's check with two levels: the leak is the small-amplitude stage's (as a
-    one-level check's at that amplitude), ŷ comes from the batch at the larger amplitude
-    (its valves' flow amplitudes ≈ twice), and the check lasts about five periods more."""
-    one = project_config()
-    assert not one.excitation.two_level  # off in the preset (docs/estimator.md)
-    two = one.with_(excitation=replace(one.excitation, estimate_amplitude_pa=0.7e5))
+    """The project's check: the leak is the small-amplitude stage's (as a one-level check's
+    at that amplitude), ŷ comes from the batch at the larger amplitude (its valves' flow
+    amplitudes ≈ twice), and the check lasts about five periods more."""
+    two = project_config()
+    assert two.excitation.two_level
+    one = two.with_(excitation=replace(two.excitation, estimate_amplitude_pa=None))
     y0 = -0.015
     reps = {}
     for name, cfg in (("one", one), ("two", two)):

@@ -245,6 +245,17 @@ def test_check_queryable_refuses_with_reasons(env: Env, concurrent: dict[str, An
         assert replies[0][1]["error"] == code and replies[0][1]["reason"], (selector, replies)
 
 
+def test_the_position_read_for_an_end_stop_mark(env: Env) -> None:
+    """Commissioning's end-stop mark reads the position topic (``read_position``): an
+    incremental encoder reads ``y − offset``; a silent actuator is a refusal, not a hang."""
+    v = env.svc.read_position("home-1")
+    assert abs(v - (HOME_Y - HOME_OFFSET)) < 5e-6, (v, HOME_Y - HOME_OFFSET)
+    t0 = time.monotonic()
+    with pytest.raises(CheckRefused) as ei:
+        env.svc.read_position("nobody-here", timeout_s=0.3)
+    assert ei.value.code == "no_position" and time.monotonic() - t0 < 2.0
+
+
 @pytest.fixture(scope="module")
 def never(env: Env) -> tuple[str, CheckResult | None]:
     """A homing asked for over Zenoh on an actuator whose plant never grants a window."""

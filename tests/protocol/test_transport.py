@@ -198,11 +198,15 @@ def test_driver_processes_every_sample_of_a_burst_but_commands_only_the_newest()
     assert fin.link["commands_superseded"] > 0.5 * rep.counters["commands"]
     assert fin.link["max_batch"] == 4 and fin.link["commands_sent"] == len(poller.sent)
     assert len(poller.sent) + fin.link["commands_superseded"] <= rep.counters["commands"]
-    # each command answers the newest sample of its burst
+    # each command answers the newest sample of its burst, unless that one was held back
+    # as suspect (off its one-step prediction: it waits for the next sample, in the next
+    # burst; two-level checks meet a few where the holds of a burst bend the pressures)
     sent = {c.seq for c in poller.sent}
     seqs = poller.processed
     newest = {seqs[i] for i in range(3, len(seqs), 4)}
-    assert sent <= newest
+    held_back = sorted(sent - newest)
+    assert all(s + 1 in newest for s in held_back), held_back
+    assert len(held_back) <= rep.counters["suspect_samples"], (held_back, rep.counters)
     assert isinstance(link, ActuatorLink) and not isinstance(link, PollingLink)
 
 

@@ -130,12 +130,14 @@ def test_it_fits_once_the_checks_are_well_conditioned_then_refits_on_drift(
     st = status(fake, ABS)
     assert st["last_disagreement_sigma"] < 1.0 and fake.calibrations_set[ABS][0] == 1
 
-    # valve P loses 8 %: its checks disagree; the second in a row makes it re-fit
-    run(fake, ABS, plan_check("absolute", 0, worn=True))
+    # valve P loses 8 %: its checks disagree; the second in a row makes it re-fit (in the
+    # middles: at the stroke's ends, where a check's own σ is twice as large, the same loss
+    # reads 2.8 σ)
+    run(fake, ABS, plan_check("absolute", 1, worn=True))
     z1 = status(fake, ABS)["last_disagreement_sigma"]
     assert z1 > DISAGREE_Z and fake.calibrations_set[ABS][0] == 1 and st["drift"] == ""
     n = len(w.health)
-    run(fake, ABS, plan_check("absolute", 1, worn=True))
+    run(fake, ABS, plan_check("absolute", 2, worn=True))
     version, new = fake.calibrations_set[ABS]
     assert version == 2 and new is not None
     true_new = (1 + sim.WORN_P) / (1 + sim.GAIN_N) - 1.0  # ≈ −2.1 %
@@ -152,7 +154,7 @@ def test_it_fits_once_the_checks_are_well_conditioned_then_refits_on_drift(
 
     # the next check agrees with the re-fit, and its own NORMAL does not clear the drift
     n = len(w.health)
-    run(fake, ABS, plan_check("absolute", 2, worn=True))
+    run(fake, ABS, plan_check("absolute", 0, worn=True))
     assert status(fake, ABS)["last_disagreement_sigma"] < DISAGREE_Z
     assert fake.calibrations_set[ABS][0] == 2
     assert w.wait_health(ABS, "MAINTENANCE_REQUIRED", n).reason == h.reason
@@ -163,12 +165,20 @@ def test_it_fits_once_the_checks_are_well_conditioned_then_refits_on_drift(
     assert st["session"] and st["drift"] == "" and st["points"] == []
 
 
+def mark(fake: FakePort, side: int) -> dict[str, Any]:
+    """The piston against end stop ``side``: the service reads the encoder there."""
+    fake.positions[ENC] = sim.stop_reading(side)
+    return status(fake, ENC, action="mark", at="end_stop_minus" if side < 0 else "end_stop_plus")
+
+
 def commission_encoder(fake: FakePort) -> list[str]:
-    """The encoder's plan through the ``commissioning`` operation; the checks' ids."""
-    at = ("end_stop_minus", "inside", "inside", "end_stop_plus")
+    """The encoder's plan through the ``commissioning`` operation (the − stop marked before
+    the first check, the + stop before the last); the checks' ids."""
     ids = []
     for k in range(4):
-        cid = status(fake, ENC, action="point", at=at[k])["check_id"]
+        if k in (0, 3):
+            mark(fake, -1 if k == 0 else 1)
+        cid = status(fake, ENC, action="point")["check_id"]
         fake.finish(cid, "ok", **plan_check("incremental", k))
         ids.append(cid)
     assert fake.calibrations_set[ENC][0] == 1
@@ -199,7 +209,7 @@ def test_checks_that_disagree_with_no_good_refit_flag_maintenance(fake: FakePort
     assert fake.calibrations_set[ENC][0] == 1 and len(w.calibrations) == 1  # no re-fit
     assert status(fake, ENC)["drift"] == h.reason
     # commissioning again clears it, a first point as a start does
-    st = status(fake, ENC, action="point", at="end_stop_minus")
+    st = status(fake, ENC, action="point")
     assert st["session"] and st["drift"] == "" and st["points"] == []
     fake.finish(st["check_id"], "ok", **plan_check("incremental", 0))
 
@@ -236,16 +246,27 @@ def test_commissioning_an_encoder_through_the_plan(fake: FakePort) -> None:
     w = Watch(fake)
     st = status(fake, ENC)
     assert st["session"] is False and st["calibration"] is None and st["points"] == []
-    assert st["plan"]["next"] == (
-        "move the piston to its − end stop (y < 0), then run a homing there"
+    assert st["plan"]["next_action"] == "mark" and st["plan"]["next"] == (
+        "move the piston against its − end stop and mark it there (the service reads the "
+        "encoder; no check runs)"
     )
     st = status(fake, ENC, action="start")
     assert st["session"] and st["note"] == "commissioning started"
-    at = ("end_stop_minus", "inside", "inside", "end_stop_plus")
     h = sim.params("incremental").cylinder.half_stroke_m
     ids = []
     for k in range(4):
-        st = status(fake, ENC, action="point", at=at[k])
+        if k in (0, 3):
+            side = -1 if k == 0 else 1
+            st = mark(fake, side)
+            assert st["note"] == (
+                f"{'−' if side < 0 else '+'} end stop marked: the encoder reads "
+                f"{sim.stop_reading(side) * 1e3:+.3f} mm there"
+            )
+            assert st["plan"]["next_action"] == "point" and st["pending_checks"] == []
+            assert st["plan"]["next"].startswith("move the piston to 90–100 % of the")
+        else:
+            assert st["plan"]["next_action"] == "point"
+        st = status(fake, ENC, action="point")
         cid = st["check_id"]
         view = fake.get_check(cid)
         assert st["pending_checks"] == [cid] and view is not None and view.state == "running"
@@ -257,7 +278,9 @@ def test_commissioning_an_encoder_through_the_plan(fake: FakePort) -> None:
         if k < 3:
             assert st["session"] and st["calibration"] is None
             assert st["note"] == st["plan"]["next"]  # what to do next
-    assert st["plan"]["steps"][0]["position_m"] == -h and st["plan"]["steps"][3]["position_m"] == h
+    steps = st["plan"]["steps"]
+    assert steps[0]["position_m"] == pytest.approx(-0.95 * h, abs=2e-6)  # by the mark
+    assert steps[3]["position_m"] == pytest.approx(0.95 * h, abs=2e-6)
     assert st["session"] is False and st["calibration"]["version"] == 1
     assert st["note"] == "calibration v1 in force (commissioning)"
     version, cal = fake.calibrations_set[ENC]
@@ -267,7 +290,39 @@ def test_commissioning_an_encoder_through_the_plan(fake: FakePort) -> None:
     assert [(e.aid, e.version, e.origin) for e in w.calibrations] == [(ENC, 1, "commissioning")]
     rec = fake.calibrations(ENC)[0]
     assert rec.data["end_stops"] == {ids[0]: -1, ids[3]: 1}
+    assert rec.data["stop_encoders"] == {
+        ids[0]: sim.stop_reading(-1), ids[3]: sim.stop_reading(1)
+    }
     assert rec.data["source_check_ids"] == ids
+
+
+def test_an_end_stop_mark_and_its_refusals(fake: FakePort) -> None:
+    with pytest.raises(CheckRefused, match="marks no end stop") as ei:
+        status(fake, ABS, action="mark", at="end_stop_minus")
+    assert ei.value.code == "bad_request"
+    with pytest.raises(CheckRefused, match="at must be end_stop_minus or end_stop_plus"):
+        status(fake, ENC, action="mark", at="inside")
+    with pytest.raises(CheckRefused, match="0 position readings") as ei:
+        status(fake, ENC, action="mark", at="end_stop_plus")  # the sensor is silent
+    assert ei.value.code == "no_position"
+    st = status(fake, ENC)
+    assert st["session"] is False and st["marks"] == {}
+    # a mark outside a session starts one; a check off the band is not anchored
+    st = mark(fake, 1)
+    assert st["session"] and st["marks"] == {"end_stop_plus": sim.stop_reading(1)}
+    assert st["plan"]["marks"] == [1]
+    cid = status(fake, ENC, action="point")["check_id"]
+    fake.finish(cid, "ok", **plan_check("incremental", 2))  # + middle: not the + end's band
+    st = status(fake, ENC)
+    assert [p["end_stop"] for p in st["points"]] == [0]
+    assert st["points"][0]["stop_sensor_value_m"] is None
+    cid = status(fake, ENC, action="point")["check_id"]
+    fake.finish(cid, "ok", **plan_check("incremental", 3))  # + end: anchored at the mark
+    st = status(fake, ENC)
+    assert st["points"][1]["end_stop"] == 1
+    assert st["points"][1]["stop_sensor_value_m"] == sim.stop_reading(1)
+    # a new session forgets the marks
+    assert status(fake, ENC, action="start")["marks"] == {}
 
 
 def test_a_session_counts_only_its_points_and_finish_fits_them(fake: FakePort) -> None:
@@ -311,14 +366,14 @@ def test_finish_refuses_a_fit_that_would_not_serve(fake: FakePort) -> None:
         status(fake, ENC, action="finish")
     assert ei.value.code == "calibration_refused"
     assert ei.value.message == (
-        "not fitted: an encoder's calibration needs a check at an end stop"
+        "not fitted: an encoder's calibration needs an end stop (a check there, or a mark)"
     )
     assert ENC not in fake.calibrations_set and fake.calibrations(ENC) == []
     st = status(fake, ENC)
     assert st["session"] and st["note"] == ei.value.message
     # outside a session too (it had answered as if fitted)
     status(fake, ENC, action="cancel")
-    with pytest.raises(CalibrationRefused, match="needs a check at an end stop"):
+    with pytest.raises(CalibrationRefused, match=r"needs an end stop \(a check there"):
         status(fake, ENC, action="finish")
     assert ENC not in fake.calibrations_set
 
@@ -369,11 +424,12 @@ def test_the_status_says_while_a_fit_is_being_decided(fake: FakePort) -> None:
 
     hist.fit_calibration = slow_fit  # type: ignore[method-assign]
     status(fake, ENC, action="start")
-    at = ("end_stop_minus", "inside", "inside", "end_stop_plus")
+    mark(fake, -1)
     for k in range(3):
-        cid = status(fake, ENC, action="point", at=at[k])["check_id"]
+        cid = status(fake, ENC, action="point")["check_id"]
         fake.finish(cid, "ok", **plan_check("incremental", k))
-    cid = status(fake, ENC, action="point", at=at[3])["check_id"]
+    mark(fake, 1)
+    cid = status(fake, ENC, action="point")["check_id"]
     # the fake's finish waits for the self-calibration: end the last check beside the test
     last = threading.Thread(target=fake.finish, args=(cid, "ok"),
                             kwargs=plan_check("incremental", 3))  # fmt: skip

@@ -21,7 +21,9 @@ from service.core.presets import project_config
 from service.core.results import CheckResult
 from service.runner import run_check
 
-__all__ = ["GAIN_P", "GAIN_N", "TRUE_R", "OFFSET", "plant", "params", "result", "plan_y0"]
+__all__ = [
+    "GAIN_P", "GAIN_N", "TRUE_R", "OFFSET", "plant", "params", "result", "plan_y0", "stop_reading"
+]
 
 GAIN_P, GAIN_N = 0.03, -0.03
 TRUE_R = (1 + GAIN_P) / (1 + GAIN_N) - 1.0
@@ -51,7 +53,12 @@ def plan_y0(kind: str, step: int) -> float:
     """Where the piston is for step ``step`` of the plan (the middle of its band)."""
     t = targets(kind)[step]
     h = params(kind).cylinder.half_stroke_m
-    return t.end_stop * h if t.end_stop else 0.5 * (t.lo + t.hi) * h
+    return 0.5 * (t.lo + t.hi) * h
+
+
+def stop_reading(side: int) -> float:
+    """The encoder with the piston against end stop ``side`` (−1, +1): value = y − offset."""
+    return side * params("incremental").cylinder.half_stroke_m - OFFSET
 
 
 @functools.cache

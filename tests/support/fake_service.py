@@ -32,6 +32,7 @@ from service.core.errors import (
     ActuatorAbsent,
     CheckBusy,
     CheckNotApplicable,
+    CheckRefused,
     ServiceUnavailable,
     UnknownActuator,
     UnknownCheck,
@@ -164,6 +165,8 @@ class FakePort:
         self.loop_cost_s_per_sample: float | None = None
         self.loop_lateness_p99_s: float | None = None
         self.params: dict[str, ActuatorParams] = {}
+        self.positions: dict[str, float] = {}
+        """What each actuator's position sensor reads now (commissioning's end-stop marks)."""
         self.calibrations_set: dict[str, tuple[int | None, Calibration | None]] = {}
         """What the calibration workflow put in force, per actuator (version, calibration)."""
         self.started: list[tuple[str, str]] = []
@@ -650,3 +653,10 @@ class _Engine:
         self, aid: str, kind: str, source: str = "local", check_id: str | None = None
     ) -> str:
         return self._fake.start_check(aid, kind).check_id
+
+    def read_position(self, aid: str) -> float:
+        """The fake's ``positions[aid]`` (a test sets where the piston is)."""
+        v = self._fake.positions.get(aid)
+        if v is None:
+            raise CheckRefused(f"{aid}: 0 position readings within 1.0 s", code="no_position")
+        return v

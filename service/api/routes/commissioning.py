@@ -9,7 +9,11 @@ conditioned, the end stops included for an encoder:
 2. ``GET …/commissioning`` says what to do next (``plan.next``) and what is done;
 3. move the piston where it says, then ``POST …/commissioning/points`` with ``at``
    (``inside``, ``end_stop_minus``, ``end_stop_plus``): the service runs the check and
-   remembers where it was; follow the check at ``/api/v1/checks/{check_id}``;
+   remembers where it was; follow the check at ``/api/v1/checks/{check_id}``. For an
+   encoder, when ``plan.next_action`` is ``mark``, move the piston against that end stop and
+   ``POST …/commissioning/stops`` with ``at`` (``end_stop_minus``, ``end_stop_plus``): the
+   service reads the encoder there (no check runs), and the plan's outer checks, at
+   90–100 % of that half-stroke, are anchored at the mark;
 4. when the plan is complete the calibration is fitted, versioned, put in force and
    published; ``POST …/commissioning/finish`` fits it from the points so far.
 
@@ -70,6 +74,15 @@ class PointIn(BaseModel):
     )
 
 
+class StopIn(BaseModel):
+    """Which end stop the piston rests against now."""
+
+    model_config = ConfigDict(extra="forbid")
+    at: Literal["end_stop_minus", "end_stop_plus"] = Field(
+        description="The end stop the piston rests against (y = ∓half-stroke)."
+    )
+
+
 def _call(ctx: Any, aid: str, action: str, **args: Any) -> CommissioningOut:
     call = getattr(ctx.port, "call", None)
     if call is None:
@@ -79,7 +92,9 @@ def _call(ctx: Any, aid: str, action: str, **args: Any) -> CommissioningOut:
     except CheckRefused as exc:
         if exc.code == "not_available":
             raise ApiError(404, exc.code, exc.message) from None
-        if exc.code in ("calibration_refused", "check_not_usable", "bad_request"):
+        if exc.code in (
+            "calibration_refused", "check_not_usable", "bad_request", "no_position", "moving"
+        ):
             raise ApiError(422, exc.code, exc.message) from None
         raise
     return CommissioningOut.model_validate(body)
@@ -125,6 +140,23 @@ def commissioning_point(
     ],
 ) -> CommissioningOut:
     return _call(ctx, aid, "point", at=body.at)
+
+
+@router.post(
+    "/{aid}/commissioning/stops",
+    response_model=CommissioningOut,
+    dependencies=[WriteAccess],
+    responses=error_responses(401, 403, 404, 422, 503),
+    summary="Mark an end stop: the encoder's reading with the piston against it",
+)
+def commissioning_stop(
+    ctx: CtxDep,
+    aid: AidPath,
+    body: Annotated[
+        StopIn, Body(openapi_examples={"− end stop": {"value": {"at": "end_stop_minus"}}})
+    ],
+) -> CommissioningOut:
+    return _call(ctx, aid, "mark", at=body.at)
 
 
 @router.post(
