@@ -600,7 +600,8 @@ def add_client_parsers(sub: Any) -> None:
         "commission",
         help="guide the commissioning of an actuator's self-calibration (REST client)",
         description="Collect the checks the service's self-calibration needs: it says where "
-        "to move the piston (the end stops included for an encoder), runs the check there, "
+        "to move the piston (for an encoder, against each end stop first: it marks the encoder "
+        "there, no check), runs the check there, "
         "and fits, versions and applies the calibration when the plan is complete.",
         epilog=_EPILOG,
         formatter_class=fmt,
