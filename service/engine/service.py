@@ -324,9 +324,13 @@ class StandstillService:
         ------
         CheckRefused
             ``no_position``: fewer than 3 valid readings within ``timeout_s``; ``moving``:
-            they spread by more than ``steady_m`` (the piston is not at rest).
+            they spread by more than ``steady_m`` or two of the sensor's counts (the
+            description's ``resolution_m``), whichever is larger: the piston is not at rest.
         """
         assert self.node is not None
+        params = self.actuator_params(aid)
+        if params is not None:
+            steady_m = max(steady_m, 2.0 * params.position_sensor.resolution_m)
         key = self.node.pkeys.position(aid)
         sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
         vals: list[float] = []

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -254,6 +255,26 @@ def test_the_position_read_for_an_end_stop_mark(env: Env) -> None:
     with pytest.raises(CheckRefused) as ei:
         env.svc.read_position("nobody-here", timeout_s=0.3)
     assert ei.value.code == "no_position" and time.monotonic() - t0 < 2.0
+    # a piston that moves (2 µm per reading) is no mark
+    stop = threading.Event()
+
+    def creep() -> None:
+        k = 0
+        while not stop.is_set():
+            env.obs.put("plant/mover/position", json.dumps(
+                {"t": k * 0.01, "kind": "incremental", "value": 2e-6 * k}))  # fmt: skip
+            k += 1
+            time.sleep(0.01)
+
+    th = threading.Thread(target=creep, daemon=True)
+    th.start()
+    try:
+        with pytest.raises(CheckRefused) as ei:
+            env.svc.read_position("mover", timeout_s=2.0)
+    finally:
+        stop.set()
+        th.join(2.0)
+    assert ei.value.code == "moving" and "not at rest" in ei.value.message
 
 
 @pytest.fixture(scope="module")
