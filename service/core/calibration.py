@@ -91,6 +91,11 @@ class CalibrationPoint:
     cycle with the piston against it, when the check itself ran off the stop (None: the
     check ran at the stop, its own ``encoder_m``)."""
 
+    @property
+    def stop_reading_m(self) -> float:
+        """The encoder at the point's end stop: its mark, or its own reading (a check there)."""
+        return self.stop_encoder_m if self.stop_encoder_m is not None else self.encoder_m
+
 
 @dataclass(frozen=True)
 class CalibrationPriors:
@@ -426,11 +431,7 @@ def calibrate_full(
             pri[name] = sd
     sc_arr = np.array(scale)
     stops = [(k, p.end_stop) for k, p in enumerate(points) if p.end_stop in (-1, 1)]
-    # the encoder at each end stop: the check's own reading, or one taken at the stop
-    stop_enc: dict[int, float] = {}
-    for k, _ in stops:
-        m = points[k].stop_encoder_m
-        stop_enc[k] = float(enc[k]) if m is None else float(m)
+    stop_enc = {k: points[k].stop_reading_m for k, _ in stops}  # the encoder at each stop
 
     def unpack(x: np.ndarray) -> dict[str, float]:
         v = dict.fromkeys(("o", *order), 0.0)

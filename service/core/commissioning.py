@@ -204,11 +204,6 @@ def point_from_result(
     )
 
 
-def _stop_reading(p: CalibrationPoint) -> float:
-    """The encoder at the point's end stop: its mark, or its own reading (a check there)."""
-    return p.stop_encoder_m if p.stop_encoder_m is not None else p.encoder_m
-
-
 def anchor(
     p: CalibrationPoint,
     params: ActuatorParams,
@@ -260,13 +255,13 @@ def plan(
         ref = side * h - e
     for _, p in points:
         if p.end_stop in (-1, 1):
-            ref = p.end_stop * h - _stop_reading(p)
+            ref = p.end_stop * h - p.stop_reading_m
     done: dict[int, tuple[str, float]] = {}
     for cid, p in points:
         # a point declared at an end stop is there (an absolute sensor's is its band's end);
         # one anchored at a mark is where the mark says
         if p.end_stop in (-1, 1):
-            pos = p.end_stop * h + (p.encoder_m - _stop_reading(p))
+            pos = p.end_stop * h + (p.encoder_m - p.stop_reading_m)
         else:
             pos = _position(p, params, ref)
         for i, t in enumerate(tg):

@@ -62,6 +62,17 @@ class Case:
 
 MODEL = ("model invalid", "not converged", "observability lost")
 
+def _stated(
+    name: str, injected: str, expected: str, ch: Any, mode: Any, value: float,
+    stated: dict[str, float],
+) -> Case:
+    """A sensor fault from the start, with the sensors' quality the description states: the
+    check must end ok within its uncertainty."""
+    sensors = (SensorFault(start_s=0.0, chamber=ch, mode=mode, value=value),)
+    return Case(name, injected, expected, (), sensors=sensors, onset=None,
+                stated_sensors=stated)
+
+
 CASES = [
     Case("piston pushed (beyond friction)",
          "an external 200 N on the piston for 20 ms at 0.8 s (breakaway ≈ 120 N)",
@@ -94,23 +105,21 @@ CASES = [
          ("21 consecutive bad pressure samples",),
          sensors=(SensorFault(start_s=ONSET, chamber="p", mode="nan"),)),
     *(
-        Case(f"slowly drifting {ch.upper()} sensor, {v:+.0f} kPa/s",
-             f"the {ch.upper()} reading drifts by {v:+.0f} kPa/s from the start; the description "
-             "states a drift of 0.5 kPa/s (1 σ)",
-             "ok within its uncertainty (the drift is twice what the description states, "
-             "and the interval carries it)", (),
-             sensors=(SensorFault(start_s=0.0, chamber=ch, mode="drift", value=v * 1e3),),
-             onset=None, stated_sensors={"drift_uncertainty_pa_s": 500.0})
+        _stated(f"slowly drifting {ch.upper()} sensor, {v:+.0f} kPa/s",
+                f"the {ch.upper()} reading drifts by {v:+.0f} kPa/s from the start; the "
+                "description states a drift of 0.5 kPa/s (1 σ)",
+                "ok within its uncertainty (the drift is twice what the description states, "
+                "and the interval carries it)",
+                ch, "drift", v * 1e3, {"drift_uncertainty_pa_s": 500.0})
         for ch, v in (("p", 1.0), ("p", -1.0), ("n", -1.0))
     ),
     *(
-        Case(f"{ch.upper()} sensor offset {v:+.0f} kPa",
-             f"the {ch.upper()} reading is {v:+.0f} kPa off from the start; the description "
-             "states 1 kPa (1 σ)",
-             "ok within its uncertainty (the tables read at the wrong pressure: the interval "
-             "carries the stated offset)", (),
-             sensors=(SensorFault(start_s=0.0, chamber=ch, mode="offset", value=v * 1e3),),
-             onset=None, stated_sensors={"offset_uncertainty_pa": 1000.0})
+        _stated(f"{ch.upper()} sensor offset {v:+.0f} kPa",
+                f"the {ch.upper()} reading is {v:+.0f} kPa off from the start; the "
+                "description states 1 kPa (1 σ)",
+                "ok within its uncertainty (the tables read at the wrong pressure: the "
+                "interval carries the stated offset)",
+                ch, "offset", v * 1e3, {"offset_uncertainty_pa": 1000.0})
         for ch, v in (("p", -2.0), ("p", 2.0), ("n", 2.0))
     ),
     Case("sticking valve", "valve P's spool moves only when the command is 0.3 V away",
