@@ -16,12 +16,13 @@ cannot (the valve ratio and the dead volumes from the position, eq. 6 of
 :mod:`~service.core.estimator`):
 
 * absolute sensor (trusted at commissioning: the fit's offset prior is 0): one check in each
-  of four bands of the stroke, the outer two within a tenth of the half-stroke of the end
-  stops (where the small chamber's valve works nearest neutral and the valves' error on
-  ŷ changes fastest), the inner two at 30–60 % of each half;
+  of four bands of the stroke, the outer two at 82–92 % of each half-stroke (where the
+  small chamber's valve works near neutral and the valves' error on ŷ changes fastest, but
+  not within the last tenth, where that error no longer follows the fit's model), the
+  inner two at 30–50 % of each half;
 * incremental encoder: the same four bands, the outer two *anchored* at their end stops:
   the person moves the piston against the stop and the service reads the encoder there (a
-  mark, no check), then the check runs at 90–100 % of that half-stroke. The marks give the
+  mark, no check), then the check runs at 82–92 % of that half-stroke. The marks give the
   encoder offset and the dead-volume split, which no check inside the stroke can tell
   apart, while the checks stay off the stops, where the small chamber's valve works
   deepest near neutral (``docs/estimator.md``: checks at the stops themselves left the
@@ -71,6 +72,7 @@ __all__ = [
     "acceptable",
     "contribution",
     "disagreement",
+    "calibrated_position",
     "drifted",
 ]
 
@@ -143,23 +145,36 @@ class Plan:
         }
 
 
+OUTER = (0.82, 0.92)
+"""The outer bands, as fractions of the half-stroke from the centre (either side).
+Off the end stops: within the last tenth of the stroke the small chamber's valve works so
+near neutral that its error no longer follows the fit's model (on 108 mismatched plants
+with checks on a grid of positions, outer points at 97 % left a calibrated p95 of 0.098 mm,
+at 90 % 0.083 mm, at 80 % 0.088 mm; ``docs/estimator.md``)."""
+INNER = (0.3, 0.5)
+"""The inner bands (fractions of the half-stroke from the centre)."""
+_OUT = f"{OUTER[0] * 100:.0f}–{OUTER[1] * 100:.0f} %"
+_IN = f"{INNER[0] * 100:.0f}–{INNER[1] * 100:.0f} %"
+
+
 def targets(sensor_kind: str) -> tuple[Target, ...]:
     """The four commissioning points of an actuator with this position sensor."""
-    if sensor_kind == "incremental":
-        return (
-            Target("− end", -1.0, -0.9, -1, "move the piston to 90–100 % of the − half-stroke "
-                   "(within a tenth of the half-stroke of the marked − end stop)"),
-            Target("− middle", -0.6, -0.3, 0, "move the piston to 30–60 % of the − half-stroke"),
-            Target("+ middle", 0.3, 0.6, 0, "move the piston to 30–60 % of the + half-stroke"),
-            Target("+ end", 0.9, 1.0, 1, "move the piston to 90–100 % of the + half-stroke "
-                   "(within a tenth of the half-stroke of the marked + end stop)"),
-        )
-    return (
-        Target("− end", -1.0, -0.9, 0, "move the piston to 90–100 % of the − half-stroke"),
-        Target("− middle", -0.6, -0.3, 0, "move the piston to 30–60 % of the − half-stroke"),
-        Target("+ middle", 0.3, 0.6, 0, "move the piston to 30–60 % of the + half-stroke"),
-        Target("+ end", 0.9, 1.0, 0, "move the piston to 90–100 % of the + half-stroke"),
-    )
+    inc = sensor_kind == "incremental"
+    out: list[Target] = []
+    for name, side, frac, pct in (
+        ("− end", -1, OUTER, _OUT),
+        ("− middle", -1, INNER, _IN),
+        ("+ middle", 1, INNER, _IN),
+        ("+ end", 1, OUTER, _OUT),
+    ):
+        lo, hi = sorted((side * frac[0], side * frac[1]))
+        outer = frac is OUTER
+        sign = "−" if side < 0 else "+"
+        text = f"move the piston to {pct} of the {sign} half-stroke"
+        if inc and outer:
+            text += f" (the marked {sign} end stop at 100 %)"
+        out.append(Target(name, lo, hi, side if inc and outer else 0, text))
+    return tuple(out)
 
 
 def _num(v: Any) -> float | None:
@@ -211,7 +226,7 @@ def anchor(
     taken: Sequence[int] = (),
 ) -> CalibrationPoint:
     """``p`` anchored at a marked end stop when it lies in that stop's band of the plan
-    (within a tenth of the half-stroke of the mark, by the encoder) and no point of the
+    (82–92 % of the half-stroke from the centre, by the encoder and the mark) and no point of the
     session is anchored there yet (``taken``); else ``p`` as it is. ``marks``: end stop
     (−1, +1) → the encoder read with the piston against it, this power cycle."""
     if p.end_stop or params.position_sensor.kind != "incremental":
@@ -257,6 +272,7 @@ def plan(
         if p.end_stop in (-1, 1):
             ref = p.end_stop * h - p.stop_reading_m
     done: dict[int, tuple[str, float]] = {}
+    outer = {-1: 0, 1: len(tg) - 1}  # the targets run from the − end to the + end
     for cid, p in points:
         # a point declared at an end stop is there (an absolute sensor's is its band's end);
         # one anchored at a mark is where the mark says
@@ -268,8 +284,10 @@ def plan(
             if t.end_stop:
                 if p.end_stop == t.end_stop:
                     done[i] = (cid, pos)
-            elif (p.end_stop == 0 or kind == "absolute") and t.lo * h <= pos <= t.hi * h:
+            elif p.end_stop == 0 and t.lo * h <= pos <= t.hi * h:
                 done[i] = (cid, pos)
+            elif p.end_stop and i == outer[p.end_stop]:
+                done[i] = (cid, pos)  # an absolute sensor's check at a stop: its end's point
     steps = tuple(
         StepStatus(t, done[i][0] if i in done else None, done[i][1] if i in done else None)
         for i, t in enumerate(tg)
@@ -372,6 +390,24 @@ def disagreement(cal: Calibration, params: ActuatorParams, p: CalibrationPoint) 
     cov = np.array(cal.budget_covariance(), dtype=float).reshape(5, 5)
     var = sig * sig + float(jac @ cov @ jac)
     return abs(lr - model) / math.sqrt(max(var, 1e-30))
+
+
+def calibrated_position(cal: Calibration, params: ActuatorParams, p: CalibrationPoint) -> float:
+    r"""Where ``cal`` places a check with this raw volume ratio and these valve operating
+    points, m: the inverse of the fit's model,
+
+    .. math:: \frac{V_{P0}+δ_P+S\,y}{V_{N0}+δ_N-S\,y} = \hat\rho\,(1+r)\,
+              e^{β_P φ_P(Q_P) - β_N φ_N(Q_N)}
+
+    (``calibrate_full``; eq. 6). What a calibrated check reports, less the thermal
+    re-evaluation at the new volumes (within a few µm): used to try plans offline."""
+    c = params.cylinder
+    lr, _ = point_log_ratio(p, c)
+    fp = phi(p.q_p_kg_s, cal.qc_p) if p.q_p_kg_s is not None else 0.0
+    fn = phi(p.q_n_kg_s, cal.qc_n) if p.q_n_kg_s is not None else 0.0
+    e = math.exp(lr + math.log1p(cal.ratio_error) + cal.beta_p * fp - cal.beta_n * fn)
+    vp0, vn0 = c.v_p0 + cal.delta_p_m3, c.v_n0 + cal.delta_n_m3
+    return (e * vn0 - vp0) / (c.piston_area_m2 * (1.0 + e))
 
 
 def drifted(old: Calibration, new: Calibration, z: float = 3.0) -> str:

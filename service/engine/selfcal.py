@@ -32,7 +32,7 @@ commissioning``) or ``standstill commission AID``: start a session (only its poi
 count), then for each step of the plan move the piston where it says and ask for a point
 (the service runs the check and remembers where it was); an encoder's end stops are
 *marked* first (``mark``: the service reads the encoder with the piston against the stop,
-and the plan's outer checks, at 90–100 % of each half-stroke, are anchored there);
+and the plan's outer checks, at 82–92 % of each half-stroke, are anchored there);
 the calibration is fitted when the plan is complete (or on ``finish``). The operation is
 ``commissioning`` of the service's API (``diag/service/<instance>/api/commissioning``,
 :data:`ACTIONS`); :meth:`SelfCalibration.api` answers it in-process.

@@ -55,8 +55,8 @@ def test_commissioning_an_encoder_over_rest(api: tuple[FakePort, TestClient]) ->
     assert st["aid"] == ENC and st["session"] is False and st["calibration"] is None
     assert st["drift"] == "" and st["check_id"] is None
     assert [(s["name"], s["range"], s["end_stop"], s["done"]) for s in st["plan"]["steps"]] == [
-        ("− end", [-1.0, -0.9], -1, False), ("− middle", [-0.6, -0.3], 0, False),
-        ("+ middle", [0.3, 0.6], 0, False), ("+ end", [0.9, 1.0], 1, False),
+        ("− end", [-0.92, -0.82], -1, False), ("− middle", [-0.5, -0.3], 0, False),
+        ("+ middle", [0.3, 0.5], 0, False), ("+ end", [0.82, 0.92], 1, False),
     ]  # fmt: skip
     assert st["plan"]["next_action"] == "mark"
     r = c.post(url, headers=AUTH)
@@ -83,7 +83,7 @@ def test_commissioning_an_encoder_over_rest(api: tuple[FakePort, TestClient]) ->
     assert st["session"] is False and st["plan"]["complete"]
     assert [s["check_id"] for s in st["plan"]["steps"]] == ids
     h = sim.params("incremental").cylinder.half_stroke_m
-    assert st["plan"]["steps"][0]["position_m"] == pytest.approx(-0.95 * h, abs=2e-6)
+    assert st["plan"]["steps"][0]["position_m"] == pytest.approx(-0.87 * h, abs=2e-6)
     cal = st["calibration"]
     assert cal["version"] == 1 and cal["model"] == "full" and cal["end_stops"] == 2
     assert abs(cal["offset_m"] - sim.OFFSET) < max(3 * cal["sigma_offset_m"], 0.1e-3)

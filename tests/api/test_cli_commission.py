@@ -88,7 +88,7 @@ def test_the_guided_plan_ends_with_a_calibration(env: Env) -> None:
     ) in out
     assert "next: move the piston against its + end stop and mark it there" in out
     assert f"+ end stop marked: the encoder reads {sim.stop_reading(1) * 1e3:+.3f} mm" in out
-    assert "next: move the piston to 90–100 % of the − half-stroke" in out
+    assert "next: move the piston to 82–92 % of the − half-stroke" in out
     assert "[bold" not in out  # no markup shown as text
     assert out.count("homing ok") == 4 and "✓ + end" in out
 

@@ -24,6 +24,7 @@ from service.core.commissioning import (
     MAX_CALIBRATION_M,
     acceptable,
     anchor,
+    calibrated_position,
     contribution,
     disagreement,
     drifted,
@@ -100,11 +101,11 @@ def incremental() -> Commissioned:
 def test_targets_of_each_sensor_kind() -> None:
     abs_t = targets("absolute")
     assert [(t.lo, t.hi, t.end_stop) for t in abs_t] == [
-        (-1.0, -0.9, 0), (-0.6, -0.3, 0), (0.3, 0.6, 0), (0.9, 1.0, 0)
+        (-0.92, -0.82, 0), (-0.5, -0.3, 0), (0.3, 0.5, 0), (0.82, 0.92, 0)
     ]  # fmt: skip
     inc_t = targets("incremental")
     assert [(t.lo, t.hi, t.end_stop) for t in inc_t] == [
-        (-1.0, -0.9, -1), (-0.6, -0.3, 0), (0.3, 0.6, 0), (0.9, 1.0, 1)
+        (-0.92, -0.82, -1), (-0.5, -0.3, 0), (0.3, 0.5, 0), (0.82, 0.92, 1)
     ]  # fmt: skip
     assert "end stop" in inc_t[0].instruction and "end stop" in inc_t[3].instruction
 
@@ -120,22 +121,22 @@ def test_plan_progress_and_next_step_of_an_absolute_sensor(absolute: Commissione
     pl = plan(params, [])
     assert pl.sensor_kind == "absolute" and pl.points == 0 and not pl.complete
     assert pl.next_instruction == (
-        "move the piston to 90–100 % of the − half-stroke, then run a self-check there"
+        "move the piston to 82–92 % of the − half-stroke, then run a self-check there"
     )
-    # −23.75 mm is −0.95 h: the − end; 0 is no target; +10 mm (0.4 h) is + middle
-    pts = [("a", _pt(-0.95 * h)), ("b", _pt(0.0)), ("c", _pt(0.4 * h))]
+    # −21.75 mm is −0.87 h: the − end; 0 is no target; +10 mm (0.4 h) is + middle
+    pts = [("a", _pt(-0.87 * h)), ("b", _pt(0.0)), ("c", _pt(0.4 * h))]
     pl = plan(params, pts)
     done = {s.target.name: (s.check_id, s.position_m) for s in pl.steps if s.check_id}
-    assert done == {"− end": ("a", pytest.approx(-0.02375)), "+ middle": ("c", pytest.approx(0.01))}
+    assert done == {"− end": ("a", pytest.approx(-0.02175)), "+ middle": ("c", pytest.approx(0.01))}
     assert pl.points == 3 and not pl.complete
-    assert pl.next_instruction.startswith("move the piston to 30–60 % of the − half-stroke")
-    # the newest point of a target counts
-    pts += [("d", _pt(-0.45 * h)), ("e", _pt(0.95 * h)), ("f", _pt(-0.92 * h))]
+    assert pl.next_instruction.startswith("move the piston to 30–50 % of the − half-stroke")
+    # the newest point of a target counts; at 95 % a point is in no band
+    pts += [("d", _pt(-0.45 * h)), ("e", _pt(0.87 * h)), ("f", _pt(-0.9 * h)), ("g", _pt(0.95 * h))]
     pl = plan(params, pts)
     assert [s.check_id for s in pl.steps] == ["f", "d", "c", "e"]
     assert pl.complete and pl.next_instruction == "all points collected: the calibration is fitted"
     d = pl.to_dict()
-    assert d["complete"] and d["points"] == 6 and d["steps"][0]["range"] == [-1.0, -0.9]
+    assert d["complete"] and d["points"] == 7 and d["steps"][0]["range"] == [-0.92, -0.82]
     assert [s["done"] for s in d["steps"]] == [True] * 4
 
 
@@ -167,21 +168,22 @@ def test_plan_of_an_encoder_marks_its_end_stops_and_anchors_its_outer_checks(
     pl = plan(params, [("m", mid)], marks)
     assert pl.steps[1].check_id is None  # by its encoder it is at −0.75 h
     assert pl.next_action == "point" and pl.marks == (-1,)
-    assert pl.next_instruction.startswith("move the piston to 90–100 % of the − half-stroke")
+    assert pl.next_instruction.startswith("move the piston to 82–92 % of the − half-stroke")
     # ... and anchors a check in its band, once
-    near = _pt(-0.95 * h - off)
+    near = _pt(-0.87 * h - off)
     a = anchor(near, params, marks)
     assert a.end_stop == -1 and a.stop_encoder_m == -h - off
     assert anchor(near, params, marks, taken=[-1]) == near  # the stop has its point already
     assert anchor(_pt(-0.8 * h - off), params, marks) == _pt(-0.8 * h - off)  # off the band
+    assert anchor(_pt(-0.95 * h - off), params, marks) == _pt(-0.95 * h - off)  # too near
     assert anchor(near, params, {}) == near and anchor(near, absolute_params(), marks) == near
     plus = _pt(0.45 * h - off, y_hat_m=0.0)  # the estimate says 0; the encoder says +0.45 h
     pl = plan(params, [("m", mid), ("s", a), ("p", plus)], marks)
     by = {s.target.name: s for s in pl.steps}
-    assert by["− end"].check_id == "s" and by["− end"].position_m == pytest.approx(-0.95 * h)
+    assert by["− end"].check_id == "s" and by["− end"].position_m == pytest.approx(-0.87 * h)
     assert by["+ middle"].check_id == "p" and by["+ middle"].position_m == pytest.approx(0.45 * h)
     assert by["− middle"].check_id is None and by["+ end"].check_id is None
-    assert pl.next_instruction.startswith("move the piston to 30–60 % of the − half-stroke")
+    assert pl.next_instruction.startswith("move the piston to 30–50 % of the − half-stroke")
     assert plan(params, [("s", a)], marks).to_dict()["marks"] == [-1]
     # a check at the stop itself (the earlier plan) still serves as its band's point
     at_stop = _pt(h - off, end_stop=1)
@@ -252,8 +254,8 @@ def test_point_from_result_refuses_what_cannot_serve(over: dict[str, Any]) -> No
 
 
 def test_point_from_a_simulated_check(absolute: Commissioned) -> None:
-    _, p = absolute.points[1]  # − middle: −11.25 mm (the band's middle, −0.45 h)
-    assert p.encoder_m == pytest.approx(-0.01125)
+    _, p = absolute.points[1]  # − middle: −10 mm (the band's middle, −0.4 h)
+    assert p.encoder_m == pytest.approx(-0.01)
     assert p.volume_ratio is not None and 0.3 < p.volume_ratio < 0.7
     assert p.sigma_m is not None and 1e-5 < p.sigma_m < 2e-4
     assert p.q_p_kg_s is not None and p.q_n_kg_s is not None and p.q_n_kg_s > p.q_p_kg_s
@@ -304,6 +306,11 @@ def test_the_absolute_plan_fits_the_valve_ratio_and_removes_its_bias(
     again = point_from_result(fixed)
     assert again is not None and again.volume_ratio == pytest.approx(fresh.volume_ratio, rel=1e-3)
     assert disagreement(cal, c.params, again) < 1.0
+    # the calibration placing the uncalibrated check offline is the calibrated check's ŷ
+    y_off = calibrated_position(cal, c.params, fresh)
+    assert y_off == pytest.approx(fixed["y_hat_m"], abs=5e-6)
+    # and it inverts the model that disagreement() measures against
+    assert disagreement(cal, c.params, replace(fresh, encoder_m=y_off - cal.offset_m)) < 1e-6
 
 
 def test_the_encoder_plan_fits_the_offset_from_its_end_stops(incremental: Commissioned) -> None:
@@ -311,7 +318,7 @@ def test_the_encoder_plan_fits_the_offset_from_its_end_stops(incremental: Commis
     cal, pts = c.cal, [p for _, p in c.points]
     pl = plan(c.params, c.points)
     assert pl.complete
-    assert [s.position_m for s in pl.steps][::3] == pytest.approx([-0.95 * c.h, 0.95 * c.h])
+    assert [s.position_m for s in pl.steps][::3] == pytest.approx([-0.87 * c.h, 0.87 * c.h])
     assert cal.end_stops == 2 and cal.points == 4
     assert abs(cal.ratio_error - TRUE_R) < 2.0 * cal.sigma_ratio
     assert abs(cal.offset_m - OFFSET) < max(3 * cal.sigma_offset_m, 0.1e-3), cal.offset_m

@@ -263,7 +263,7 @@ def test_commissioning_an_encoder_through_the_plan(fake: FakePort) -> None:
                 f"{sim.stop_reading(side) * 1e3:+.3f} mm there"
             )
             assert st["plan"]["next_action"] == "point" and st["pending_checks"] == []
-            assert st["plan"]["next"].startswith("move the piston to 90–100 % of the")
+            assert st["plan"]["next"].startswith("move the piston to 82–92 % of the")
         else:
             assert st["plan"]["next_action"] == "point"
         st = status(fake, ENC, action="point")
@@ -279,8 +279,8 @@ def test_commissioning_an_encoder_through_the_plan(fake: FakePort) -> None:
             assert st["session"] and st["calibration"] is None
             assert st["note"] == st["plan"]["next"]  # what to do next
     steps = st["plan"]["steps"]
-    assert steps[0]["position_m"] == pytest.approx(-0.95 * h, abs=2e-6)  # by the mark
-    assert steps[3]["position_m"] == pytest.approx(0.95 * h, abs=2e-6)
+    assert steps[0]["position_m"] == pytest.approx(-0.87 * h, abs=2e-6)  # by the mark
+    assert steps[3]["position_m"] == pytest.approx(0.87 * h, abs=2e-6)
     assert st["session"] is False and st["calibration"]["version"] == 1
     assert st["note"] == "calibration v1 in force (commissioning)"
     version, cal = fake.calibrations_set[ENC]

@@ -13,7 +13,7 @@ conditioned, the end stops included for an encoder:
    encoder, when ``plan.next_action`` is ``mark``, move the piston against that end stop and
    ``POST …/commissioning/stops`` with ``at`` (``end_stop_minus``, ``end_stop_plus``): the
    service reads the encoder there (no check runs), and the plan's outer checks, at
-   90–100 % of that half-stroke, are anchored at the mark;
+   82–92 % of that half-stroke, are anchored at the mark;
 4. when the plan is complete the calibration is fitted, versioned, put in force and
    published; ``POST …/commissioning/finish`` fits it from the points so far.
 
