@@ -16,7 +16,9 @@ After ``--seconds`` it reads every actuator's ``stats`` (the adapter's
 ``real_time_factor``, loop timing and CPU, overruns, and per check the late
 ticks: pressure samples between the first command and the release with no
 unexpired command applied, and with ``--measure-latency`` the command latency
-at arrival), releases, and stops the plant. It prints one row per N.
+at arrival), releases, and stops the plant. It prints one row per N, with the
+echo's own CPU (this process: its loop thread and Zenoh's threads), the floor
+under what any Python service answering every sample over zenoh-python costs.
 
     python -m plant_adapter.fleet_bench [--n 1 10 20 50] [--seconds 10] [--load] [--idle]
         [--measure-latency]
@@ -211,9 +213,11 @@ def run_row(
                     time.sleep(0.05)
             time.sleep(1.0)  # settle
             cpu0, w0 = _cpu_s(plant.pid), time.monotonic()
+            echo_cpu0 = time.process_time()  # this process: the echo and its Zenoh threads
             samples0 = echo.samples
             time.sleep(seconds)
             cpu, wall = _cpu_s(plant.pid) - cpu0, time.monotonic() - w0
+            echo_cpu = time.process_time() - echo_cpu0
             samples = echo.samples - samples0
             stats = {a: _stats(session, a) for a in aids}
             for a in aids:
@@ -247,6 +251,8 @@ def run_row(
         "latency_median_ms": 1e3 * sorted(lat)[len(lat) // 2] if lat else None,
         "overruns": st0["overruns"],
         "plant_cpu": cpu / wall,
+        "echo_cpu": echo_cpu / wall,
+        "echo_cpu_per_actuator": echo_cpu / wall / n,
         "samples_per_s": samples / wall,
         "late_ticks": late,
         "ticks": ticks,
@@ -289,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{_fmt(r['tick_p99_us'], '.0f')} µs, overruns {r['overruns']}, plant CPU "
                 f"{r['plant_cpu']:.2f} core (loop {_fmt(r['loop_cpu'], '.2f')}), "
                 f"{r['samples_per_s']:.0f} samples/s received, "
+                f"echo CPU {r['echo_cpu']:.2f} core ({r['echo_cpu_per_actuator']:.3f} per "
+                "actuator), "
                 f"{lat_txt}"
                 f"late ticks {r['late_ticks']} of {r['ticks']}, granted {r['granted']}",
                 flush=True,

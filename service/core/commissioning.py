@@ -149,8 +149,8 @@ OUTER = (0.82, 0.92)
 """The outer bands, as fractions of the half-stroke from the centre (either side).
 Off the end stops: within the last tenth of the stroke the small chamber's valve works so
 near neutral that its error no longer follows the fit's model (on 108 mismatched plants
-with checks on a grid of positions, outer points at 97 % left a calibrated p95 of 0.098 mm,
-at 90 % 0.083 mm, at 80 % 0.088 mm; ``docs/estimator.md``)."""
+with checks on a grid of positions, inner points at 40 %: outer points at 97 % left a
+calibrated p95 of 0.113 mm, at 90 % 0.083 mm, at 80 % 0.088 mm; ``bench.plan_grid``)."""
 INNER = (0.3, 0.5)
 """The inner bands (fractions of the half-stroke from the centre)."""
 _OUT = f"{OUTER[0] * 100:.0f}–{OUTER[1] * 100:.0f} %"
