@@ -490,6 +490,7 @@ class SelfCalibration:
                 "last_disagreement_sigma": st.last_z,
             }
         out["plan"] = plan(params, pts, marks).to_dict()
+        out["half_stroke_m"] = params.cylinder.half_stroke_m
         out["marks"] = {("end_stop_minus" if k < 0 else "end_stop_plus"): v
                         for k, v in sorted(marks.items())}  # fmt: skip
         cur = svc.calibration(aid)

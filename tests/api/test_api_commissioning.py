@@ -54,6 +54,7 @@ def test_commissioning_an_encoder_over_rest(api: tuple[FakePort, TestClient]) ->
     st = r.json()
     assert st["aid"] == ENC and st["session"] is False and st["calibration"] is None
     assert st["drift"] == "" and st["check_id"] is None
+    assert st["half_stroke_m"] == sim.params("incremental").cylinder.half_stroke_m  # the stroke
     assert [(s["name"], s["range"], s["end_stop"], s["done"]) for s in st["plan"]["steps"]] == [
         ("− end", [-0.92, -0.82], -1, False), ("− middle", [-0.5, -0.3], 0, False),
         ("+ middle", [0.3, 0.5], 0, False), ("+ end", [0.82, 0.92], 1, False),

@@ -215,6 +215,89 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
     assert urls and not [u for u in urls if TOKEN in u or READ_TOKEN in u]
 
 
+def test_commission_an_actuator_from_the_page(base_url: str) -> None:
+    """The commissioning panel: the plan's four bands on the stroke, a session started, a
+    point's check run where the piston is (−3 mm of abs-ui: in no band, so the point is
+    taken but no step is done), and the session ended; an encoder's panel offers the
+    end-stop marks."""
+    problems: list[str] = []
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.on(
+                "console",
+                lambda msg: (
+                    problems.append(f"console {msg.type}: {msg.text}")
+                    if msg.type == "error" and not _refusal_logged(msg.text)
+                    else None
+                ),
+            )
+            page.goto(base_url + "/")
+            page.fill("#token", TOKEN)
+            page.click("#token-save")
+            open_abs = page.locator('tr[data-aid="abs-ui"] button[data-action="commission"]')
+            sync_api.expect(open_abs).to_be_visible(timeout=15_000)
+            open_abs.click()
+            panel = page.locator("#commission-section")
+            sync_api.expect(panel).to_be_visible()
+            sync_api.expect(page.locator("#commission-title")).to_contain_text("abs-ui (absolute")
+            rows = page.locator("#commission-steps tbody tr")
+            sync_api.expect(rows).to_have_count(4)
+            sync_api.expect(rows.nth(0)).to_contain_text("−92 % … −82 %")
+            sync_api.expect(rows.nth(2)).to_contain_text("+30 % … +50 %")
+            sync_api.expect(page.locator("#commission-next")).to_contain_text(
+                "move the piston to 82–92 % of the − half-stroke"
+            )
+            sync_api.expect(page.locator("#commission-calibration")).to_contain_text("none yet")
+            assert page.locator("#commission-stroke .band").count() == 4
+            # an absolute sensor has no marks to take; before a session, only "Start"
+            assert not page.locator('button[data-action="c-mark"]').first.is_visible()
+            assert not page.locator('button[data-action="c-point"]').is_visible()
+
+            page.click('button[data-action="c-start"]')
+            session = page.locator("#commission-session")
+            sync_api.expect(session).to_have_attribute("data-session", "yes")
+            sync_api.expect(session).to_contain_text("0 taken")
+            page.click('button[data-action="c-point"]')
+            sync_api.expect(page.locator("#message")).to_contain_text("commissioning check")
+            sync_api.expect(page.locator("#check-state")).to_have_text(
+                "finished", timeout=45_000
+            )
+            outcome = page.locator("#check-outcome").get_attribute("data-outcome")
+            if outcome == "ok":  # a real-time check may abort on a loaded host
+                sync_api.expect(session).to_contain_text("1 taken", timeout=10_000)
+            for k in range(4):
+                assert rows.nth(k).get_attribute("data-done") == "no"  # −3 mm: in no band
+            page.click('button[data-action="c-cancel"]')
+            sync_api.expect(session).to_have_attribute("data-session", "no")
+
+            # an encoder's panel offers the marks once a session runs
+            page.click('tr[data-aid="home-ui"] button[data-action="commission"]')
+            sync_api.expect(page.locator("#commission-title")).to_contain_text("incremental")
+            page.click('button[data-action="c-start"]')
+            sync_api.expect(page.locator("#commission-next")).to_contain_text(
+                "against its − end stop and mark it there"
+            )
+            sync_api.expect(page.locator('button[data-at="end_stop_minus"]')).to_be_visible()
+            sync_api.expect(rows.nth(0)).to_contain_text("anchored at its marked stop")
+            shot_dir = os.environ.get("STANDSTILL_SCREENSHOTS")
+            if shot_dir:
+                page.locator("#commission-section").screenshot(
+                    path=str(Path(shot_dir) / "commissioning.png")
+                )
+            page.click('button[data-action="c-cancel"]')
+            sync_api.expect(session).to_have_attribute("data-session", "no")
+            page.click('button[data-action="c-close"]')
+            sync_api.expect(panel).to_be_hidden()
+        finally:
+            browser.close()
+    assert problems == []
+
+
 _REDOC_LOGO = "https://cdn.redoc.ly/redoc/logo-mini.svg"
 """ReDoc's bundle links its maker's logo from a CDN: the CSP blocks it (the page hides it)."""
 

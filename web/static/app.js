@@ -26,6 +26,7 @@
     total: 0,
     aids: [],
     auth: "",           // "" | "needed" | "refused": what the last read said of the token
+    commission: null,   // the actuator shown in the commissioning panel
   };
 
   // ------------------------------------------------------------------ http
@@ -217,6 +218,10 @@
           "data-action": "self_check", "data-aid": a.aid,
         }));
       }
+      actions.append(el("button", {
+        type: "button", text: "Commission", title: "collect the points of its self-calibration",
+        "data-action": "commission", "data-aid": a.aid,
+      }));
       if (busy) {
         if (a.active_check_state === "queued") {
           actions.append(el("span", { className: "tag queued",
@@ -558,6 +563,115 @@
     $("#page-next").disabled = page.next_offset === null;
   }
 
+  // ---------------------------------------------------------- commissioning
+  const pct = (f) => `${f < 0 ? "−" : "+"}${Math.round(Math.abs(f) * 100)} %`;
+
+  function commissionUrl(aid, tail) {
+    return `${API}/actuators/${encodeURIComponent(aid)}/commissioning${tail || ""}`;
+  }
+
+  async function loadCommission() {
+    const aid = state.commission;
+    if (!aid) return;
+    try {
+      renderCommission(await api(commissionUrl(aid)));
+    } catch (e) {
+      if (!state.auth) sayError(e);
+    }
+  }
+
+  function renderCommission(body) {
+    if (body.aid !== state.commission) return;
+    const p = body.plan || {};
+    const h = body.half_stroke_m || 0;
+    $("#commission-title").textContent = `— ${body.aid} (${p.sensor_kind || "?"} sensor)`;
+    const pending = (body.pending_checks || []).length;
+    const sess = $("#commission-session");
+    sess.textContent = body.session
+      ? `collecting points: ${p.points} taken${pending ? `, ${pending} check running` : ""}`
+      : "no session (the service still fits from its ordinary checks)";
+    sess.setAttribute("data-session", body.session ? "yes" : "no");
+    const c = body.calibration;
+    $("#commission-calibration").textContent = c
+      ? `v${c.version}: valve ratio ${(c.ratio_error * 100).toFixed(2)} ± `
+        + `${(c.sigma_ratio * 100).toFixed(2)} %, from ${c.points} checks`
+        + (c.end_stops ? ` (${c.end_stops} at end stops)` : "")
+        + (body.drift ? ` — drifted: ${body.drift}` : "")
+      : "none yet: the results are uncalibrated";
+    $("#commission-next").textContent = p.next || "—";
+    $("#commission-note").textContent = body.note || "—";
+    const tbody = $("#commission-steps tbody");
+    tbody.replaceChildren(...(p.steps || []).map((st) => el("tr", {
+      "data-step": st.name, "data-done": st.done ? "yes" : "no" }, [
+      el("td", { text: st.name }),
+      el("td", { text: `${pct(st.range[0])} … ${pct(st.range[1])}`
+        + (st.end_stop ? " (anchored at its marked stop)" : ""), title: st.instruction }),
+      el("td", { className: st.done ? "done" : "muted", text: st.done ? "✓ " + st.check_id : "—" }),
+      el("td", { text: st.position_m === null || st.position_m === undefined
+        ? "—" : fmtSigned(st.position_m) }),
+    ])));
+    // the stroke: −h … +h, the plan's bands, the marks and the points
+    const bar = $("#commission-stroke");
+    const x = (f) => `${(50 + 50 * Math.max(-1, Math.min(1, f))).toFixed(2)}%`;
+    const parts = [el("div", { className: "centre", style: { left: "50%" } })];
+    for (const st of p.steps || []) {
+      parts.push(el("div", { className: "band" + (st.done ? " done" : ""), title: st.name,
+        style: { left: x(st.range[0]), width: `${(50 * (st.range[1] - st.range[0])).toFixed(2)}%` } }));
+    }
+    if (h > 0) {
+      for (const st of p.steps || []) {
+        if (st.position_m !== null && st.position_m !== undefined) {
+          parts.push(el("div", { className: "point", title: `${st.name}: ${fmtSigned(st.position_m)}`,
+            style: { left: x(st.position_m / h) } }));
+        }
+      }
+    }
+    for (const side of p.marks || []) {
+      parts.push(el("div", { className: "mark", title: `${side < 0 ? "−" : "+"} end stop marked`,
+        style: { left: x(side) } }));
+    }
+    bar.replaceChildren(...parts);
+    const inc = p.sensor_kind === "incremental";
+    for (const b of document.querySelectorAll("#commission-actions button")) {
+      const act = b.getAttribute("data-action");
+      if (act === "c-mark") b.hidden = !inc || !body.session;
+      if (act === "c-point" || act === "c-finish" || act === "c-cancel") b.hidden = !body.session;
+      if (act === "c-start") b.hidden = !!body.session;
+    }
+  }
+
+  function openCommission(aid) {
+    state.commission = aid;
+    $("#commission-section").hidden = false;
+    $("#commission-title").textContent = `— ${aid}`;
+    loadCommission();
+  }
+
+  async function commissionAction(action, at) {
+    const aid = state.commission;
+    if (!aid) return;
+    const json = (b) => ({ method: "POST", headers: { "Content-Type": "application/json" },
+      body: JSON.stringify(b) });
+    const call = {
+      "c-start": [commissionUrl(aid), { method: "POST" }],
+      "c-mark": [commissionUrl(aid, "/stops"), json({ at })],
+      "c-point": [commissionUrl(aid, "/points"), json({ at: "inside" })],
+      "c-finish": [commissionUrl(aid, "/finish"), { method: "POST" }],
+      "c-cancel": [commissionUrl(aid), { method: "DELETE" }],
+    }[action];
+    try {
+      const body = await api(call[0], call[1]);
+      renderCommission(body);
+      if (body.note) say(`${aid}: ${body.note}`);
+      if (action === "c-point" && body.check_id) {
+        say(`${aid}: commissioning check ${body.check_id} started`);
+        watch(body.check_id);
+      }
+    } catch (e) {
+      sayError(e);
+    }
+  }
+
   // ------------------------------------------------------------- downloads
   async function download(ev) {
     // Plain links work while reads are open; with a token, fetch with it.
@@ -599,6 +713,13 @@
     } else if (action === "show") {
       ev.preventDefault();
       showStored(target.getAttribute("data-check"));
+    } else if (action === "commission") {
+      openCommission(target.getAttribute("data-aid"));
+    } else if (action === "c-close") {
+      state.commission = null;
+      $("#commission-section").hidden = true;
+    } else if (action.startsWith("c-")) {
+      commissionAction(action, target.getAttribute("data-at"));
     } else if (action === "filter") {
       ev.preventDefault();
       $("#f-aid").value = target.getAttribute("data-aid");
@@ -643,6 +764,7 @@
   showTokenState();
   refresh();
   setInterval(loadActuators, 2000);
+  setInterval(loadCommission, 2000);
   setInterval(loadReady, 5000);
   setInterval(loadSchedule, 10000);
 })();
