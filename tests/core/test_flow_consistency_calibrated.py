@@ -153,15 +153,19 @@ def _caught(r: Run) -> bool:
 
 
 def test_a_drifting_sensor_is_survived_calibrated_or_not(plants: list[Plant]) -> None:
-    """Measured (seed 2026, 30 drifts on 10 plants, 15 P and 15 N): calibrated, 29 of 30
-    end before the piston moves, 15 of them by the guard (``sensor:``) and 14 by the validity
-    gate (``model_invalid``); uncalibrated, the guard trips on none (the datasheet's null
-    flows hide a 20 kPa/s drift) and the validity gate ends 28. Every check that ends
-    ``model_invalid`` lets go at once: a restore would follow the readings the model does
-    not explain. With the restore on them (before this rule), 13 of the 30 uncalibrated
-    slid by 0.4–15 mm within 1 s of the release (and 9 calibrated, before the ``doubt_ratio``
-    rule). The one that slides either way is a drift that moved the piston 1.1 mm between
-    two position samples, before any guard could see it. No drift ends in a FAULT."""
+    """Measured (seed 2026, 30 drifts on 10 plants, 15 P and 15 N), with the plan's outer
+    checks at 82–92 % of the half-stroke: calibrated, 30 of 30 end before the piston moves,
+    18 of them by the guard (``sensor:``) and 12 by the validity gate (``model_invalid``);
+    uncalibrated, the guard trips on none (the datasheet's null flows hide a 20 kPa/s drift)
+    and 28 end unmoved. Every check that ends ``model_invalid`` lets go at once: a restore
+    would follow the readings the model does not explain. With the restore on them (before
+    this rule), 13 of the 30 uncalibrated slid by 0.4–15 mm within 1 s of the release (and
+    9 calibrated, before the ``doubt_ratio`` rule). The two uncalibrated that slide are
+    drifts that moved the piston (0.39 and 0.87 mm) before any guard could see them; the
+    motion guard ends them and lets go, and the piston, already moving, slides 12–14 mm
+    before the plant's hand-back has vented the chambers. (With the plan before, outer
+    checks at 90–100 %: calibrated 29 of 30, the one that slid by 1.1 mm.) No drift ends in
+    a FAULT."""
     t0 = time.perf_counter()
     cal: list[Run] = []
     uncal: list[Run] = []
@@ -185,6 +189,9 @@ def test_a_drifting_sensor_is_survived_calibrated_or_not(plants: list[Plant]) ->
     slid = [r for r in cal if r.moved_after_m > STILL_M]
     slid_u = [r for r in uncal if r.moved_after_m > STILL_M]
     print(f"within 1 s of the release: calibrated {len(slid)} slid, uncalibrated {len(slid_u)}")
+    for r in slid + slid_u:
+        print(f"  slid {r.moved_m * 1e6:.0f} µm while driven, {r.moved_after_m * 1e6:.0f} µm "
+              f"by 1 s after: {r.report.reason[:100]}")  # fmt: skip
     for r in cal + uncal:
         assert r.report.outcome is not Outcome.FAULT, r.report.reason  # never a verdict
         if r.report.reason_code == "model_invalid":
