@@ -576,7 +576,17 @@
     try {
       renderCommission(await api(commissionUrl(aid)));
     } catch (e) {
-      if (!state.auth) sayError(e);
+      if (e.status === 404) {
+        // no such actuator, or a service without commissioning (no store): say it once
+        state.commission = null;
+        $("#commission-session").textContent = `${e.code}: ${e.message}`;
+        $("#commission-steps tbody").replaceChildren();
+        for (const b of document.querySelectorAll("#commission-actions button")) {
+          b.hidden = b.getAttribute("data-action") !== "c-close";
+        }
+      } else if (!state.auth) {
+        sayError(e);
+      }
     }
   }
 
