@@ -162,10 +162,12 @@ def test_a_drifting_sensor_is_survived_calibrated_or_not(plants: list[Plant]) ->
     this rule), 13 of the 30 uncalibrated slid by 0.4–15 mm within 1 s of the release (and
     9 calibrated, before the ``doubt_ratio`` rule). The two uncalibrated that slide are
     drifts that moved the piston (0.39 and 0.87 mm) before any guard could see them; the
-    motion guard ends them and lets go, and the piston, already moving, slides 12–14 mm
-    before the plant's hand-back has vented the chambers. (With the plan before, outer
-    checks at 90–100 %: calibrated 29 of 30, the one that slid by 1.1 mm.) No drift ends in
-    a FAULT."""
+    motion guard ends them, the arrest pushes against the motion until the piston stops
+    (2.3 and 3.6 mm from y0), and nothing moves after the release; without the arrest the
+    piston, already moving, slid 12–14 mm before the plant's hand-back had vented the
+    chambers (:func:`test_the_arrest_stops_a_piston_a_drift_set_sliding`). (With the plan
+    before, outer checks at 90–100 %: calibrated 29 of 30, the one that slid by 1.1 mm.)
+    No drift ends in a FAULT."""
     t0 = time.perf_counter()
     cal: list[Run] = []
     uncal: list[Run] = []
@@ -200,6 +202,10 @@ def test_a_drifting_sensor_is_survived_calibrated_or_not(plants: list[Plant]) ->
             assert "released at once" in r.report.reason, r.report.reason
     assert len(slid) <= 2, [(r.moved_after_m, r.report.reason) for r in slid]
     assert len(slid_u) <= 2, [(r.moved_after_m, r.report.reason) for r in slid_u]
+    for r in slid + slid_u:  # stopped by the arrest, and nothing moves after the release
+        assert "arrested" in r.report.reason and r.check.restore_info["arrest"]["still"], r
+        assert r.moved_after_m <= r.moved_m + STILL_M, (r.moved_m, r.moved_after_m)
+        assert r.moved_after_m <= 5e-3, r.moved_after_m  # measured 2.3 and 3.6 mm
     # the guard ends a check before the true piston moves, and it names the sensor
     assert len(guard(cal)) >= 12, len(guard(cal))  # measured 15/30
     assert all(r.moved_m <= STILL_M for r in guard(cal)), [r.moved_m for r in guard(cal)]
@@ -263,3 +269,31 @@ def test_a_leak_beyond_the_limit_is_named_not_taken_for_a_sensor(plants: list[Pl
     print(f"\n{2 * len(plants)} leaks of 5 l/min: {named} stopped naming the leak, "
           f"{flagged} ok and flagged, {invalid} model invalid")
     assert named + flagged >= 2 * len(plants) - 3
+
+
+def test_the_arrest_stops_a_piston_a_drift_set_sliding(plants: list[Plant]) -> None:
+    """The uncalibrated drifts that slide the piston before any guard sees them, with the
+    arrest (``guards.arrest``) and without: without, the motion guard lets go at once and
+    the piston slides on; with it, the force is pushed against the motion (within
+    ``arrest_fraction`` of the margin) until the piston stops, then released. Measured
+    (seed 2026): the 2 that slide go 13.5 and 12.1 mm without, 2.3 and 3.6 mm with it,
+    every arrest ending with the piston still and nothing moving after the release."""
+    off = []
+    for pl in plants:
+        config = pl.config.with_(guards=replace(pl.config.guards, arrest=False))
+        for y0, seed, drift in pl.drifts:
+            r = _check(pl.mp, y0, seed, config, pl.params, drift)
+            if r.moved_after_m > STILL_M:
+                off.append((pl, y0, seed, drift, r))
+    assert off, "no drift slid the piston: nothing to arrest"
+    for pl, y0, seed, drift, r in off:
+        a = _check(pl.mp, y0, seed, pl.config, pl.params, drift)
+        print(f"\n{pl.family} y0 {y0 * 1e3:+.1f} mm {drift}: without the arrest "
+              f"{r.moved_after_m * 1e3:.2f} mm, with it {a.moved_after_m * 1e3:.2f} mm "
+              f"({a.check.restore_info.get('arrest')})")
+        assert "arrested" not in r.report.reason
+        assert a.report.outcome is Outcome.ABORTED and a.report.offset_m is None
+        assert "arrested" in a.report.reason, a.report.reason
+        assert a.check.restore_info["arrest"]["still"], a.check.restore_info
+        assert a.moved_after_m <= a.moved_m + STILL_M  # nothing after the release
+        assert a.moved_after_m < 0.5 * r.moved_after_m, (a.moved_after_m, r.moved_after_m)

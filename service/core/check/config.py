@@ -75,11 +75,24 @@ class GuardSettings:
     """The description's stated standard uncertainties (valve null flows and gains, dead
     volumes, sensor drift and span) and the sensor noise enter the consistency guard's
     allowance at this many σ."""
+    arrest: bool = True
+    """On a motion abort that runs the controlled restore, push the force against the
+    motion until the piston stops (:class:`~.guards.Arrest`), then restore and release;
+    without it the restore stops at the next sample that shows the motion, and the
+    plant's hand-back lets a sliding piston slide on."""
+    arrest_rate_n_s: float = 2000.0
+    """Ramp rate of the arrest's force offset."""
+    arrest_fraction: float = 0.6
+    """The arrest's offset stays within this fraction of the margin (below
+    ``restore_force_fraction`` with the force guard's look-ahead)."""
+    arrest_still_s: float = 0.02
+    """The piston is still once it stays within ``motion_threshold_m`` this long."""
     doubt_ratio: float = 0.3
     """A check that ends on motion while the consistency guard's last |φ| is above this
-    fraction of its allowance is released at once, without the controlled restore: the
-    pressures do not follow the flows, and a restore driven by a drifting reading would
-    push the true force further out (on 30 seeded 20 kPa/s drifts on calibrated datasheet
+    fraction of its allowance gets no controlled restore (only the ``arrest``, with p_T
+    held where it is; released at once without it): the pressures do not follow the
+    flows, and a restore driven by a drifting reading would push the true force further
+    out (on 30 seeded 20 kPa/s drifts on calibrated datasheet
     plants, such restores slid 9 pistons by 0.4–11 mm within 1 s). A check that ends
     ``model_invalid`` is always released at once (``machine._NO_RESTORE_INVALID``)."""
 

@@ -31,6 +31,7 @@ __all__ = [
     "force_trip",
     "governor_speed",
     "limit_pressurisation",
+    "Arrest",
     "ConsistencyModel",
     "CheckContext",
     "FlowConsistency",
@@ -107,6 +108,69 @@ def limit_pressurisation(
     if abs(q_t) > q_lim:
         return math.copysign(q_lim, q_t), True
     return q_t, False
+
+
+@dataclass
+class Arrest:
+    """After a motion abort, push the force against the motion until the piston stops.
+
+    The position sensor is the one stream that shows the piston moves; the pressures may be
+    what is wrong (a drifting reading the force loop followed). So the offset ``df`` added
+    to the restore's force reference ramps at ``rate_n_s`` against the last motion seen,
+    within ``±limit_n`` of F0, and holds once the piston has stayed within ``threshold_m``
+    of its last position for ``still_s``. A motion is believed on two samples in a row
+    beyond ``threshold_m`` (a lone outlier turns nothing); a reversal turns the ramp.
+    A positive force moves the piston towards +y (eq. 4 with eq. 2's V_P = V0 + S·y).
+    """
+
+    direction: float
+    """+1: the piston moves towards +y; −1: towards −y."""
+    ref_t: float
+    ref_y: float
+    threshold_m: float
+    still_s: float
+    limit_n: float
+    rate_n_s: float
+    df_n: float = 0.0
+    still: bool = False
+    still_at: float | None = None
+    reversals: int = 0
+    peak_n: float = 0.0
+    _pending: float | None = None
+
+    def on_position(self, t: float, y: float) -> None:
+        d = y - self.ref_y
+        if abs(d) > self.threshold_m:
+            if self._pending is None or (self._pending - self.ref_y) * d <= 0.0:
+                self._pending = y  # believed once the next sample agrees
+                return
+            self._pending = None
+            new = 1.0 if d > 0.0 else -1.0
+            if new != self.direction:
+                self.reversals += 1
+            self.direction, self.ref_t, self.ref_y = new, t, y
+            self.still, self.still_at = False, None
+            return
+        self._pending = None
+        if not self.still and t - self.ref_t >= self.still_s:
+            self.still, self.still_at = True, t
+
+    def step(self, dt: float) -> float:
+        """The force offset for this sample, N."""
+        if not self.still:
+            df = self.df_n - self.direction * self.rate_n_s * dt
+            lim = self.limit_n
+            self.df_n = lim if df > lim else -lim if df < -lim else df
+            if abs(self.df_n) > self.peak_n:
+                self.peak_n = abs(self.df_n)
+        return self.df_n
+
+    def info(self) -> dict[str, object]:
+        return {
+            "peak_force_n": round(self.peak_n, 1),
+            "still": self.still,
+            "reversals": self.reversals,
+        }
 
 
 # ------------------------------------------------------------------ flow consistency

@@ -30,6 +30,13 @@ decided (ABORTED), p_T^d ramps from the measured p_T back to p_T0 with the
 force held at F0 and ŷ frozen, within ``abort_restore_max_s``; then the check
 is finished and the runner releases. When the data is gone (a gap, stale or
 bad samples, the window revoked) it is finished at once.
+
+On a **motion** (the abort's, or one seen during the restore) the restore also
+**arrests** the piston (:class:`~.guards.Arrest`): the force reference ramps
+against the motion, within ``arrest_fraction`` of the margin, until the position
+sensor shows it still; then the restore ends. When the pressures no longer follow
+the commanded flows (``doubt_ratio``), the arrest holds p_T where it is instead of
+restoring it.
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ from ..types import CheckKind, Outcome, Phase, PositionSample, PressureSample, V
 from ..valve_model import ValveModel
 from .config import CheckConfig
 from .guards import (
+    Arrest,
     FlowConsistency,
     flow_consistency,
     force_margin,
@@ -224,6 +232,7 @@ class StandstillCheck:
         self._restore_tau0 = 0.0
         self._restore_t0 = 0.0
         self._restore_from = 0.0
+        self._restore_to = 0.0
         self._restore_dur = 0.0
         self._restore_rate = config.restore_rate_pa_s
         self._aborting = False
@@ -238,6 +247,8 @@ class StandstillCheck:
         self._pending: tuple[PressureSample, bool] | None = None
         self._pos_suspect: float | None = None
         self._pos_ahead = 0
+        self._arrest: Arrest | None = None
+        """After a motion abort: the force pushed against the motion (``guards.arrest``)."""
 
     # ------------------------------------------------------------------ inputs
     def _set_phase(self, phase: Phase) -> None:
@@ -284,6 +295,15 @@ class StandstillCheck:
                 )
             return
         self._pos_ahead = 0
+        arrest = self._arrest
+        if arrest is not None and not self.finished:
+            # the motion is known: follow it (to push against it), never abort on it again
+            arrest.on_position(t, v)
+            if self.pos0 is not None:
+                self.max_disp = max(self.max_disp, abs(v - self.pos0))
+            self.position = v
+            self._last_pos_t = t
+            return
         if self.pos0 is not None and not self.finished:
             disp = abs(v - self.pos0)
             if disp > g.motion_threshold_m and g.enforce:
@@ -292,13 +312,17 @@ class StandstillCheck:
                     c["suspect_position"] += 1
                     self._last_pos_t = t
                     return
-                self._pos_suspect = None
+                v_prev, self._pos_suspect = self._pos_suspect, None
                 self.position = v
                 self._last_pos_t = t
                 self.max_disp = max(self.max_disp, disp)
-                self._abort_unless_in_doubt(
-                    f"motion: the position sensor moved {disp * 1e6:.1f} µm"
-                )
+                why = f"motion: the position sensor moved {disp * 1e6:.1f} µm"
+                if self._aborting and g.arrest:
+                    # during an abort's restore: push against it rather than let go
+                    self.reason += f"; {why} during the restore"
+                else:
+                    self._abort_unless_in_doubt(why)
+                self._start_arrest(t, v, v_prev)
                 return
             if self._pos_suspect is not None:
                 self._pos_suspect = None
@@ -334,15 +358,43 @@ class StandstillCheck:
         of its allowance): a reading may be drifting, and a restore driven by it would push
         the true force further out; then release at once."""
         fc = self.consistency
-        lim = self.config.guards.doubt_ratio
-        if fc is not None and fc.allowed > 0.0 and abs(fc.phi) > lim * fc.allowed:
-            self.abort(
-                f"{reason}; released at once: the pressures do not follow the flows (|φ| "
-                f"at {abs(fc.phi) / fc.allowed:.0%} of its allowance), so no restore on them",
-                restore=False,
+        g = self.config.guards
+        if fc is not None and fc.allowed > 0.0 and abs(fc.phi) > g.doubt_ratio * fc.allowed:
+            doubt = (
+                f"the pressures do not follow the flows (|φ| at "
+                f"{abs(fc.phi) / fc.allowed:.0%} of its allowance), so no restore on them"
             )
+            if g.arrest and g.enforce and self.phase in (_PRESSURISE, _EXCITE, _RESTORE):
+                # the piston slides on the true force: stop it on the position sensor,
+                # holding p_T where it is, then let go
+                self.abort(f"{reason}; {doubt}: arrested on the position sensor, then released")
+                if self._aborting:
+                    self._start_restore(self._p_t, self.config.abort_restore_rate_pa_s, self._p_t)
+                    self.restore_info["kind"] = "arrest"
+                return
+            self.abort(f"{reason}; released at once: {doubt}", restore=False)
         else:
             self.abort(reason)
+
+    def _start_arrest(self, t: float, v: float, v_prev: float) -> None:
+        """After a motion abort whose controlled restore runs: push against the motion (the
+        way the last two samples went: a piston the air springs carry back is heading for
+        its start)."""
+        g = self.config.guards
+        if not (g.arrest and g.enforce and self._aborting and not self.finished):
+            return
+        if self.pos0 is None or self._arrest is not None:
+            return
+        self._arrest = Arrest(
+            direction=1.0 if (v - v_prev if v != v_prev else v - self.pos0) > 0.0 else -1.0,
+            ref_t=t,
+            ref_y=v,
+            threshold_m=g.motion_threshold_m,
+            still_s=g.arrest_still_s,
+            limit_n=g.arrest_fraction * self.margin,
+            rate_n_s=g.arrest_rate_n_s,
+        )
+        self.restore_info["arrest"] = self._arrest.info()
 
     def abort(self, reason: str, restore: bool | None = None) -> None:
         """End the check as ABORTED with ``reason``.
@@ -527,10 +579,13 @@ class StandstillCheck:
                     return None
                 z1 = force - self.f0
 
+        # After a motion abort the loop holds F0 + df, df pushing against the motion.
+        arrest = self._arrest
+        z1c = z1 if arrest is None or self.finished else z1 - arrest.step(dt)
         # Trajectory time advances at rate `speed` (the excitation governor slows it).
         speed = 1.0
         if g.governor:
-            speed = governor_speed(z1, margin, g)
+            speed = governor_speed(z1c, margin, g)
             if speed < 1.0:
                 self.counters["governor_samples"] += 1
         # Until the estimator has seen enough flow to place the piston, ŷ is only y0: the
@@ -581,7 +636,7 @@ class StandstillCheck:
                 return None
         # Control law (eqs. 48, 49) and the inverse A-T transform at ŷ (eq. 24).
         q_a, q_t = control_law(
-            z1, z2, dp_d, self._hold_gains if blind else self.config.gains, self.model
+            z1c, z2, dp_d, self._hold_gains if blind else self.config.gains, self.model
         )
         if g.enforce:
             # Safety limiter: while ŷ may be wrong, pressurising leaks into the force
@@ -710,7 +765,7 @@ class StandstillCheck:
             )
         if self.phase is _RESTORE:
             return half_cosine(
-                self._restore_from, self.p_t0, self._restore_dur, tau - self._restore_tau0
+                self._restore_from, self._restore_to, self._restore_dur, tau - self._restore_tau0
             )
         return self.p_t0, 0.0
 
@@ -827,6 +882,10 @@ class StandstillCheck:
                     self._finalise()
         elif self.phase is _RESTORE:
             done = self._tau - self._restore_tau0 >= self._restore_dur + _RESTORE_SETTLE_S
+            arrest = self._arrest
+            if arrest is not None:
+                done = done and arrest.still
+                self.restore_info["arrest"] = arrest.info()
             over = (
                 self._aborting
                 and self._abort_t is not None
@@ -841,6 +900,11 @@ class StandstillCheck:
                 )
                 if self._aborting:
                     self._set_phase(_ABORTED)
+                    if arrest is not None:
+                        self.reason += (
+                            f"; arrested: the force pushed back by up to {arrest.peak_n:.0f} N"
+                            + ("" if arrest.still else ", the piston still moving")
+                        )
                     if not done:
                         self.reason += (
                             f"; restore cut at its {cfg.abort_restore_max_s:.1f} s bound "
@@ -906,12 +970,13 @@ class StandstillCheck:
             return
         self.y_final, self.u95 = b.y_hat_m, b.u95_m
 
-    def _start_restore(self, p_from: float, rate: float) -> None:
-        """Ramp p_T^d from ``p_from`` back to p_T0 (the force held at F0)."""
+    def _start_restore(self, p_from: float, rate: float, p_to: float | None = None) -> None:
+        """Ramp p_T^d from ``p_from`` back to p_T0, or to ``p_to`` (the force held at F0)."""
         self._restore_tau0 = self._tau
         self._restore_t0 = self._last_t if self._last_t is not None else 0.0
         self._restore_from = p_from
-        self._restore_dur = ramp_duration(p_from, self.p_t0, rate)
+        self._restore_to = self.p_t0 if p_to is None else p_to
+        self._restore_dur = ramp_duration(p_from, self._restore_to, rate)
         self._set_phase(_RESTORE)
 
     def _finalise(self) -> None:
