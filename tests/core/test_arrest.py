@@ -5,7 +5,13 @@ from __future__ import annotations
 
 import pytest
 
+from plant_adapter.sim.faults import Creep
 from service.core.check.guards import Arrest
+from service.core.check.report import PHASE_CODES
+from service.core.presets import project_config
+from service.core.types import Outcome, Phase
+
+from ..faults.harness import run_faulty
 
 THR = 5e-6
 
@@ -57,3 +63,31 @@ def test_a_lone_outlier_turns_nothing_and_a_confirmed_reversal_does() -> None:
     assert a.direction == -1.0 and a.reversals == 1 and a.ref_y == -30e-6
     a.step(0.001)
     assert a.df_n > 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("speed", [50e-6, -50e-6])
+def test_a_creeping_piston_is_pushed_against_then_released_once_still(speed: float) -> None:
+    """The piston carried at ±50 µm/s for 150 ms mid-excitation (the plant's ``Creep``):
+    the motion guard aborts, and the restore pushes the force against the creep (a
+    negative F − F0 for a +y creep), never beyond ``arrest_fraction`` of the margin (plus
+    the loop's tracking), and lets go only once the piston is still."""
+    cfg = project_config()
+    creep = Creep(start_s=0.8, speed_m_s=speed, duration_s=0.15)
+    r = run_faulty(y0=0.008, seed=12, check_config=cfg, check_id="creep", plant_faults=(creep,))
+    rep = r.report
+    assert rep.outcome is Outcome.ABORTED and rep.reason.startswith("motion:"), rep.reason
+    assert "arrested" in rep.reason and rep.offset_m is None
+    arrest = rep.restore["arrest"]
+    assert arrest["still"] and arrest["peak_force_n"] > 5.0, arrest
+    tr = rep.trace
+    assert rep.f0_n is not None and rep.margin_n is not None
+    restore = [f - rep.f0_n for f, ph in zip(tr["force_n"], tr["phase"], strict=True)
+               if ph == PHASE_CODES[Phase.RESTORE]]  # fmt: skip
+    assert restore
+    pushed = min(restore) if speed > 0 else max(restore)
+    assert pushed * speed < 0.0 and abs(pushed) > 5.0, pushed  # against the creep
+    assert max(map(abs, restore)) < cfg.guards.restore_force_fraction * rep.margin_n
+    # the creep ended at 0.95 s: the release comes after the piston stuck again
+    assert r.released_t is not None and r.released_t > 0.95
+    assert r.motion_after_m(r.released_t) <= 5e-6
