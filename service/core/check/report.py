@@ -59,9 +59,10 @@ class CheckReport:
     margin_n: float | None = None
     """Force margin used by the guards, ``static_friction_min_n − |F0 + load_n|``, N."""
     restore: dict[str, Any] = field(default_factory=dict)
-    """How the chambers were handed back: ``{"kind": "controlled" | "immediate" |
-    "not_needed", "completed": bool, "duration_s": float, "p_t_error_pa": float,
-    "force_error_n": float}``."""
+    """How the chambers were handed back: ``{"kind": "controlled" | "arrest" | "immediate"
+    | "not_needed", "completed": bool, "duration_s": float, "p_t_error_pa": float,
+    "force_error_n": float}``, with ``"stopped_by"`` when a second breach cut the restore
+    and, after a motion, ``"arrest": {"peak_force_n", "still", "reversals"}``."""
     reason_code: str | None = None
     """A machine-readable reason of an abort the check itself decided: ``model_invalid``
     (the model did not explain the data)."""
