@@ -14,7 +14,8 @@ in a URL the page asks for. Needs Debian's Chromium (/usr/bin/chromium) and the
 
 The API docs (``/docs``, ``/redoc``) are rendered with the network off: every request
 that leaves the app's own origin is aborted and counted (none may be made), in front
-of a scripted port (:class:`tests.fake_service.FakePort`; the docs need no engine).
+of a scripted port (:class:`tests.fake_service.FakePort`; the docs need no engine), and so
+is the panel of a service that does not answer commissioning.
 """
 
 from __future__ import annotations
@@ -380,3 +381,73 @@ def test_api_docs_render_with_the_network_off(
             browser.close()
     assert outside == [], outside
     assert problems == []
+
+
+@pytest.fixture(scope="module")
+def bare_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A scripted service without the self-calibration: commissioning answers 404."""
+    tmp = tmp_path_factory.mktemp("bare")
+    settings = Settings(
+        instance="bare", store={"path": tmp / "checks.sqlite3"}, http={"tokens": [TOKEN]}
+    )
+    with (
+        FakePort(settings) as port,
+        HttpServer(create_app(settings, port), "127.0.0.1", 0) as http,
+    ):
+        port.add("cyl-bare", sensor_kind="incremental")
+        yield http.url
+
+
+def test_a_service_without_commissioning_says_so_once_and_stops_asking(bare_url: str) -> None:
+    """The panel of a service that does not answer commissioning (no store): the 404's code
+    and message, only "close" left to press, and no more requests after that one (the page
+    polls an open panel every 2 s)."""
+    problems: list[str] = []
+    asked: list[str] = []
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.on(
+                "console",
+                lambda msg: (
+                    problems.append(f"console {msg.type}: {msg.text}")
+                    if msg.type == "error"
+                    and not _refusal_logged(msg.text)
+                    and "404" not in msg.text
+                    else None
+                ),
+            )
+            page.on(
+                "request",
+                lambda req: asked.append(req.url) if "/commissioning" in req.url else None,
+            )
+            page.goto(bare_url + "/")
+            page.fill("#token", TOKEN)
+            page.click("#token-save")
+            button = page.locator('tr[data-aid="cyl-bare"] button[data-action="commission"]')
+            sync_api.expect(button).to_be_visible(timeout=15_000)
+            button.click()
+            sync_api.expect(page.locator("#commission-section")).to_be_visible()
+            sync_api.expect(page.locator("#commission-session")).to_contain_text(
+                "not_available: this service"
+            )
+            assert page.locator("#commission-steps tbody tr").count() == 0
+            actions = page.locator("#commission-actions button")
+            visible = [
+                actions.nth(k).get_attribute("data-action")
+                for k in range(actions.count())
+                if actions.nth(k).is_visible()
+            ]
+            assert visible == ["c-close"], visible
+            n = len(asked)
+            page.wait_for_timeout(4500)  # two of the page's 2 s polls
+            assert len(asked) == n == 1, asked
+            page.click('button[data-action="c-close"]')
+            sync_api.expect(page.locator("#commission-section")).to_be_hidden()
+        finally:
+            browser.close()
+    assert problems == [], problems
