@@ -319,9 +319,9 @@ class CheckDriver:
                 if self.state == _REQUESTED:
                     if ev.granted:
                         self.state = _RUNNING
-                        check.on_window(True, ev.load_n)
+                        check.on_window(True, ev.load_n, ev.t)
                 else:
-                    check.on_window(ev.granted, ev.load_n)
+                    check.on_window(ev.granted, ev.load_n, ev.t)
         del events[:i]
 
     def _process(

@@ -215,8 +215,11 @@ def test_window_revoked_mid_check() -> None:
 
     link = Revoke(_bench(), y0=0.0, seed=62)
     rep = _run(link)
-    assert rep.outcome is Outcome.ABORTED
-    assert rep.reason == "window revoked by the plant"
+    assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
+    # believed on the evidence that follows (the adapter ignores commands since): the next
+    # window message, or the pressures no longer following the commands
+    assert rep.reason.startswith("window revoked by the plant"), rep.reason
+    assert rep.counters["suspect_window"] == 1 and rep.reason_code is None
 
 
 class Silent:

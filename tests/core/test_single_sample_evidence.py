@@ -10,7 +10,7 @@ import pytest
 from plant_adapter.sim.config import reference_bench
 from plant_adapter.sim.inprocess import SimLink
 from service.core.presets import project_config
-from service.core.types import Outcome, PositionSample, PressureSample
+from service.core.types import Outcome, PositionSample, PressureSample, WindowState
 from service.link import Event
 from service.runner import run_check
 
@@ -24,12 +24,20 @@ class Inject(SimLink):
         super().__init__(reference_bench(), **kw)  # type: ignore[arg-type]
         self.forge, self.at, self.count = forge, at, count
         self.done = 0
+        self._held: Event | None = None
 
     def next_event(self, timeout_s: float) -> Event | None:
+        if self._held is not None:
+            ev, self._held = self._held, None
+            return ev
         ev = super().next_event(timeout_s)
         if ev is None or ev.t < self.at or self.done >= self.count:
             return ev
         f = self.forge
+        if f == "window_revoked":  # a revocation slipped in before the event
+            self.done += 1
+            self._held = ev
+            return WindowState(t=ev.t, granted=False)
         if f.startswith("pressure") and isinstance(ev, PressureSample):
             self.done += 1
             if f == "pressure_future":
@@ -56,6 +64,7 @@ LONE = [
     ("position_old", "dropped_position_out_of_order"),
     ("position_future", "dropped_position_ahead"),
     ("position_jump", "dropped_position_outlier"),
+    ("window_revoked", "dropped_window_outlier"),
 ]
 
 
@@ -78,6 +87,7 @@ def test_a_lone_forged_or_stale_sample_is_dropped_and_counted(forge: str, counte
         ("pressure_future", "stale"),
         ("position_future", "stale"),
         ("position_jump", "motion"),
+        ("window_revoked", "window revoked by the plant"),
     ],
 )
 def test_the_same_evidence_twice_in_a_row_is_believed(forge: str, reason: str) -> None:

@@ -18,7 +18,7 @@ import pytest
 
 from plant_adapter.sim.config import reference_bench
 from service.core.presets import project_config
-from service.core.types import Outcome, PositionSample, PressureSample
+from service.core.types import Outcome, PositionSample, PressureSample, WindowState
 from service.link import Event
 from service.runner import run_check
 
@@ -54,19 +54,34 @@ KINDS: dict[str, tuple[str, type, Forge]] = {
                                  _x(lambda e: replace(e, t=e.t + 0.999))),
     "position jump": ("value + 2 mm", PositionSample,
                       _x(lambda e: replace(e, value=e.value + 0.002))),
+    "window revocation": ("granted: false, slipped in before a pressure sample",
+                          WindowState, lambda e: WindowState(t=e.t, granted=False)),
 }
 
 
 class ForgeOnce(FaultLink):
-    """Replaces the first event of ``kind`` at or after plant time ``at`` by a forged one."""
+    """Replaces the first event of ``kind`` at or after plant time ``at`` by a forged one (a
+    window message, which the plant sends at 1 Hz, is slipped in before the first pressure
+    sample from ``at`` on)."""
 
     def __init__(self, at: float, kind: type, forge: Forge, y0: float, seed: int) -> None:
         super().__init__(reference_bench(), y0, seed)
         self.at, self.kind, self.forge = at, kind, forge
         self.done = 0
+        self._held: Event | None = None
 
     def next_event(self, timeout_s: float) -> Event | None:
+        if self._held is not None:
+            ev, self._held = self._held, None
+            return ev
         ev = super().next_event(timeout_s)
+        if self.kind is WindowState:
+            if ev is not None and not self.done and ev.t >= self.at and (
+                isinstance(ev, PressureSample)
+            ):
+                self.done, self._held = 1, ev
+                return self.forge(ev)
+            return ev
         if ev is not None and not self.done and ev.t >= self.at and isinstance(ev, self.kind):
             self.done = 1
             return self.forge(ev)
@@ -94,11 +109,12 @@ def test_a_single_forged_sample_never_aborts(name: str, reliability: Recorder) -
                        link.max_dev_m, after)
         runs.append((at, run, link))
         aborted += rep.outcome is not Outcome.OK
+    verb = "forged" if kind is WindowState else "replaced by a forged one"
     reliability(
         group="forged",
         fault=f"one forged {name}",
-        injected=f"one {kind.__name__} replaced by a forged one ({how}) at a random moment of "
-        "each check (in-process, random position within ±15 mm)",
+        injected=f"one {kind.__name__} {verb} ({how}) at a random moment of each check "
+        "(in-process, random position within ±15 mm)",
         runs=PER_KIND,
         outcome=f"{PER_KIND - aborted} ok, {aborted} aborted; the forged one dropped and "
         "counted each time",

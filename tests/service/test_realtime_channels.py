@@ -200,8 +200,10 @@ class FakePlant:
         assert self.rig.gate.step(), "the loop did not step"
 
     def end(self, cid: str, t: float) -> CheckFinished:
-        """Revoke the window; let the loop run; the check's end."""
+        """Revoke the window (twice: a lone revocation is not believed, issue 11); let the
+        loop run; the check's end."""
         self.window(t, False)
+        self.window(t + 1e-4, False)
         self.delivered()
         self.rig.gate.open()
         ev = self.rig.wait_finished(cid)
@@ -278,7 +280,7 @@ def test_a_batch_is_fed_in_plant_time_order_and_only_its_newest_command_is_sent(
     c = r.counters
     assert c["samples"] == 6 and c["link_pressure"] == 6
     assert c["link_commands_sent"] == 1 and c["link_commands_superseded"] == 5
-    assert c["link_max_batch"] == 6 and c["link_position"] == 3 and c["link_window"] == 2
+    assert c["link_max_batch"] == 6 and c["link_position"] == 3 and c["link_window"] == 3
     assert r.dropped == {}
     rel = plant.releases.wait_for(lambda k, o: o.get("check_id") == cid, 10.0)
     assert rel is not None and rel["reason"] == "window revoked by the plant"

@@ -75,6 +75,11 @@ class GuardSettings:
     """The description's stated standard uncertainties (valve null flows and gains, dead
     volumes, sensor drift and span) and the sensor noise enter the consistency guard's
     allowance at this many σ."""
+    window_confirm_s: float = 1.5
+    """A lone revocation (``granted: false`` once, mid-check) is believed when the next
+    window message says so too, or the piston moves, or no window message says the window
+    is granted within this long (PROTOCOL.md: window messages at ≥ 1 Hz); until then the
+    check goes on but cannot end ok. A ``granted: true`` next drops it as an outlier."""
     arrest: bool = True
     """On a motion abort that runs the controlled restore, push the force against the
     motion until the piston stops (:class:`~.guards.Arrest`), then restore and release;

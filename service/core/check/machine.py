@@ -187,6 +187,8 @@ class StandstillCheck:
             "dropped_position_ahead": 0,
             "dropped_position_outlier": 0,
             "suspect_position": 0,
+            "suspect_window": 0,
+            "dropped_window_outlier": 0,
             "blind_samples": 0,
         }
         self.trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS}
@@ -248,6 +250,8 @@ class StandstillCheck:
         self._pos_suspect: float | None = None
         self._pos_ahead = 0
         self._arrest: Arrest | None = None
+        self._revoked_at: float | None = None
+        """Plant time of a lone revocation not yet confirmed (``guards.window_confirm_s``)."""
         """After a motion abort: the force pushed against the motion (``guards.arrest``)."""
 
     # ------------------------------------------------------------------ inputs
@@ -317,6 +321,10 @@ class StandstillCheck:
                 self._last_pos_t = t
                 self.max_disp = max(self.max_disp, disp)
                 why = f"motion: the position sensor moved {disp * 1e6:.1f} µm"
+                if self._revoked_at is not None:
+                    # the plant revoked the window and the piston moves: it is the plant's
+                    self.abort(f"window revoked by the plant ({why})", restore=False)
+                    return
                 if self._aborting and g.arrest:
                     # during an abort's restore: push against it rather than let go
                     self.reason += f"; {why} during the restore"
@@ -331,12 +339,27 @@ class StandstillCheck:
         self.position = v
         self._last_pos_t = t
 
-    def on_window(self, granted: bool, load_n: float | None = None) -> None:
-        """A window message: the grant state and the plant's declared load (v1.1)."""
+    def on_window(
+        self, granted: bool, load_n: float | None = None, t: float | None = None
+    ) -> None:
+        """A window message: the grant state and the plant's declared load (v1.1).
+
+        A revocation is believed on a second window message that says so, on motion, or
+        when none says the window is granted within ``guards.window_confirm_s``; a lone
+        one followed by a grant is dropped and counted (no single message decides)."""
         if not granted:
-            if not self.finished:
-                self.abort("window revoked by the plant", restore=False)
+            if self.finished:
+                return
+            g = self.config.guards
+            if self._revoked_at is None and g.enforce and g.window_confirm_s > 0.0:
+                self._revoked_at = t if t is not None else (self._last_t or 0.0)
+                self.counters["suspect_window"] += 1
+                return
+            self.abort("window revoked by the plant", restore=False)
             return
+        if self._revoked_at is not None:
+            self._revoked_at = None
+            self.counters["dropped_window_outlier"] += 1
         if self.phase is _BASELINE and load_n is not None:
             self.load_n = load_n
 
@@ -416,6 +439,11 @@ class StandstillCheck:
             self.reason = f"{self.reason}; restore stopped: {reason}"
             self.restore_info.update(completed=False, stopped_by=reason)
             return
+        if self._revoked_at is not None and not reason.startswith("window revoked"):
+            # a revocation, then anything wrong: the adapter ignores commands since (the
+            # pressures no longer follow them), so no restore either
+            reason = f"window revoked by the plant (then {reason})"
+            restore, self.reason_code = False, None
         self.outcome = Outcome.ABORTED
         self.reason = reason
         drove = self.phase in (_PRESSURISE, _EXCITE, _RESTORE)
@@ -546,6 +574,13 @@ class StandstillCheck:
             and g.enforce
         ) or (self._last_pos_t is None and self.elapsed_s > g.position_timeout_s):
             self.abort("stale: no position sample for too long", restore=False)
+            return None
+        if self._revoked_at is not None and s.t - self._revoked_at > g.window_confirm_s:
+            self.abort(
+                f"window revoked by the plant (not granted again within "
+                f"{g.window_confirm_s:.1f} s)",
+                restore=False,
+            )
             return None
 
         force = self._area * (s.p_p - s.p_n)  # eq. 4
@@ -882,6 +917,8 @@ class StandstillCheck:
                     self._finalise()
         elif self.phase is _RESTORE:
             done = self._tau - self._restore_tau0 >= self._restore_dur + _RESTORE_SETTLE_S
+            if done and self._revoked_at is not None and not self._aborting:
+                done = False  # no ok before the window is known granted: hold p_T0 and F0
             arrest = self._arrest
             if arrest is not None:
                 done = done and arrest.still
