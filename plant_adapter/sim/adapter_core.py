@@ -6,7 +6,8 @@ networked adapter (:mod:`plant_adapter.zenoh_adapter`) drive one
 and how its events leave it. The semantics are PROTOCOL.md's (v1.1):
 
 * pressure samples at ``sample_rate_hz`` (``seq`` + 1 each; a lost sample skips a seq),
-  position samples at ``position_rate_hz``, window state on change and at 1 Hz,
+  position samples at ``position_rate_hz``, window state on change (a revocation twice)
+  and at 1 Hz,
   with ``load_n`` (the external axial force the controller knows) unless the
   adapter plays an old one (``declare_load = False``);
 * the window is granted by a policy (``always``, ``never``, or after ``busy_s``)
@@ -708,7 +709,10 @@ class SimActuator:
         self.counters["releases"] += 1
         self.counters["handbacks"] += 1
         self.released_reasons.append(reason)
-        self.outbox.append(WindowState(t=t, granted=False, load_n=self._load))
+        # said twice: the service believes a lone revocation only on more evidence
+        # (docs/protocol.md, "No single message decides")
+        revoked = WindowState(t=t, granted=False, load_n=self._load)
+        self.outbox += [revoked, revoked]
 
     def _open_account(self, check_id: str, t: float) -> None:
         acc = CheckAccount(

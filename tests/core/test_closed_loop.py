@@ -222,6 +222,20 @@ def test_window_revoked_mid_check() -> None:
     assert rep.counters["suspect_window"] == 1 and rep.reason_code is None
 
 
+def test_the_simulated_plants_revocation_is_believed_at_once() -> None:
+    """The simulated adapter says a revocation twice (the window's end here, mid-check): the
+    check ends on it at once, without waiting for more evidence."""
+    link = SimLink(_bench(), y0=0.0, seed=62)
+    rep = run_check(link, tuned_config(), "homing", "w", RunSettings(window_duration_s=0.8))
+    assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
+    assert rep.reason == "window revoked by the plant", rep.reason
+    assert rep.counters["suspect_window"] == 1
+    acc = link.core.accounts["w"]
+    assert acc.released_t is not None and acc.granted_t is not None
+    assert acc.released_t - acc.granted_t == pytest.approx(0.8, abs=2e-3)
+    assert rep.trace["t"][-1] <= acc.released_t + 1e-9  # no sample judged after it
+
+
 class Silent:
     """A link whose plant goes silent after ``n`` events (wall-clock staleness)."""
 
