@@ -96,3 +96,29 @@ def test_the_same_evidence_twice_in_a_row_is_believed(forge: str, reason: str) -
     assert rep.outcome is Outcome.ABORTED
     assert rep.reason.startswith(reason), rep.reason
     assert rep.offset_m is None
+
+
+@pytest.mark.parametrize("at", [0.0, 0.05])
+def test_a_lone_forged_position_never_enters_the_baseline_position(at: float) -> None:
+    """A forged position (+2 mm) as the very first sample or during the baseline (the grant
+    comes at 0.01 s, the baseline lasts 0.1 s): pos0, and so the offset, comes from the
+    samples that agree; the forged one is dropped and counted."""
+    y0 = -0.008
+    link = Inject("position_jump", at=at, y0=y0, seed=12)
+    rep = run_check(link, project_config(), "homing", "b1")
+    assert link.done == 1
+    assert rep.outcome is Outcome.OK, rep.reason
+    assert rep.counters["dropped_position_outlier"] >= 1
+    encoder = y0 - link.core.config.sensors.incremental_offset_m
+    assert rep.sensor_value_m is not None and abs(rep.sensor_value_m - encoder) < 5e-6
+    assert rep.offset_m is not None and rep.uncertainty_m is not None
+    assert abs(rep.offset_m - link.core.config.sensors.incremental_offset_m) < max(
+        rep.uncertainty_m, 3e-4
+    )
+
+
+def test_a_move_believed_during_the_baseline_is_a_motion() -> None:
+    link = Inject("position_jump", at=0.05, count=1000, y0=-0.008, seed=12)
+    rep = run_check(link, project_config(), "homing", "b2")
+    assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
+    assert rep.reason.startswith("motion:") and "during the baseline" in rep.reason, rep.reason

@@ -286,7 +286,10 @@ def test_fuzz_the_sample_keys(fuzz: Fuzz, reliability: Recorder) -> None:
                 sorted(outcomes.items())) + f"; then a homing {after['outcome']}")
     for r in results:
         if r["outcome"] == "ok":  # an ok under the flood must still be right
-            assert abs(r["offset_m"] - OFFSET) <= max(r["uncertainty_m"], 0.3e-3), r
+            assert abs(r["offset_m"] - OFFSET) <= max(r["uncertainty_m"], 0.3e-3), {
+                k: r.get(k) for k in ("check_id", "offset_m", "uncertainty_m", "y_hat_m",
+                                      "position_m", "counters", "dropped", "reason")
+            }  # fmt: skip
         else:
             assert r.get("offset_m") is None, r
     assert all(v >= N for v in sent.values())

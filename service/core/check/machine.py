@@ -250,6 +250,8 @@ class StandstillCheck:
         self._pos_suspect: float | None = None
         self._pos_ahead = 0
         self._arrest: Arrest | None = None
+        self._pos_ref: float | None = None
+        """Before pos0: the position two samples in a row agree on (what the baseline takes)."""
         self._revoked_at: float | None = None
         """Plant time of a lone revocation not yet confirmed (``guards.window_confirm_s``)."""
         """After a motion abort: the force pushed against the motion (``guards.arrest``)."""
@@ -308,6 +310,9 @@ class StandstillCheck:
             self.position = v
             self._last_pos_t = t
             return
+        if self.pos0 is None and not self.finished and g.enforce:
+            if not self._believed_before_pos0(t, v):
+                return
         if self.pos0 is not None and not self.finished:
             disp = abs(v - self.pos0)
             if disp > g.motion_threshold_m and g.enforce:
@@ -338,6 +343,45 @@ class StandstillCheck:
             self.max_disp = max(self.max_disp, disp)
         self.position = v
         self._last_pos_t = t
+
+    def _believed_before_pos0(self, t: float, v: float) -> bool:
+        """Before the baseline has its position pos0, a sample is believed when it agrees
+        with the reference (two samples in a row within ``motion_threshold_m``, or beyond it
+        on the same side): a lone forged reading never enters pos0. Before the grant the
+        reference follows a piston the plant moved; once the pressures flow (granted), a
+        believed move is a motion (an abort); a sample not believed is held as the suspect.
+        Returns whether ``v`` is believed (it then becomes the position)."""
+        c, thr = self.counters, self.config.guards.motion_threshold_m
+        ref, sus = self._pos_ref, self._pos_suspect
+        if ref is not None and abs(v - ref) <= thr:
+            if sus is not None:
+                self._pos_suspect = None
+                c["dropped_position_outlier"] += 1
+            if self._last_t is None:
+                self._pos_ref = v
+            return True
+        if ref is None:
+            agrees = sus is not None and abs(v - sus) <= thr
+        else:
+            agrees = sus is not None and abs(sus - ref) > thr and (sus - ref) * (v - ref) > 0.0
+        if not agrees:
+            if sus is not None:
+                c["dropped_position_outlier"] += 1
+            self._pos_suspect = v
+            if ref is not None:  # (the first sample is only the reference's first half)
+                c["suspect_position"] += 1
+            self._last_pos_t = t
+            return False
+        self._pos_suspect = None
+        if ref is None or self._last_t is None:
+            self._pos_ref = v  # the reference, or a piston the plant moved before the grant
+            return True
+        self.position = v
+        self._last_pos_t = t
+        self.abort(
+            f"motion: the position sensor moved {abs(v - ref) * 1e6:.1f} µm during the baseline"
+        )
+        return False
 
     def on_window(
         self, granted: bool, load_n: float | None = None, t: float | None = None
