@@ -259,9 +259,11 @@ def test_a_batch_is_fed_in_plant_time_order_and_only_its_newest_command_is_sent(
     plant: FakePlant,
 ) -> None:
     cid = plant.start()
-    # the position stream overtakes the pressure stream, out of order itself
-    plant.position(T0 + 4.5 * DT, 0.012)
-    plant.position(T0 + 2.5 * DT, 0.011)
+    # the position stream overtakes the pressure stream, out of order itself (steps of
+    # 2 µm: within motion_threshold_m, so the baseline believes each)
+    plant.position(T0 + 4.5 * DT, 0.010004)
+    plant.position(T0 + 2.5 * DT, 0.010002)
+    plant.position(T0 - 0.5 * DT, 0.010)  # before the grant, the reference's first half
     _grant(plant)
     for k in range(1, 7):
         plant.pressure(k)
@@ -276,11 +278,11 @@ def test_a_batch_is_fed_in_plant_time_order_and_only_its_newest_command_is_sent(
     tr = ev.trace
     assert tr["t"] == pytest.approx([T0 + k * DT for k in range(1, 7)])
     # each sample saw the position of its own plant time
-    assert tr["position"] == [0.010, 0.010, 0.011, 0.011, 0.012, 0.012]
+    assert tr["position"] == [0.010, 0.010, 0.010002, 0.010002, 0.010004, 0.010004]
     c = r.counters
     assert c["samples"] == 6 and c["link_pressure"] == 6
     assert c["link_commands_sent"] == 1 and c["link_commands_superseded"] == 5
-    assert c["link_max_batch"] == 6 and c["link_position"] == 3 and c["link_window"] == 3
+    assert c["link_max_batch"] == 6 and c["link_position"] == 4 and c["link_window"] == 3
     assert r.dropped == {}
     rel = plant.releases.wait_for(lambda k, o: o.get("check_id") == cid, 10.0)
     assert rel is not None and rel["reason"] == "window revoked by the plant"
