@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 import re
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -98,8 +99,17 @@ def base_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
             yield http.url
 
 
-def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path: Path) -> None:
-    problems: list[str] = []
+@contextmanager
+def _dashboard_page(problems: list[str], also_allowed: str | None = None) -> Iterator[Any]:
+    """A page in headless Chromium whose page errors and console errors go to ``problems``
+    (but the refusals the tests provoke, and lines with ``also_allowed``)."""
+
+    def on_console(msg: Any) -> None:
+        if msg.type != "error" or _refusal_logged(msg.text):
+            return
+        if also_allowed is None or also_allowed not in msg.text:
+            problems.append(f"console {msg.type}: {msg.text}")
+
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(
             executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
@@ -107,111 +117,110 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1100})
             page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-            page.on(
-                "console",
-                lambda msg: (
-                    problems.append(f"console {msg.type}: {msg.text}")
-                    if msg.type == "error" and not _refusal_logged(msg.text)
-                    else None
-                ),
-            )
-            urls: list[str] = []
-            page.on("request", lambda req: urls.append(req.url))
-            page.goto(base_url + "/")
-            csp = page.evaluate(
-                "async () => (await fetch('/')).headers.get('content-security-policy')"
-            )
-            assert "script-src 'self';" in csp and "style-src 'self';" in csp, csp
-
-            # Reads need a token: the page asks for one and says why; the probe is open.
-            sync_api.expect(page.locator("#message")).to_contain_text("auth_required")
-            sync_api.expect(page.locator("#token-state")).to_have_text("token needed to read")
-            sync_api.expect(page.locator("#ready")).to_have_text("ready")
-            home = page.locator('tr[data-aid="home-ui"] button[data-action="homing"]')
-            assert home.count() == 0
-
-            # A read token shows the actuators; a check is refused, and the page says why.
-            page.fill("#token", READ_TOKEN)
-            page.click("#token-save")
-            sync_api.expect(home).to_be_enabled(timeout=15_000)
-            badge = page.locator('tr[data-aid="home-ui"] .badge')
-            sync_api.expect(badge).to_have_attribute("data-health", "NORMAL")
-            # the badge's colour is set through the CSSOM (the CSP blocks style attributes)
-            colour = badge.evaluate("b => getComputedStyle(b).backgroundColor")
-            assert colour == "rgb(26, 150, 65)", colour
-            assert page.locator('tr[data-aid="abs-ui"] button[data-action="homing"]').count() == 0
-            home.click()
-            sync_api.expect(page.locator("#message")).to_contain_text("insufficient_scope")
-
-            page.fill("#token", TOKEN)
-            page.click("#token-save")
-            sync_api.expect(page.locator("#token-state")).to_have_text("token set")
-            aborted: list[str] = []
-            # every state the page shows, as it shows it
-            page.evaluate(
-                """() => { window.__states = [];
-                  const el = document.querySelector('#check-state');
-                  new MutationObserver(() => window.__states.push(el.textContent.trim()))
-                    .observe(el, {childList: true, characterData: true, subtree: true}); }"""
-            )
-            for _attempt in range(2):
-                page.evaluate("() => { window.__states = []; }")
-                home.click()
-                message = page.locator("#message")
-                sync_api.expect(message).to_contain_text("queued as")
-                queued = message.inner_text().split("queued as")[1].strip()
-                # the page follows the new check (not the one before)
-                sync_api.expect(page.locator("#check-title")).to_contain_text(queued)
-                state = page.locator("#check-state")
-                sync_api.expect(state).to_have_text("finished", timeout=45_000)
-                outcome = page.locator("#check-outcome").get_attribute("data-outcome")
-                if outcome != "aborted":
-                    # a check that ran showed it was running (an abort may be too quick)
-                    assert "running" in page.evaluate("() => window.__states")
-                    break
-                # A real-time check may abort on a loaded host (window revoked, stale
-                # samples); that is the estimator's business, tested elsewhere. Once more.
-                aborted.append(page.locator("#check-reason").inner_text())
-                sync_api.expect(home).to_be_enabled(timeout=10_000)
-            assert outcome == "ok", (outcome, page.locator("#check-reason").inner_text(), aborted)
-            text = page.locator("#check-comparison").inner_text()
-            m = re.fullmatch(r"offset ([+-]\d+\.\d+) mm", text.strip())
-            assert m is not None, text
-            assert abs(float(m.group(1)) * 1e-3 - OFFSET) <= 0.3e-3, (text, OFFSET)
-            # The finished check's plots are redrawn from its stored trace.
-            sync_api.expect(page.locator("#trace-source")).to_contain_text("points")
-            for plot in ("position", "pressure", "force", "criterion"):
-                assert page.locator(f"#plot-{plot} canvas").count() >= 1, plot
-            check_id = page.locator("#check-title").inner_text().split(" ")[0]
-            row = page.locator(f'#history tr[data-check="{check_id}"]')
-            sync_api.expect(row).to_have_count(1, timeout=5_000)
-            sync_api.expect(row).to_contain_text("ok")
-            sync_api.expect(page.locator("#link-csv")).to_have_attribute(
-                "href", f"/api/v1/checks/{check_id}/trace.csv"
-            )
-            sync_api.expect(page.locator('tr[data-aid="home-ui"] .badge')).to_have_attribute(
-                "data-health", "NORMAL"
-            )
-            # The downloads need the token too: fetched with it, handed over as blobs.
-            with page.expect_download() as download:
-                page.click("#link-csv")
-            csv = Path(download.value.path()).read_text()
-            assert csv.startswith("t,") and len(csv.splitlines()) > 100, csv[:200]
-            with page.expect_popup() as popup:
-                page.click("#link-png")
-            png = popup.value
-            png.wait_for_load_state()
-            assert png.url.startswith("blob:"), png.url
-            size = png.evaluate(
-                "() => [document.images[0].naturalWidth, document.images[0].naturalHeight]"
-            )
-            assert size == [810, 900], size  # 9 × 10 in at 90 dpi
-            png.close()
-            shot_dir = Path(os.environ.get("STANDSTILL_SCREENSHOTS", str(tmp_path)))
-            shot_dir.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(shot_dir / "dashboard.png"), full_page=True)
+            page.on("console", on_console)
+            yield page
         finally:
             browser.close()
+
+
+def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path: Path) -> None:
+    problems: list[str] = []
+    with _dashboard_page(problems) as page:
+        urls: list[str] = []
+        page.on("request", lambda req: urls.append(req.url))
+        page.goto(base_url + "/")
+        csp = page.evaluate(
+            "async () => (await fetch('/')).headers.get('content-security-policy')"
+        )
+        assert "script-src 'self';" in csp and "style-src 'self';" in csp, csp
+
+        # Reads need a token: the page asks for one and says why; the probe is open.
+        sync_api.expect(page.locator("#message")).to_contain_text("auth_required")
+        sync_api.expect(page.locator("#token-state")).to_have_text("token needed to read")
+        sync_api.expect(page.locator("#ready")).to_have_text("ready")
+        home = page.locator('tr[data-aid="home-ui"] button[data-action="homing"]')
+        assert home.count() == 0
+
+        # A read token shows the actuators; a check is refused, and the page says why.
+        page.fill("#token", READ_TOKEN)
+        page.click("#token-save")
+        sync_api.expect(home).to_be_enabled(timeout=15_000)
+        badge = page.locator('tr[data-aid="home-ui"] .badge')
+        sync_api.expect(badge).to_have_attribute("data-health", "NORMAL")
+        # the badge's colour is set through the CSSOM (the CSP blocks style attributes)
+        colour = badge.evaluate("b => getComputedStyle(b).backgroundColor")
+        assert colour == "rgb(26, 150, 65)", colour
+        assert page.locator('tr[data-aid="abs-ui"] button[data-action="homing"]').count() == 0
+        home.click()
+        sync_api.expect(page.locator("#message")).to_contain_text("insufficient_scope")
+
+        page.fill("#token", TOKEN)
+        page.click("#token-save")
+        sync_api.expect(page.locator("#token-state")).to_have_text("token set")
+        aborted: list[str] = []
+        # every state the page shows, as it shows it
+        page.evaluate(
+            """() => { window.__states = [];
+              const el = document.querySelector('#check-state');
+              new MutationObserver(() => window.__states.push(el.textContent.trim()))
+                .observe(el, {childList: true, characterData: true, subtree: true}); }"""
+        )
+        for _attempt in range(2):
+            page.evaluate("() => { window.__states = []; }")
+            home.click()
+            message = page.locator("#message")
+            sync_api.expect(message).to_contain_text("queued as")
+            queued = message.inner_text().split("queued as")[1].strip()
+            # the page follows the new check (not the one before)
+            sync_api.expect(page.locator("#check-title")).to_contain_text(queued)
+            state = page.locator("#check-state")
+            sync_api.expect(state).to_have_text("finished", timeout=45_000)
+            outcome = page.locator("#check-outcome").get_attribute("data-outcome")
+            if outcome != "aborted":
+                # a check that ran showed it was running (an abort may be too quick)
+                assert "running" in page.evaluate("() => window.__states")
+                break
+            # A real-time check may abort on a loaded host (window revoked, stale
+            # samples); that is the estimator's business, tested elsewhere. Once more.
+            aborted.append(page.locator("#check-reason").inner_text())
+            sync_api.expect(home).to_be_enabled(timeout=10_000)
+        assert outcome == "ok", (outcome, page.locator("#check-reason").inner_text(), aborted)
+        text = page.locator("#check-comparison").inner_text()
+        m = re.fullmatch(r"offset ([+-]\d+\.\d+) mm", text.strip())
+        assert m is not None, text
+        assert abs(float(m.group(1)) * 1e-3 - OFFSET) <= 0.3e-3, (text, OFFSET)
+        # The finished check's plots are redrawn from its stored trace.
+        sync_api.expect(page.locator("#trace-source")).to_contain_text("points")
+        for plot in ("position", "pressure", "force", "criterion"):
+            assert page.locator(f"#plot-{plot} canvas").count() >= 1, plot
+        check_id = page.locator("#check-title").inner_text().split(" ")[0]
+        row = page.locator(f'#history tr[data-check="{check_id}"]')
+        sync_api.expect(row).to_have_count(1, timeout=5_000)
+        sync_api.expect(row).to_contain_text("ok")
+        sync_api.expect(page.locator("#link-csv")).to_have_attribute(
+            "href", f"/api/v1/checks/{check_id}/trace.csv"
+        )
+        sync_api.expect(page.locator('tr[data-aid="home-ui"] .badge')).to_have_attribute(
+            "data-health", "NORMAL"
+        )
+        # The downloads need the token too: fetched with it, handed over as blobs.
+        with page.expect_download() as download:
+            page.click("#link-csv")
+        csv = Path(download.value.path()).read_text()
+        assert csv.startswith("t,") and len(csv.splitlines()) > 100, csv[:200]
+        with page.expect_popup() as popup:
+            page.click("#link-png")
+        png = popup.value
+        png.wait_for_load_state()
+        assert png.url.startswith("blob:"), png.url
+        size = png.evaluate(
+            "() => [document.images[0].naturalWidth, document.images[0].naturalHeight]"
+        )
+        assert size == [810, 900], size  # 9 × 10 in at 90 dpi
+        png.close()
+        shot_dir = Path(os.environ.get("STANDSTILL_SCREENSHOTS", str(tmp_path)))
+        shot_dir.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(shot_dir / "dashboard.png"), full_page=True)
     assert problems == []
     assert urls and not [u for u in urls if TOKEN in u or READ_TOKEN in u]
 
@@ -222,80 +231,64 @@ def test_commission_an_actuator_from_the_page(base_url: str) -> None:
     taken but no step is done), and the session ended; an encoder's panel offers the
     end-stop marks."""
     problems: list[str] = []
-    with sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(
-            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+    with _dashboard_page(problems) as page:
+        page.goto(base_url + "/")
+        page.fill("#token", TOKEN)
+        page.click("#token-save")
+        open_abs = page.locator('tr[data-aid="abs-ui"] button[data-action="commission"]')
+        sync_api.expect(open_abs).to_be_visible(timeout=15_000)
+        open_abs.click()
+        panel = page.locator("#commission-section")
+        sync_api.expect(panel).to_be_visible()
+        sync_api.expect(page.locator("#commission-title")).to_contain_text("abs-ui (absolute")
+        rows = page.locator("#commission-steps tbody tr")
+        sync_api.expect(rows).to_have_count(4)
+        sync_api.expect(rows.nth(0)).to_contain_text("−92 % … −82 %")
+        sync_api.expect(rows.nth(2)).to_contain_text("+30 % … +50 %")
+        sync_api.expect(page.locator("#commission-next")).to_contain_text(
+            "move the piston to 82–92 % of the − half-stroke"
         )
-        try:
-            page = browser.new_page(viewport={"width": 1400, "height": 1100})
-            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-            page.on(
-                "console",
-                lambda msg: (
-                    problems.append(f"console {msg.type}: {msg.text}")
-                    if msg.type == "error" and not _refusal_logged(msg.text)
-                    else None
-                ),
-            )
-            page.goto(base_url + "/")
-            page.fill("#token", TOKEN)
-            page.click("#token-save")
-            open_abs = page.locator('tr[data-aid="abs-ui"] button[data-action="commission"]')
-            sync_api.expect(open_abs).to_be_visible(timeout=15_000)
-            open_abs.click()
-            panel = page.locator("#commission-section")
-            sync_api.expect(panel).to_be_visible()
-            sync_api.expect(page.locator("#commission-title")).to_contain_text("abs-ui (absolute")
-            rows = page.locator("#commission-steps tbody tr")
-            sync_api.expect(rows).to_have_count(4)
-            sync_api.expect(rows.nth(0)).to_contain_text("−92 % … −82 %")
-            sync_api.expect(rows.nth(2)).to_contain_text("+30 % … +50 %")
-            sync_api.expect(page.locator("#commission-next")).to_contain_text(
-                "move the piston to 82–92 % of the − half-stroke"
-            )
-            sync_api.expect(page.locator("#commission-calibration")).to_contain_text("none yet")
-            assert page.locator("#commission-stroke .band").count() == 4
-            # an absolute sensor has no marks to take; before a session, only "Start"
-            assert not page.locator('button[data-action="c-mark"]').first.is_visible()
-            assert not page.locator('button[data-action="c-point"]').is_visible()
+        sync_api.expect(page.locator("#commission-calibration")).to_contain_text("none yet")
+        assert page.locator("#commission-stroke .band").count() == 4
+        # an absolute sensor has no marks to take; before a session, only "Start"
+        assert not page.locator('button[data-action="c-mark"]').first.is_visible()
+        assert not page.locator('button[data-action="c-point"]').is_visible()
 
-            page.click('button[data-action="c-start"]')
-            session = page.locator("#commission-session")
-            sync_api.expect(session).to_have_attribute("data-session", "yes")
-            sync_api.expect(session).to_contain_text("0 taken")
-            page.click('button[data-action="c-point"]')
-            sync_api.expect(page.locator("#message")).to_contain_text("commissioning check")
-            sync_api.expect(page.locator("#check-state")).to_have_text(
-                "finished", timeout=45_000
-            )
-            outcome = page.locator("#check-outcome").get_attribute("data-outcome")
-            if outcome == "ok":  # a real-time check may abort on a loaded host
-                sync_api.expect(session).to_contain_text("1 taken", timeout=10_000)
-            for k in range(4):
-                assert rows.nth(k).get_attribute("data-done") == "no"  # −3 mm: in no band
-            page.click('button[data-action="c-cancel"]')
-            sync_api.expect(session).to_have_attribute("data-session", "no")
+        page.click('button[data-action="c-start"]')
+        session = page.locator("#commission-session")
+        sync_api.expect(session).to_have_attribute("data-session", "yes")
+        sync_api.expect(session).to_contain_text("0 taken")
+        page.click('button[data-action="c-point"]')
+        sync_api.expect(page.locator("#message")).to_contain_text("commissioning check")
+        sync_api.expect(page.locator("#check-state")).to_have_text(
+            "finished", timeout=45_000
+        )
+        outcome = page.locator("#check-outcome").get_attribute("data-outcome")
+        if outcome == "ok":  # a real-time check may abort on a loaded host
+            sync_api.expect(session).to_contain_text("1 taken", timeout=10_000)
+        for k in range(4):
+            assert rows.nth(k).get_attribute("data-done") == "no"  # −3 mm: in no band
+        page.click('button[data-action="c-cancel"]')
+        sync_api.expect(session).to_have_attribute("data-session", "no")
 
-            # an encoder's panel offers the marks once a session runs
-            page.click('tr[data-aid="home-ui"] button[data-action="commission"]')
-            sync_api.expect(page.locator("#commission-title")).to_contain_text("incremental")
-            page.click('button[data-action="c-start"]')
-            sync_api.expect(page.locator("#commission-next")).to_contain_text(
-                "against its − end stop and mark it there"
+        # an encoder's panel offers the marks once a session runs
+        page.click('tr[data-aid="home-ui"] button[data-action="commission"]')
+        sync_api.expect(page.locator("#commission-title")).to_contain_text("incremental")
+        page.click('button[data-action="c-start"]')
+        sync_api.expect(page.locator("#commission-next")).to_contain_text(
+            "against its − end stop and mark it there"
+        )
+        sync_api.expect(page.locator('button[data-at="end_stop_minus"]')).to_be_visible()
+        sync_api.expect(rows.nth(0)).to_contain_text("anchored at its marked stop")
+        shot_dir = os.environ.get("STANDSTILL_SCREENSHOTS")
+        if shot_dir:
+            page.locator("#commission-section").screenshot(
+                path=str(Path(shot_dir) / "commissioning.png")
             )
-            sync_api.expect(page.locator('button[data-at="end_stop_minus"]')).to_be_visible()
-            sync_api.expect(rows.nth(0)).to_contain_text("anchored at its marked stop")
-            shot_dir = os.environ.get("STANDSTILL_SCREENSHOTS")
-            if shot_dir:
-                page.locator("#commission-section").screenshot(
-                    path=str(Path(shot_dir) / "commissioning.png")
-                )
-            page.click('button[data-action="c-cancel"]')
-            sync_api.expect(session).to_have_attribute("data-session", "no")
-            page.click('button[data-action="c-close"]')
-            sync_api.expect(panel).to_be_hidden()
-        finally:
-            browser.close()
+        page.click('button[data-action="c-cancel"]')
+        sync_api.expect(session).to_have_attribute("data-session", "no")
+        page.click('button[data-action="c-close"]')
+        sync_api.expect(panel).to_be_hidden()
     assert problems == []
 
 
@@ -404,50 +397,32 @@ def test_a_service_without_commissioning_says_so_once_and_stops_asking(bare_url:
     polls an open panel every 2 s)."""
     problems: list[str] = []
     asked: list[str] = []
-    with sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(
-            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+    with _dashboard_page(problems, also_allowed="404") as page:
+        page.on(
+            "request",
+            lambda req: asked.append(req.url) if "/commissioning" in req.url else None,
         )
-        try:
-            page = browser.new_page(viewport={"width": 1400, "height": 1100})
-            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-            page.on(
-                "console",
-                lambda msg: (
-                    problems.append(f"console {msg.type}: {msg.text}")
-                    if msg.type == "error"
-                    and not _refusal_logged(msg.text)
-                    and "404" not in msg.text
-                    else None
-                ),
-            )
-            page.on(
-                "request",
-                lambda req: asked.append(req.url) if "/commissioning" in req.url else None,
-            )
-            page.goto(bare_url + "/")
-            page.fill("#token", TOKEN)
-            page.click("#token-save")
-            button = page.locator('tr[data-aid="cyl-bare"] button[data-action="commission"]')
-            sync_api.expect(button).to_be_visible(timeout=15_000)
-            button.click()
-            sync_api.expect(page.locator("#commission-section")).to_be_visible()
-            sync_api.expect(page.locator("#commission-session")).to_contain_text(
-                "not_available: this service"
-            )
-            assert page.locator("#commission-steps tbody tr").count() == 0
-            actions = page.locator("#commission-actions button")
-            visible = [
-                actions.nth(k).get_attribute("data-action")
-                for k in range(actions.count())
-                if actions.nth(k).is_visible()
-            ]
-            assert visible == ["c-close"], visible
-            n = len(asked)
-            page.wait_for_timeout(4500)  # two of the page's 2 s polls
-            assert len(asked) == n == 1, asked
-            page.click('button[data-action="c-close"]')
-            sync_api.expect(page.locator("#commission-section")).to_be_hidden()
-        finally:
-            browser.close()
+        page.goto(bare_url + "/")
+        page.fill("#token", TOKEN)
+        page.click("#token-save")
+        button = page.locator('tr[data-aid="cyl-bare"] button[data-action="commission"]')
+        sync_api.expect(button).to_be_visible(timeout=15_000)
+        button.click()
+        sync_api.expect(page.locator("#commission-section")).to_be_visible()
+        sync_api.expect(page.locator("#commission-session")).to_contain_text(
+            "not_available: this service"
+        )
+        assert page.locator("#commission-steps tbody tr").count() == 0
+        actions = page.locator("#commission-actions button")
+        visible = [
+            actions.nth(k).get_attribute("data-action")
+            for k in range(actions.count())
+            if actions.nth(k).is_visible()
+        ]
+        assert visible == ["c-close"], visible
+        n = len(asked)
+        page.wait_for_timeout(4500)  # two of the page's 2 s polls
+        assert len(asked) == n == 1, asked
+        page.click('button[data-action="c-close"]')
+        sync_api.expect(page.locator("#commission-section")).to_be_hidden()
     assert problems == [], problems

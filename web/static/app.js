@@ -57,6 +57,9 @@
     return new ApiError(resp.status, err);
   }
 
+  const postJson = (b) => ({ method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(b) });
+
   async function api(path, opts) {
     const o = opts || {};
     const resp = await fetch(path, Object.assign({}, o, { headers: headers(o.headers) }));
@@ -292,11 +295,8 @@
 
   async function startCheck(aid, kind) {
     try {
-      const body = await api(`${API}/actuators/${encodeURIComponent(aid)}/checks`, {
-        method: "POST",
-        headers: { "Content-Type": "application/json" },
-        body: JSON.stringify({ kind }),
-      });
+      const body = await api(`${API}/actuators/${encodeURIComponent(aid)}/checks`,
+        postJson({ kind }));
       say(`${kind === "homing" ? "Homing" : "Self-check"} of ${aid} queued as ${body.check_id}`);
       watch(body.check_id);
       loadActuators();
@@ -660,12 +660,10 @@
   async function commissionAction(action, at) {
     const aid = state.commission;
     if (!aid) return;
-    const json = (b) => ({ method: "POST", headers: { "Content-Type": "application/json" },
-      body: JSON.stringify(b) });
     const call = {
       "c-start": [commissionUrl(aid), { method: "POST" }],
-      "c-mark": [commissionUrl(aid, "/stops"), json({ at })],
-      "c-point": [commissionUrl(aid, "/points"), json({ at: "inside" })],
+      "c-mark": [commissionUrl(aid, "/stops"), postJson({ at })],
+      "c-point": [commissionUrl(aid, "/points"), postJson({ at: "inside" })],
       "c-finish": [commissionUrl(aid, "/finish"), { method: "POST" }],
       "c-cancel": [commissionUrl(aid), { method: "DELETE" }],
     }[action];

@@ -434,10 +434,10 @@ class StandstillCheck:
             if g.arrest and g.enforce and self.phase in (_PRESSURISE, _EXCITE, _RESTORE):
                 # the piston slides on the true force: stop it on the position sensor,
                 # holding p_T where it is, then let go
-                self.abort(f"{reason}; {doubt}: arrested on the position sensor, then released")
-                if self._aborting:
-                    self._start_restore(self._p_t, self.config.abort_restore_rate_pa_s, self._p_t)
-                    self.restore_info["kind"] = "arrest"
+                self.abort(
+                    f"{reason}; {doubt}: arrested on the position sensor, then released",
+                    hold_p_t=True,
+                )
                 return
             self.abort(f"{reason}; released at once: {doubt}", restore=False)
         else:
@@ -463,7 +463,7 @@ class StandstillCheck:
         )
         self.restore_info["arrest"] = self._arrest.info()
 
-    def abort(self, reason: str, restore: bool | None = None) -> None:
+    def abort(self, reason: str, restore: bool | None = None, hold_p_t: bool = False) -> None:
         """End the check as ABORTED with ``reason``.
 
         Parameters
@@ -474,6 +474,9 @@ class StandstillCheck:
             Run the controlled restore first (the data still flows). None: when the
             configuration allows it and the check has driven the chambers away from
             their window-start state. False: finish at once (the data is gone).
+        hold_p_t : bool
+            The restore holds p_T where it is rather than bringing it back to p_T0 (its
+            ``kind`` is ``arrest``: the pressures are in doubt, only the arrest runs).
         """
         if self.finished:
             return
@@ -482,6 +485,8 @@ class StandstillCheck:
             self._set_phase(_ABORTED)
             self.reason = f"{self.reason}; restore stopped: {reason}"
             self.restore_info.update(completed=False, stopped_by=reason)
+            if self._arrest is not None:
+                self.restore_info["arrest"] = self._arrest.info()
             return
         if self._revoked_at is not None and not reason.startswith("window revoked"):
             # a revocation, then anything wrong: the adapter ignores commands since (the
@@ -497,8 +502,10 @@ class StandstillCheck:
             self._aborting = True
             self._abort_t = self._last_t
             self._y_frozen = self._clamped_y(self.y_hat)
-            self._start_restore(self._p_t, self.config.abort_restore_rate_pa_s)
-            self.restore_info = {"kind": "controlled", "completed": False}
+            rate = self.config.abort_restore_rate_pa_s
+            self._start_restore(self._p_t, rate, self._p_t if hold_p_t else None)
+            kind = "arrest" if hold_p_t else "controlled"
+            self.restore_info = {"kind": kind, "completed": False}
             return
         self._set_phase(_ABORTED)
         self.restore_info = (
@@ -966,13 +973,14 @@ class StandstillCheck:
             arrest = self._arrest
             if arrest is not None:
                 done = done and arrest.still
-                self.restore_info["arrest"] = arrest.info()
             over = (
                 self._aborting
                 and self._abort_t is not None
                 and t - self._abort_t > cfg.abort_restore_max_s
             )
             if done or over:
+                if arrest is not None:
+                    self.restore_info["arrest"] = arrest.info()
                 self.restore_info.update(
                     completed=bool(done),
                     duration_s=t - self._restore_t0,
