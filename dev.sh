@@ -16,8 +16,11 @@ if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
   # setuptools' note on editable installs ("folders with the same name as your package")
   # is about this very layout, and only alarms a newcomer
+  # (a machine whose pip configuration names package indexes that hold only some
+  # packages makes pip warn once per package it looked up there: noise, not a problem)
   PYTHONWARNINGS="${PYTHONWARNINGS:+$PYTHONWARNINGS,}ignore:Editable installation" \
-    .venv/bin/python -m pip install -q -e '.[dev]'
+    .venv/bin/python -m pip install -q -e '.[dev]' \
+    2> >(grep -v "^WARNING: Location '.*' is ignored: it is neither a file nor a directory\.$" >&2)
   rm -f .venv/.stamp-*
   touch "$stamp"
 fi
