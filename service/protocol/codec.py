@@ -59,6 +59,8 @@ def decode_json(payload: bytes | bytearray | memoryview | str) -> dict[str, Any]
         obj = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as exc:
         raise SampleError(f"not UTF-8 JSON: {exc}") from None
+    except RecursionError:
+        raise SampleError("JSON nested too deeply") from None
     if not isinstance(obj, dict):
         raise SampleError(f"not a JSON object but {type(obj).__name__}")
     return obj
@@ -70,7 +72,10 @@ def _num(obj: Mapping[str, Any], key: str, lo: float = -math.inf, hi: float = ma
     v = obj[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise SampleError(f"field {key!r} is not a number")
-    f = float(v)
+    try:
+        f = float(v)
+    except OverflowError:
+        raise SampleError(f"field {key!r} is too large for a number") from None
     if not math.isfinite(f):
         raise SampleError(f"field {key!r} is not finite")
     if not lo <= f <= hi:

@@ -301,10 +301,13 @@ def run_faulty(
     kind: CheckKind = "homing",
     check_id: str = "fault",
     run_on_s: float = RUN_ON_S,
+    link: FaultLink | None = None,
 ) -> FaultRun:
-    """Run one check under faults, then the plant on for ``run_on_s`` (module docstring)."""
+    """Run one check under faults, then the plant on for ``run_on_s`` (module docstring);
+    on ``link`` when given (a subclass that injects more; ``y0`` must be its)."""
     cfg = config if config is not None else reference_bench()
-    link = FaultLink(cfg, y0, seed, wire, plant_faults, description)
+    if link is None:
+        link = FaultLink(cfg, y0, seed, wire, plant_faults, description)
     report = run_check(link, check_config or project_config(), kind, check_id)
     dev_check = link.max_dev_m
     y_rel = link.true_y

@@ -56,6 +56,12 @@ KINDS: dict[str, tuple[str, type, Forge]] = {
                       _x(lambda e: replace(e, value=e.value + 0.002))),
     "window revocation": ("granted: false, slipped in before a pressure sample",
                           WindowState, lambda e: WindowState(t=e.t, granted=False)),
+    "pressure seq jump": ("seq + 10⁹, real values", PressureSample,
+                          _p(lambda e: replace(e, seq=e.seq + 10**9))),
+    "position out of range": ("value 1 m", PositionSample,
+                              _x(lambda e: replace(e, value=1.0))),
+    "window load": ("load_n 50 kN, slipped in before a pressure sample", WindowState,
+                    lambda e: WindowState(t=e.t, granted=True, load_n=5.0e4)),
 }
 
 

@@ -304,3 +304,22 @@ def test_samples_decoded_by_the_plant_side_helpers_roundtrip() -> None:
 
     assert decode_pressure(raw) == s
     assert isinstance(PositionSample(t=0.0, kind="absolute", value=0.0), PositionSample)
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b"[" * 100_000 + b"]" * 100_000,  # nested beyond the JSON module's recursion
+        b'{"t": 1.0, "seq": 1, "p_p": ' + b"9" * 400 + b', "p_n": 1e5}',  # int → float
+        b'{"t": ' + b"9" * 400 + b', "seq": 1, "p_p": 1e5, "p_n": 1e5}',
+    ],
+    ids=["deep", "huge p_p", "huge t"],
+)
+def test_every_bad_payload_is_a_sample_error(raw: bytes) -> None:
+    """One error tree: the decoders raise SampleError (dropped and counted) and nothing
+    else, so no bad payload is an 'undecodable' surprise."""
+    from service.core.errors import SampleError
+    from service.protocol import decode_pressure
+
+    with pytest.raises(SampleError):
+        decode_pressure(raw)

@@ -49,6 +49,11 @@ class GuardSettings:
     """Abort when the plant clock jumps by more than this between two pressure samples."""
     max_bad_samples: int = 20
     """Abort after this many consecutive malformed / non-finite / out-of-range samples."""
+    max_conflicting_samples: int = 2
+    """A pressure sample whose ``seq`` the check has already taken, with other values, is a
+    second source on the key (a forgery; the real one may have been the one dropped):
+    counted and dropped; the check aborts (released at once, its pressures in doubt) on
+    the next one beyond this many."""
     position_timeout_s: float = 0.5
     """Abort when the position sensor has been silent this long."""
     observability_min_rate_pa_s: float = 1.0e5

@@ -68,8 +68,13 @@ from .trajectory import half_cosine, ramp_duration, sine, two_level_sine
 __all__ = ["StandstillCheck"]
 
 _RESTORE_SETTLE_S = 0.05
-_DP_SENS = 1.0e3  # Pa: the step of the tables' ∂q/∂p (the sensors' offsets in the budget)
 """The restore holds p_T0 this long after its ramp before the check finishes."""
+_DP_SENS = 1.0e3  # Pa: the step of the tables' ∂q/∂p (the sensors' offsets in the budget)
+_SEQ_RING = 64
+"""Samples remembered by ``seq`` to tell a second source from a duplicate."""
+_POS_AHEAD_PAIR_S = 0.1
+"""Two position samples ahead of the pressure stream say it stopped only when they follow
+each other within this long (PROTOCOL.md: positions at ≥ 50 Hz)."""
 _NO_RESTORE_INVALID = (
     "released at once: the model does not explain the pressures, so no restore on them"
 )
@@ -135,6 +140,16 @@ class StandstillCheck:
         self.valve_n = ValveModel(params.valve_n)
         self._area = params.cylinder.piston_area_m2
         self._top = 2.0 * params.supply_pressure_pa
+        h = params.cylinder.half_stroke_m
+        self._pos_limit = h * (2.25 if params.position_sensor.kind == "incremental" else 1.25)
+        """|value| beyond this is no reading of this stroke (incremental: the power-up zero
+        lies within the stroke, so |value| ≤ 2h; absolute: ≤ h), with a quarter stroke to
+        spare for a sensor's bias (a fault the check reports, not drops)."""
+        self._fs = params.sample_rate_hz
+        self._ring_seq = [-1] * _SEQ_RING
+        self._ring_val = [(0.0, 0.0, 0.0)] * _SEQ_RING
+        """The last ``_SEQ_RING`` samples taken, by ``seq % _SEQ_RING``: a later sample with a
+        taken ``seq`` and other values is a second source (``conflicting_samples``)."""
         self.reaction_s = 0.0
         """How late the answers to the samples reach the valves now, s (the runner says:
         its lateness, recent peaks kept); the force guard looks this far ahead."""
@@ -175,6 +190,7 @@ class StandstillCheck:
             "dropped_nonfinite": 0,
             "dropped_out_of_range": 0,
             "dropped_out_of_order": 0,
+            "conflicting_samples": 0,
             "lost_samples": 0,
             "commands": 0,
             "governor_samples": 0,
@@ -184,11 +200,13 @@ class StandstillCheck:
             "held_samples": 0,
             "dropped_outliers": 0,
             "dropped_position_out_of_order": 0,
+            "dropped_position_out_of_range": 0,
             "dropped_position_ahead": 0,
             "dropped_position_outlier": 0,
             "suspect_position": 0,
             "suspect_window": 0,
             "dropped_window_outlier": 0,
+            "dropped_window_out_of_range": 0,
             "blind_samples": 0,
         }
         self.trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS}
@@ -204,6 +222,15 @@ class StandstillCheck:
         self.f0 = 0.0
         self.p_t0 = 0.0
         self.load_n: float | None = None
+        self._loads: tuple[float, float] | None = None
+        """The lowest and highest load declared during the baseline."""
+        cyl = params.cylinder
+        self._load_limit = (
+            cyl.piston_area_m2 * (params.supply_pressure_pa - params.exhaust_pressure_pa)
+            + cyl.static_friction_min_n
+        )
+        """A declared load beyond the largest pneumatic force plus friction cannot stand
+        still: the window message is dropped (``dropped_window_out_of_range``)."""
         self.margin = params.cylinder.static_friction_min_n
         """Force margin of the guards (the whole bound until the baseline has F0)."""
         self.pos0: float | None = None
@@ -249,6 +276,7 @@ class StandstillCheck:
         self._pending: tuple[PressureSample, bool] | None = None
         self._pos_suspect: float | None = None
         self._pos_ahead = 0
+        self._pos_ahead_t = 0.0
         self._arrest: Arrest | None = None
         self._pos_ref: float | None = None
         """Before pos0: the position two samples in a row agree on (what the baseline takes)."""
@@ -285,14 +313,21 @@ class StandstillCheck:
         if not (isinstance(v, float) and math.isfinite(v) and math.isfinite(t)):
             c["dropped_nonfinite"] += 1
             return
-        if self._last_pos_t is not None and t <= self._last_pos_t:
-            c["dropped_position_out_of_order"] += 1
+        if not -self._pos_limit <= v <= self._pos_limit:
+            c["dropped_position_out_of_range"] += 1
             return
         g = self.config.guards
+        if (self._last_pos_t is not None and t <= self._last_pos_t) or (
+            self._last_t is not None and t < self._last_t - g.position_timeout_s
+        ):
+            c["dropped_position_out_of_order"] += 1  # (or stale against the plant clock)
+            return
         if self._last_t is not None and t - self._last_t > g.max_gap_s and not self.finished:
             # ahead of the pressure stream: a forged or stale-clock sample, or the pressure
-            # stream has stopped; two in a row say the latter
-            self._pos_ahead += 1
+            # stream has stopped; two in a row that follow each other say the latter
+            follows = self._pos_ahead > 0 and 0.0 < t - self._pos_ahead_t <= _POS_AHEAD_PAIR_S
+            self._pos_ahead = self._pos_ahead + 1 if follows else 1
+            self._pos_ahead_t = t
             c["dropped_position_ahead"] += 1
             if g.enforce and self._pos_ahead >= 2:
                 self.abort(
@@ -316,12 +351,14 @@ class StandstillCheck:
         if self.pos0 is not None and not self.finished:
             disp = abs(v - self.pos0)
             if disp > g.motion_threshold_m and g.enforce:
-                if self._pos_suspect is None:
+                sus = self._pos_suspect
+                if sus is None or (sus - self.pos0) * (v - self.pos0) <= 0.0:
+                    if sus is not None:  # the other side: the held one was a lone outlier
+                        c["dropped_position_outlier"] += 1
                     self._pos_suspect = v  # believed once the next sample agrees
                     c["suspect_position"] += 1
-                    self._last_pos_t = t
                     return
-                v_prev, self._pos_suspect = self._pos_suspect, None
+                v_prev, self._pos_suspect = sus, None
                 self.position = v
                 self._last_pos_t = t
                 self.max_disp = max(self.max_disp, disp)
@@ -343,6 +380,17 @@ class StandstillCheck:
             self.max_disp = max(self.max_disp, disp)
         self.position = v
         self._last_pos_t = t
+
+    def _positions_meet_the_clock(self, t: float) -> None:
+        """At the first pressure sample (plant time ``t``): positions taken before it that
+        do not keep the plant's clock (stale, or ahead by more than ``max_gap_s``) were
+        forged or stale; they are forgotten, so none of them decides the baseline."""
+        g, lp = self.config.guards, self._last_pos_t
+        if lp is None or t - g.position_timeout_s <= lp <= t + g.max_gap_s:
+            return
+        key = "dropped_position_ahead" if lp > t else "dropped_position_out_of_order"
+        self.counters[key] += 1
+        self._last_pos_t = self.position = self._pos_ref = self._pos_suspect = None
 
     def _believed_before_pos0(self, t: float, v: float) -> bool:
         """Before the baseline has its position pos0, a sample is believed when it agrees
@@ -370,7 +418,6 @@ class StandstillCheck:
             self._pos_suspect = v
             if ref is not None:  # (the first sample is only the reference's first half)
                 c["suspect_position"] += 1
-            self._last_pos_t = t
             return False
         self._pos_suspect = None
         if ref is None or self._last_t is None:
@@ -391,6 +438,9 @@ class StandstillCheck:
         A revocation is believed on a second window message that says so, on motion, or
         when none says the window is granted within ``guards.window_confirm_s``; a lone
         one followed by a grant is dropped and counted (no single message decides)."""
+        if load_n is not None and abs(load_n) > self._load_limit:
+            self.counters["dropped_window_out_of_range"] += 1  # no cylinder holds it
+            return
         if not granted:
             if self.finished:
                 return
@@ -405,6 +455,10 @@ class StandstillCheck:
             self._revoked_at = None
             self.counters["dropped_window_outlier"] += 1
         if self.phase is _BASELINE and load_n is not None:
+            # the least favourable of the loads declared during the baseline decides the
+            # margin (baseline end): a forged load can only narrow it
+            lo, hi = self._loads or (load_n, load_n)
+            self._loads = (min(lo, load_n), max(hi, load_n))
             self.load_n = load_n
 
     def command_superseded(self, cmd: ValveCommand) -> None:
@@ -532,9 +586,25 @@ class StandstillCheck:
         if self._last_t is not None and (
             t <= self._last_t or (self._last_seq is not None and s.seq <= self._last_seq)
         ):
-            self.counters["dropped_out_of_order"] += 1
+            i = s.seq % _SEQ_RING
+            if self._ring_seq[i] == s.seq and self._ring_val[i] != (t, p_p, p_n):
+                self._conflict()
+            else:
+                self.counters["dropped_out_of_order"] += 1
             return False
         return True
+
+    def _conflict(self) -> None:
+        """Two samples with one ``seq`` and other values: one of them is forged."""
+        c = self.counters
+        c["conflicting_samples"] += 1
+        n = c["conflicting_samples"]
+        if n > self.config.guards.max_conflicting_samples and self.config.guards.enforce:
+            self.abort(
+                f"integrity: {n} pressure samples arrived twice with other values (a second "
+                "source publishes on the pressure key: the readings are in doubt)",
+                restore=False,
+            )
 
     def on_pressure(self, s: PressureSample, held: bool = False) -> ValveCommand | None:
         """Process one pressure sample; return the valve command answering it (or None).
@@ -544,11 +614,15 @@ class StandstillCheck:
         estimator integrates zero flow for it whatever command is computed.
 
         No single sample decides anything: one that jumps away from the trend (a gap in
-        the plant clock, or a force or mean pressure off its one-step prediction by more
-        than ``outlier_*``) is held back. If the next sample is on the old trend, the held
-        one was a lone outlier: dropped and counted, never acted on. If the next one is off
-        the trend too, the change is real: both are processed in order (the guards judge
-        them) and only the newer command goes out. The decision costs one sample period."""
+        the plant clock, a ``seq`` jump the clock does not explain, or a force or mean
+        pressure off its one-step prediction by more than ``outlier_*``) is held back, and
+        so is the check's first sample (no trend yet). If the next sample is on the old
+        trend, the held one was a lone outlier: dropped and counted, never acted on. If
+        the next one is off the trend too and follows on from the held one, the change is
+        real: both are processed in order (the guards judge them) and only the newer
+        command goes out; if it does not follow on, it is held in turn. The decision costs
+        one sample period. A sample that reuses a taken ``seq`` with other values is a
+        second source (``max_conflicting_samples``)."""
         if self.finished:
             return None
         if not self._valid(s):
@@ -557,21 +631,32 @@ class StandstillCheck:
                 self.abort(f"{self._bad_run} consecutive bad pressure samples", restore=False)
             return None
         self._bad_run = 0
-        if self._last_t is None or not self.config.guards.enforce:
+        if not self.config.guards.enforce:
             return self._step(s, held)
         pend = self._pending
-        if not self._suspect(s):
+        opening = self._last_t is None  # no trend to judge it by: it waits for the next one
+        if not opening and not self._suspect(s):
             if pend is not None:
                 self._pending = None
                 self.counters["dropped_outliers"] += 1
             return self._step(s, held)
         if pend is None:
             self._pending = (s, held)
-            self.counters["suspect_samples"] += 1
+            self.counters["suspect_samples"] += not opening
             return None
         p = pend[0]
         if s.t == p.t or s.seq == p.seq:
-            self.counters["dropped_out_of_order"] += 1  # the held one again: a duplicate
+            if (s.t, s.seq, s.p_p, s.p_n) == (p.t, p.seq, p.p_p, p.p_n):
+                self.counters["dropped_out_of_order"] += 1  # the held one again: a duplicate
+            else:
+                self._pending = None  # neither can be trusted
+                self._conflict()
+            return None
+        if not self._follows(p, s):
+            # not a new trend either: the held one was a lone outlier, this one is held next
+            self._pending = (s, held)
+            self.counters["dropped_outliers"] += 1
+            self.counters["suspect_samples"] += not opening
             return None
         self._pending = None  # two in a row: the change is real
         # in plant-time order: the held one may have overtaken this one on the wire
@@ -584,12 +669,34 @@ class StandstillCheck:
             self.command_superseded(first)  # only the newer command goes out
         return second
 
+    def _seq_jump(self, dseq: int, dt: float) -> bool:
+        """``seq`` advanced further than the plant time ``dt`` explains (lost samples advance
+        both): a forged ``seq`` would make every later sample read as out of order."""
+        return dseq > 2 + 1.5 * dt * self._fs
+
+    def _follows(self, p: PressureSample, s: PressureSample) -> bool:
+        """``s`` and the held ``p`` (both off the old trend, in either order: one may have
+        overtaken the other on the wire) follow each other: a new trend, not two unrelated
+        outliers."""
+        g = self.config.guards
+        a, b = (p, s) if p.t < s.t else (s, p)
+        dt = b.t - a.t
+        if not 0.0 < dt <= g.max_gap_s or not 0 < b.seq - a.seq or self._seq_jump(
+            b.seq - a.seq, dt
+        ):
+            return False
+        df = self._area * ((s.p_p - s.p_n) - (p.p_p - p.p_n))
+        dpt = 0.5 * ((s.p_p + s.p_n) - (p.p_p + p.p_n))
+        return abs(df) <= g.outlier_force_n and abs(dpt) <= g.outlier_pressure_pa
+
     def _suspect(self, s: PressureSample) -> bool:
         g = self.config.guards
         last_t = self._last_t
         assert last_t is not None
         dt = s.t - last_t
         if dt > g.max_gap_s:
+            return True
+        if self._last_seq is not None and self._seq_jump(s.seq - self._last_seq, dt):
             return True
         force = self._area * (s.p_p - s.p_n)
         p_t = 0.5 * (s.p_p + s.p_n)
@@ -613,7 +720,11 @@ class StandstillCheck:
                 return None
         else:
             self._t0 = s.t
+            self._positions_meet_the_clock(s.t)
         self._last_t, self._last_seq = s.t, s.seq
+        i = s.seq % _SEQ_RING
+        self._ring_seq[i] = s.seq
+        self._ring_val[i] = (s.t, s.p_p, s.p_n)
         self.counters["samples"] += 1
         if self._t0 is not None and s.t - self._t0 > g.timeout_s and not self._aborting:
             self.abort(f"timeout: not finished after {g.timeout_s:.1f} s")
@@ -796,6 +907,9 @@ class StandstillCheck:
             self.pos0 = sum(self._base_pos) / len(self._base_pos)
             g = self.config.guards
             f_s = self.params.cylinder.static_friction_min_n
+            if self._loads is not None:
+                lo, hi = self._loads
+                self.load_n = lo if abs(self.f0 + lo) >= abs(self.f0 + hi) else hi
             self.margin = force_margin(f_s, self.f0, self.load_n)
             if g.enforce and self.margin < g.min_margin_n:
                 load = (
