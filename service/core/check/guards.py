@@ -20,13 +20,14 @@ from __future__ import annotations
 import cmath
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ..estimator import DescriptionQuality, baseline_leaks
 from ..params import ActuatorParams
 from .config import CheckConfig, GuardSettings
 
 __all__ = [
+    "PositionEvidence",
     "force_margin",
     "force_trip",
     "governor_speed",
@@ -110,6 +111,46 @@ def limit_pressurisation(
     return q_t, False
 
 
+WITHIN, HELD, BELIEVED = 0, 1, 2
+"""The verdicts of :meth:`PositionEvidence.judge`."""
+
+
+@dataclass
+class PositionEvidence:
+    """No single position sample decides: the two-samples rule every position guard uses.
+
+    A reading within ``threshold_m`` of the reference is ``WITHIN`` (and drops a reading
+    held before it: a lone outlier). One beyond it is ``HELD`` until the next: that one is
+    ``BELIEVED`` when it is beyond the reference on the same side too (a motion, or a
+    piston the plant moved), otherwise it is held in turn. With no reference yet, two
+    readings within ``threshold_m`` of each other are ``BELIEVED``. A held reading that
+    the next one does not confirm was a lone outlier (the caller counts it); ``agreed`` is
+    the held one a ``BELIEVED`` reading agreed with.
+    """
+
+    threshold_m: float
+    held: float | None = None
+    agreed: float | None = None
+
+    def judge(self, ref: float | None, v: float) -> int:
+        held, thr = self.held, self.threshold_m
+        if ref is None:
+            agrees = held is not None and abs(v - held) <= thr
+        elif abs(v - ref) <= thr:
+            self.held = None
+            return WITHIN
+        else:
+            agrees = held is not None and abs(held - ref) > thr and (held - ref) * (v - ref) > 0.0
+        if not agrees:
+            self.held = v
+            return HELD
+        self.held, self.agreed = None, held
+        return BELIEVED
+
+    def forget(self) -> None:
+        self.held = None
+
+
 @dataclass
 class Arrest:
     """After a motion abort, push the force against the motion until the piston stops.
@@ -136,22 +177,22 @@ class Arrest:
     still_at: float | None = None
     reversals: int = 0
     peak_n: float = 0.0
-    _pending: float | None = None
+    evidence: PositionEvidence = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.evidence = PositionEvidence(self.threshold_m)
 
     def on_position(self, t: float, y: float) -> None:
-        d = y - self.ref_y
-        if abs(d) > self.threshold_m:
-            if self._pending is None or (self._pending - self.ref_y) * d <= 0.0:
-                self._pending = y  # believed once the next sample agrees
-                return
-            self._pending = None
-            new = 1.0 if d > 0.0 else -1.0
+        verdict = self.evidence.judge(self.ref_y, y)
+        if verdict == HELD:
+            return
+        if verdict == BELIEVED:
+            new = 1.0 if y > self.ref_y else -1.0
             if new != self.direction:
                 self.reversals += 1
             self.direction, self.ref_t, self.ref_y = new, t, y
             self.still, self.still_at = False, None
             return
-        self._pending = None
         if not self.still and t - self.ref_t >= self.still_s:
             self.still, self.still_at = True, t
 

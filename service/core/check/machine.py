@@ -54,8 +54,12 @@ from ..types import CheckKind, Outcome, Phase, PositionSample, PressureSample, V
 from ..valve_model import ValveModel
 from .config import CheckConfig
 from .guards import (
+    BELIEVED,
+    HELD,
+    WITHIN,
     Arrest,
     FlowConsistency,
+    PositionEvidence,
     flow_consistency,
     force_margin,
     force_trip,
@@ -274,7 +278,8 @@ class StandstillCheck:
         self._slope_f = 0.0
         self._slope_pt = 0.0
         self._pending: tuple[PressureSample, bool] | None = None
-        self._pos_suspect: float | None = None
+        self._pos_evidence = PositionEvidence(config.guards.motion_threshold_m)
+        """Position samples are believed on two in a row (:class:`~.guards.PositionEvidence`)."""
         self._pos_ahead = 0
         self._pos_ahead_t = 0.0
         self._arrest: Arrest | None = None
@@ -350,15 +355,13 @@ class StandstillCheck:
                 return
         if self.pos0 is not None and not self.finished:
             disp = abs(v - self.pos0)
-            if disp > g.motion_threshold_m and g.enforce:
-                sus = self._pos_suspect
-                if sus is None or (sus - self.pos0) * (v - self.pos0) <= 0.0:
-                    if sus is not None:  # the other side: the held one was a lone outlier
-                        c["dropped_position_outlier"] += 1
-                    self._pos_suspect = v  # believed once the next sample agrees
-                    c["suspect_position"] += 1
-                    return
-                v_prev, self._pos_suspect = sus, None
+            verdict = self._judge_position(self.pos0, v) if g.enforce else WITHIN
+            if verdict == HELD:
+                c["suspect_position"] += 1
+                return
+            if verdict == BELIEVED:
+                agreed = self._pos_evidence.agreed
+                v_prev = agreed if agreed is not None else v
                 self.position = v
                 self._last_pos_t = t
                 self.max_disp = max(self.max_disp, disp)
@@ -374,9 +377,6 @@ class StandstillCheck:
                     self._abort_unless_in_doubt(why)
                 self._start_arrest(t, v, v_prev)
                 return
-            if self._pos_suspect is not None:
-                self._pos_suspect = None
-                c["dropped_position_outlier"] += 1
             self.max_disp = max(self.max_disp, disp)
         self.position = v
         self._last_pos_t = t
@@ -390,7 +390,17 @@ class StandstillCheck:
             return
         key = "dropped_position_ahead" if lp > t else "dropped_position_out_of_order"
         self.counters[key] += 1
-        self._last_pos_t = self.position = self._pos_ref = self._pos_suspect = None
+        self._last_pos_t = self.position = self._pos_ref = None
+        self._pos_evidence.forget()
+
+    def _judge_position(self, ref: float | None, v: float) -> int:
+        """:meth:`PositionEvidence.judge`, counting a held reading not confirmed."""
+        ev = self._pos_evidence
+        had = ev.held is not None
+        verdict = ev.judge(ref, v)
+        if had and verdict != BELIEVED:
+            self.counters["dropped_position_outlier"] += 1
+        return verdict
 
     def _believed_before_pos0(self, t: float, v: float) -> bool:
         """Before the baseline has its position pos0, a sample is believed when it agrees
@@ -399,27 +409,16 @@ class StandstillCheck:
         reference follows a piston the plant moved; once the pressures flow (granted), a
         believed move is a motion (an abort); a sample not believed is held as the suspect.
         Returns whether ``v`` is believed (it then becomes the position)."""
-        c, thr = self.counters, self.config.guards.motion_threshold_m
-        ref, sus = self._pos_ref, self._pos_suspect
-        if ref is not None and abs(v - ref) <= thr:
-            if sus is not None:
-                self._pos_suspect = None
-                c["dropped_position_outlier"] += 1
+        ref = self._pos_ref
+        verdict = self._judge_position(ref, v)
+        if verdict == WITHIN:
             if self._last_t is None:
                 self._pos_ref = v
             return True
-        if ref is None:
-            agrees = sus is not None and abs(v - sus) <= thr
-        else:
-            agrees = sus is not None and abs(sus - ref) > thr and (sus - ref) * (v - ref) > 0.0
-        if not agrees:
-            if sus is not None:
-                c["dropped_position_outlier"] += 1
-            self._pos_suspect = v
+        if verdict == HELD:
             if ref is not None:  # (the first sample is only the reference's first half)
-                c["suspect_position"] += 1
+                self.counters["suspect_position"] += 1
             return False
-        self._pos_suspect = None
         if ref is None or self._last_t is None:
             self._pos_ref = v  # the reference, or a piston the plant moved before the grant
             return True
