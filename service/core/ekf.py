@@ -139,8 +139,9 @@ class EKFEstimator:
         self._pff = self._r[0][0]
         self._ppp = self._r[1][1]
 
-    def update(self, dt: float, p_p: float, p_n: float) -> float:
-        """Take one sample of the chamber pressures (Pa); return ŷ (m), eqs. (1)-(2)."""
+    def update(self, dt: float, p_p: float, p_n: float, held: bool = False) -> float:
+        """Take one sample of the chamber pressures (Pa); return ŷ (m), eqs. (1)-(2).
+        (``held``: the filter already propagates the zero flows it was told.)"""
         if not self._started:
             return self.y_hat
         st = self.settings

@@ -557,6 +557,9 @@ class PycnometerEstimator:
         self._n_upd = 0
         self._t = 0.0
         self._lock_y: float | None = None
+        self._blank_until = -math.inf
+        """No lock-in update before this time: the window still holds samples the valves
+        held (a stall), which the one-period fit of eq. (3) does not model."""
         self._estimating = False
         self._dp_last = (0.0, 0.0)  # (Δp_P, Δp_N) of the last sample
         self._fit: tuple[float, complex] = (math.nan, complex(math.nan, math.nan))
@@ -613,10 +616,16 @@ class PycnometerEstimator:
         self._m_p = 0.0
         self._m_n = 0.0
 
-    def update(self, dt: float, p_p: float, p_n: float) -> float:
-        """Take one sample of the chamber pressures (Pa); return ŷ (m), eqs. (1)-(4)."""
+    def update(self, dt: float, p_p: float, p_n: float, held: bool = False) -> float:
+        """Take one sample of the chamber pressures (Pa); return ŷ (m), eqs. (1)-(4).
+
+        ``held``: the valves held the chambers over this sample (no command reached them):
+        the lock-in keeps its last ŷ until this sample has left its one-period window (a
+        window with a stall in it is no steady sine, and its fit can be centimetres off)."""
         if not self._started:
             return self._y
+        if held:
+            self._blank_until = self._t + dt + self._period
         q_p, q_n = self._q_hist.delayed()
         if self.wants_sensitivity:
             g, sn = self._g, self._sens
@@ -684,7 +693,9 @@ class PycnometerEstimator:
             if t >= period:  # eq. (4) every lockin_every samples, once a period is seen
                 n_upd = self._n_upd + 1
                 self._n_upd = n_upd
-                if lock_y is None or not n_upd % self._lockin_every:
+                if t < self._blank_until:
+                    pass  # a stall is in the window: keep the last ŷ
+                elif lock_y is None or not n_upd % self._lockin_every:
                     raw = self._demodulate(*self._amplitudes())
                     if raw is not None:
                         self._lock_y = lock_y = self._clip(raw)

@@ -238,10 +238,11 @@ def test_the_least_favourable_load_declared_decides_the_margin() -> None:
 
 
 @pytest.mark.parametrize(("t", "seq"), [(30.0, 1), (0.0005, 10**9)])
-def test_a_forged_first_pressure_sample_waits_for_the_next(t: float, seq: int) -> None:
-    """The check's first pressure sample has no trend to be judged by: it is taken only
-    when the next one follows on from it. A forged one (30 s ahead, or a seq 10⁹ ahead)
-    first would otherwise put every real sample out of order."""
+def test_a_forged_first_pressure_sample_is_forgotten(t: float, seq: int) -> None:
+    """The check's first pressure sample has no trend to be judged by: two later ones that
+    contradict it and follow on from each other make it the outlier. A forged one (30 s
+    ahead, or a seq 10⁹ ahead) first would otherwise put every real sample out of order.
+    (The one 30 s ahead reuses seq 1: the real seq 1 is then a conflicting sample.)"""
     params = actuator_from_description(describe(reference_bench()))
     ck = StandstillCheck(params, project_config(), "first", "homing")
     ck.on_window(True)
@@ -251,5 +252,6 @@ def test_a_forged_first_pressure_sample_waits_for_the_next(t: float, seq: int) -
     for k in range(50):
         ck.on_pressure(PressureSample(k * 1e-3, k, 1.2e5, 1.2e5))
     assert ck.outcome is None, ck.reason
-    assert ck.last_t == 0.049 and ck.counters["samples"] == 50
+    assert ck.last_t == 0.049 and ck.counters["samples"] == (50 if seq > 50 else 48)
     assert ck.counters["dropped_outliers"] == 1
+    assert ck.counters["conflicting_samples"] == (0 if seq > 50 else 1)

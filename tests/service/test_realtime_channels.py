@@ -360,20 +360,22 @@ def test_out_of_order_pressure_samples_are_dropped_by_the_check(plant: FakePlant
     for k in range(1, 5):
         plant.pressure(k)
     plant.pressure(2)  # a duplicate
-    plant.pressure(3, t=T0 + 3.5 * DT, seq=3)  # an old seq, a new time
+    plant.pressure(3, t=T0 + 3.5 * DT, seq=3)  # a taken seq, another time: a second source
     plant.pressure(5)
     plant.batch()
     cmd = plant.valves.wait_for(lambda k, o: True, 10.0)
     assert cmd is not None and cmd["seq"] == 5
     ev = plant.end(cid, T0 + 5.5 * DT)
     c = ev.result.counters
-    assert c["samples"] == 5 and c["dropped_out_of_order"] == 2
+    assert c["samples"] == 5 and c["dropped_out_of_order"] == 1
+    assert c["conflicting_samples"] == 1
     assert ev.trace["t"] == pytest.approx([T0 + k * DT for k in range(1, 6)])
 
 
 def test_a_stale_replayed_sample_does_not_make_the_command_late(plant: FakePlant) -> None:
     """A sample from 50 ms ago (replayed, or the plant's queue) ends the batch; the check
-    drops it; the command answers sample 4 on time and must go out."""
+    drops it (its seq was taken with another time: counted as conflicting); the command
+    answers sample 4 on time and must go out."""
     cid = plant.start()
     _grant(plant)
     for k in range(1, 5):
@@ -381,14 +383,14 @@ def test_a_stale_replayed_sample_does_not_make_the_command_late(plant: FakePlant
     plant.pressure(1, t=T0 + 4 * DT - 0.05, seq=1)
     plant.batch()
     ev = plant.end(cid, T0 + 4.5 * DT)
-    assert ev.result.counters["dropped_out_of_order"] == 1
+    assert ev.result.counters["conflicting_samples"] == 1
     assert ev.result.reason == "window revoked by the plant", ev.result.reason
     assert [o["seq"] for o in plant.valves.matching(lambda k, o: True)] == [4]
 
 
 def test_a_dropped_sample_does_not_move_the_plant_clock(plant: FakePlant) -> None:
-    """A forged sample 30 ms in the future with an old seq: the check drops it as out of
-    order; the genuine samples after it are on time and must be answered."""
+    """A forged sample 30 ms in the future with a taken seq: the check drops it (counted as
+    conflicting); the genuine samples after it are on time and must be answered."""
     cid = plant.start()
     _grant(plant)
     for k in range(1, 5):
@@ -398,7 +400,7 @@ def test_a_dropped_sample_does_not_move_the_plant_clock(plant: FakePlant) -> Non
         plant.pressure(k)
     plant.batch()
     ev = plant.end(cid, T0 + 6.5 * DT)
-    assert ev.result.counters["dropped_out_of_order"] == 1
+    assert ev.result.counters["conflicting_samples"] == 1
     assert ev.result.reason == "window revoked by the plant", ev.result.reason
     assert [o["seq"] for o in plant.valves.matching(lambda k, o: True)] == [6]
 

@@ -72,6 +72,10 @@ def test_a_stall_is_ridden_through(stall_ms: int) -> None:
     assert fin.link["commands_superseded"] + held >= stall_ms - 2
     assert rep.max_abs_force_n < 0.9 * (rep.margin_n or 0.0)
     assert abs(link.true_y - y0) <= 5e-6
+    # the lock-in keeps its ŷ while the stall is in its window (a window with a stall in
+    # it once read −10 mm for +12 mm, and the A-T split at that ŷ kicked the force 76 N)
+    y_after = [y for t, y in zip(rep.trace["t"], rep.trace["y_hat"], strict=True) if t >= t0]
+    assert max(abs(y - y0) for y in y_after) < 1e-3
 
 
 def test_a_stall_beyond_the_hold_limit_aborts_for_overload() -> None:

@@ -278,6 +278,9 @@ class StandstillCheck:
         self._slope_f = 0.0
         self._slope_pt = 0.0
         self._pending: tuple[PressureSample, bool] | None = None
+        self._rebase: tuple[PressureSample, bool] | None = None
+        """A sample that contradicts the check's first, held to see whether the next agrees
+        with it (:meth:`_rebase_on`)."""
         self._pos_evidence = PositionEvidence(config.guards.motion_threshold_m)
         """Position samples are believed on two in a row (:class:`~.guards.PositionEvidence`)."""
         self._pos_ahead = 0
@@ -614,34 +617,38 @@ class StandstillCheck:
 
         No single sample decides anything: one that jumps away from the trend (a gap in
         the plant clock, a ``seq`` jump the clock does not explain, or a force or mean
-        pressure off its one-step prediction by more than ``outlier_*``) is held back, and
-        so is the check's first sample (no trend yet). If the next sample is on the old
-        trend, the held one was a lone outlier: dropped and counted, never acted on. If
-        the next one is off the trend too and follows on from the held one, the change is
-        real: both are processed in order (the guards judge them) and only the newer
-        command goes out; if it does not follow on, it is held in turn. The decision costs
-        one sample period. A sample that reuses a taken ``seq`` with other values is a
-        second source (``max_conflicting_samples``)."""
+        pressure off its one-step prediction by more than ``outlier_*``) is held back. If
+        the next sample is on the old trend, the held one was a lone outlier: dropped and
+        counted, never acted on. If the next one is off the trend too and follows on from
+        the held one, the change is real: both are processed in order (the guards judge
+        them) and only the newer command goes out; if it does not follow on, it is held
+        in turn. The decision costs one sample period. The check's first sample has no
+        trend: two later ones that contradict it and follow on from each other make it
+        the outlier (:meth:`_rebase_on`). A sample that reuses a taken ``seq`` with other
+        values is a second source (``max_conflicting_samples``)."""
         if self.finished:
             return None
+        if self._rebase is not None or self._contradicts_first(s):
+            done, cmd = self._rebase_on(s, held)
+            if done:
+                return cmd
         if not self._valid(s):
             self._bad_run += 1
             if self._bad_run > self.config.guards.max_bad_samples:
                 self.abort(f"{self._bad_run} consecutive bad pressure samples", restore=False)
             return None
         self._bad_run = 0
-        if not self.config.guards.enforce:
+        if self._last_t is None or not self.config.guards.enforce:
             return self._step(s, held)
         pend = self._pending
-        opening = self._last_t is None  # no trend to judge it by: it waits for the next one
-        if not opening and not self._suspect(s):
+        if not self._suspect(s):
             if pend is not None:
                 self._pending = None
                 self.counters["dropped_outliers"] += 1
             return self._step(s, held)
         if pend is None:
             self._pending = (s, held)
-            self.counters["suspect_samples"] += not opening
+            self.counters["suspect_samples"] += 1
             return None
         p = pend[0]
         if s.t == p.t or s.seq == p.seq:
@@ -655,18 +662,71 @@ class StandstillCheck:
             # not a new trend either: the held one was a lone outlier, this one is held next
             self._pending = (s, held)
             self.counters["dropped_outliers"] += 1
-            self.counters["suspect_samples"] += not opening
+            self.counters["suspect_samples"] += 1
             return None
         self._pending = None  # two in a row: the change is real
-        # in plant-time order: the held one may have overtaken this one on the wire
-        older, newer = (pend, (s, held)) if p.t < s.t else ((s, held), pend)
+        return self._step_both(pend, (s, held))
+
+    def _step_both(
+        self, a: tuple[PressureSample, bool], b: tuple[PressureSample, bool]
+    ) -> ValveCommand | None:
+        """Two samples believed together, in plant-time order (one may have overtaken the
+        other on the wire); only the newer command goes out."""
+        older, newer = (a, b) if a[0].t < b[0].t else (b, a)
         first = self._step(*older)
         if self.finished:
             return None
         second = self._step(*newer)
         if first is not None and second is not None:
-            self.command_superseded(first)  # only the newer command goes out
+            self.command_superseded(first)
         return second
+
+    def _contradicts_first(self, s: PressureSample) -> bool:
+        """``s`` is out of order against the check's only sample so far, and no repeat of
+        it: that first sample had no trend to be judged by, so it may be the outlier."""
+        lt, ls = self._last_t, self._last_seq
+        return (
+            lt is not None
+            and ls is not None
+            and self.counters["samples"] == 1
+            and self.config.guards.enforce
+            and (s.t <= lt or s.seq <= ls)
+            and s.t != lt
+            and s.seq != ls
+        )
+
+    def _rebase_on(self, s: PressureSample, held: bool) -> tuple[bool, ValveCommand | None]:
+        """Two samples that contradict the check's first and follow on from each other say
+        the first was a lone outlier (a forged clock or ``seq``, which would have put every
+        real sample out of order): it is forgotten and the two start the check. Returns
+        (handled, the command)."""
+        cand = self._rebase
+        if not self._contradicts_first(s):
+            if cand is not None:  # the first stood: the one held against it was the outlier
+                self._rebase = None
+                self.counters["dropped_out_of_order"] += 1
+            return False, None
+        if cand is None or not self._follows(cand[0], s):
+            if cand is not None:
+                self.counters["dropped_out_of_order"] += 1
+            self._rebase = (s, held)
+            return True, None
+        self._rebase = None
+        self._forget_first()
+        self.counters["dropped_outliers"] += 1
+        return True, self._step_both(cand, (s, held))
+
+    def _forget_first(self) -> None:
+        """Undo the check's only sample (its baseline's first row)."""
+        if self._last_seq is not None:
+            self._ring_seq[self._last_seq % _SEQ_RING] = -1
+        self._last_t = self._last_seq = self._t0 = None
+        for rows in (self._base_f, self._base_pt, self._base_pp, self._base_pn, self._base_pos):
+            rows.clear()
+        for col in self.trace.values():
+            col.clear()
+        self.counters["samples"] = 0
+        self._slope_f = self._slope_pt = 0.0
 
     def _seq_jump(self, dseq: int, dt: float) -> bool:
         """``seq`` advanced further than the plant time ``dt`` explains (lost samples advance
@@ -800,7 +860,7 @@ class StandstillCheck:
         if self.phase is _RESTORE:
             y_hat, crit, crit_n = self.y_hat, 0.0, 0.0
         elif est is not None:
-            y_hat = est.update(dt, s.p_p, s.p_n)
+            y_hat = est.update(dt, s.p_p, s.p_n, held)
             qa_prev, qt_prev = self._q_prev
             crit = qa_prev * qa_prev - qt_prev * qt_prev
             crit_n = crit / self.norm.flow_kg_s**2
