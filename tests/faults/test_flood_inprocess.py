@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from plant_adapter.sim.config import reference_bench
-from service.core.types import Outcome, PositionSample, PressureSample
 from service.core.errors import StandstillError
+from service.core.types import Outcome, PositionSample, PressureSample
 from service.link import Event
 from service.protocol.codec import decode_position, decode_pressure, decode_window
 
@@ -104,7 +104,7 @@ def test_hostile_samples_in_the_stream_are_never_ok_and_wrong(
         r = run.report
         outcomes["ok" if r.outcome is Outcome.OK else r.reason.split(":")[0]] += 1
     reliability(
-        group="fuzz",
+        group="forged",
         fault=f"hostile samples among the adapter's ({rate:.0%} per key and sample)",
         injected=f"{sent} decodable hostile pressure, position and window samples "
         "(tests/faults/hostile.py, carrying the adapter's last t and seq) interleaved "
