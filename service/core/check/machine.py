@@ -628,7 +628,9 @@ class StandstillCheck:
         values is a second source (``max_conflicting_samples``)."""
         if self.finished:
             return None
-        if self._rebase is not None or self._contradicts_first(s):
+        if self._rebase is not None or (
+            self.counters["samples"] == 1 and self._contradicts_first(s)
+        ):
             done, cmd = self._rebase_on(s, held)
             if done:
                 return cmd
@@ -755,8 +757,9 @@ class StandstillCheck:
         dt = s.t - last_t
         if dt > g.max_gap_s:
             return True
-        if self._last_seq is not None and self._seq_jump(s.seq - self._last_seq, dt):
-            return True
+        last_seq = self._last_seq
+        if last_seq is not None and s.seq - last_seq > 2 + 1.5 * dt * self._fs:
+            return True  # (_seq_jump, inline: this runs on every sample)
         force = self._area * (s.p_p - s.p_n)
         p_t = 0.5 * (s.p_p + s.p_n)
         # one-step prediction from the last two accepted samples
