@@ -757,9 +757,8 @@ class StandstillCheck:
         dt = s.t - last_t
         if dt > g.max_gap_s:
             return True
-        last_seq = self._last_seq
-        if last_seq is not None and s.seq - last_seq > 2 + 1.5 * dt * self._fs:
-            return True  # (_seq_jump, inline: this runs on every sample)
+        if self._last_seq is not None and self._seq_jump(s.seq - self._last_seq, dt):
+            return True
         force = self._area * (s.p_p - s.p_n)
         p_t = 0.5 * (s.p_p + s.p_n)
         # one-step prediction from the last two accepted samples
