@@ -255,3 +255,15 @@ def test_a_forged_first_pressure_sample_is_forgotten(t: float, seq: int) -> None
     assert ck.last_t == 0.049 and ck.counters["samples"] == (50 if seq > 50 else 48)
     assert ck.counters["dropped_outliers"] == 1
     assert ck.counters["conflicting_samples"] == (0 if seq > 50 else 1)
+
+
+def test_a_baseline_that_believes_no_position_says_so() -> None:
+    """Every position of the baseline forged to alternate ±2 mm: none is confirmed by the
+    next, so the check cannot take pos0; its reason says the positions were seen but not
+    believed (not that none came)."""
+    link = Inject("position_both_sides", at=0.0, count=10**6, y0=-0.008, seed=12)
+    rep = run_check(link, project_config(), "homing", "e6")
+    assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
+    assert rep.reason.startswith("no position sample believed during the baseline ("), (
+        rep.reason
+    )

@@ -960,7 +960,16 @@ class StandstillCheck:
         self._record(s, force, p_t, p_t, self.y_hat, 0.0, dforce, dpt, cmd)
         if self.elapsed_s >= self.config.baseline_s:
             if not self._base_pos:
-                self.abort("no position sample during the baseline")
+                c = self.counters
+                seen = sum(c[k] for k in c if k.startswith("dropped_position_")) + (
+                    self._pos_evidence.held is not None
+                )
+                self.abort(
+                    "no position sample during the baseline"
+                    if not seen
+                    else f"no position sample believed during the baseline ({seen} seen, "
+                    "none confirmed by the next)"
+                )
                 return None
             n = len(self._base_f)
             self.f0 = sum(self._base_f) / n
