@@ -138,8 +138,9 @@ class CheckResult:
     reason_code: str | None = None
     """Why an aborted check ended, for machines: ``model_invalid`` (the model did not explain
     the data: neither ok nor a sensor fault); ``leak_or_sensor`` (a chamber lost gas beyond
-    the leak limit, or its reading drifted: the pressures cannot tell which); None
-    otherwise."""
+    the leak limit, or its reading drifted: the pressures cannot tell which); ``integrity``
+    (a second source published on the pressure key: the network, not the actuator, needs
+    a person); None otherwise."""
     budget: Mapping[str, Any] = field(default_factory=dict)
     """The 95 % interval's terms, m (``noise95_m``, ``valves_m``, ``dead_volume_m``,
     ``sensors_m``, ``calibration_m`` — the calibration's own contribution —,

@@ -21,8 +21,10 @@
 
 An aborted check leaves the status as it was before the check (it measured
 nothing), with the abort in the reason; a refused check (it never excited,
-e.g. too small a force margin) and an interrupted one (the actuator went
-away, the service shut down) do not count towards MAINTENANCE_REQUIRED.
+e.g. too small a force margin), an interrupted one (the actuator went
+away, the service shut down) and one ended by a second source on its pressure
+key (``reason_code`` ``integrity``: the network needs a person, not the
+actuator) do not count towards MAINTENANCE_REQUIRED.
 """
 
 from __future__ import annotations
@@ -97,7 +99,7 @@ def after_check(
     if result.outcome is Outcome.FAULT:
         return Health("FAILURE", f"self-check fault: {result.reason}", cid), 0
     n = aborts_in_a_row
-    if drove and not interrupted and not result.refused:
+    if drove and not interrupted and not result.refused and result.reason_code != "integrity":
         n += 1
         if result.reason_code == "leak_or_sensor":
             # a chamber losing gas beyond the leak limit, or a reading drifting: the

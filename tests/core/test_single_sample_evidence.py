@@ -201,7 +201,7 @@ def test_a_second_source_on_the_pressure_key_ends_the_check() -> None:
     rep = run_check(link, project_config(), "homing", "e5")
     assert rep.outcome is Outcome.ABORTED and rep.offset_m is None
     assert rep.reason.startswith("integrity: 3 pressure samples"), rep.reason
-    assert rep.counters["conflicting_samples"] == 3
+    assert rep.counters["conflicting_samples"] == 3 and rep.reason_code == "integrity"
     assert rep.restore["kind"] == "immediate"
     t_end = link.t
     while link.t < t_end + 1.0:  # the plant's controller takes the valves back

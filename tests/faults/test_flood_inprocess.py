@@ -132,6 +132,7 @@ def test_a_second_source_racing_the_adapter_ends_the_check(reliability: Recorder
         runs.append(run)
         assert run.report.outcome is Outcome.ABORTED, run.report.reason
         assert run.report.reason.startswith("integrity: 3 pressure samples"), run.report.reason
+        assert run.report.reason_code == "integrity"
         assert run.report.restore["kind"] in ("immediate", "not_needed")
         assert run.released_t is not None and run.released_t - at < 0.01
         ends.append(run.released_t - at)

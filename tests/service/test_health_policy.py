@@ -185,3 +185,16 @@ def test_a_leak_or_a_drifting_reading_needs_maintenance_at_once() -> None:
     before = Health("NORMAL", "homed", "c-0")
     h, n = check(before, r, interrupted=True)  # stopped from outside: it found nothing
     assert h.status == "NORMAL" and n == 0
+
+
+def test_a_second_source_on_the_key_is_the_networks_not_the_actuators() -> None:
+    """An ``integrity`` abort (another publisher on the pressure key) leaves the status and
+    says why, but never counts towards MAINTENANCE_REQUIRED: the actuator is not at fault."""
+    before = Health("NORMAL", "homed: offset +1.000 mm ± 0.100 mm", "c-0")
+    r = result("aborted", "integrity: 3 pressure samples arrived twice",
+               reason_code="integrity")  # fmt: skip
+    h, n = check(before, r, n=2)
+    assert h.status == "NORMAL" and n == 2  # the run of aborts neither grows nor breaks
+    assert h.reason.endswith("last check aborted: integrity: 3 pressure samples arrived twice")
+    h3, n3 = check(before, replace(r, reason_code=None), n=2)  # any other abort: counted
+    assert h3.status == "MAINTENANCE_REQUIRED" and n3 == 3

@@ -602,6 +602,8 @@ class StandstillCheck:
         c["conflicting_samples"] += 1
         n = c["conflicting_samples"]
         if n > self.config.guards.max_conflicting_samples and self.config.guards.enforce:
+            if not self._aborting:
+                self.reason_code = "integrity"
             self.abort(
                 f"integrity: {n} pressure samples arrived twice with other values (a second "
                 "source publishes on the pressure key: the readings are in doubt)",
