@@ -260,6 +260,13 @@ class CheckSettings(_Section):
         return cast(CheckConfig, replace_nested(base, self.config) if self.config else base)
 
 
+ZENOH_RUNTIME_ONE_WORKER = (
+    "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+    "net: (handover: app), acc: (handover: app))"
+)
+"""Zenoh's runtime with every task kind handed over to one worker thread (RON)."""
+
+
 class EngineSettings(_Section):
     """The real-time engine: admission, the loop, Zenoh QoS of the valves."""
 
@@ -309,6 +316,15 @@ class EngineSettings(_Section):
     )
     express_valves: bool = Field(
         default=True, description="Send each valve command at once (lower latency)."
+    )
+    zenoh_runtime: str | None = Field(
+        default=ZENOH_RUNTIME_ONE_WORKER,
+        max_length=1000,
+        pattern=r"^\(.*\)$",
+        description="`standstill serve` sets Zenoh's `ZENOH_RUNTIME` to this for its own "
+        "process unless the environment already names one (None: Zenoh's default, a "
+        "thread pool per task kind): every Zenoh task on one worker thread, which costs the "
+        "engine less CPU per check on a small host (docs/performance.md).",
     )
     switch_interval_s: float | None = Field(
         default=2e-4,

@@ -17,11 +17,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, MutableMapping
 from types import FrameType
 from typing import Any
 
@@ -38,6 +39,7 @@ __all__ = [
     "cmd_serve",
     "load_settings",
     "settings_from_args",
+    "use_zenoh_runtime",
 ]
 
 log = logging.getLogger(__name__)
@@ -193,6 +195,15 @@ def _run_until_signal(body: Callable[[threading.Event], None]) -> None:
             signal.signal(s, h)
 
 
+def use_zenoh_runtime(settings: Settings, environ: MutableMapping[str, str]) -> str | None:
+    """Set ``ZENOH_RUNTIME`` (read once, when the process's Zenoh starts) to the engine's
+    ``zenoh_runtime`` unless ``environ`` already names one; returns the one in force."""
+    runtime = settings.engine.zenoh_runtime
+    if runtime and "ZENOH_RUNTIME" not in environ:
+        environ["ZENOH_RUNTIME"] = runtime
+    return environ.get("ZENOH_RUNTIME")
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run the service until SIGINT or SIGTERM; then abort checks (restored), release, close."""
     from ..engine.service import build_service
@@ -203,6 +214,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         log.error("standstill serve: %s", exc)
         return 2
+
+    use_zenoh_runtime(settings, os.environ)
 
     def body(stop: threading.Event) -> None:
         with contextlib.ExitStack() as stack:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -220,3 +221,31 @@ def test_describe_settings_lists_every_field_without_secrets() -> None:
         assert f"[{section}]" in text
     assert "s3cret" not in text and "tokens = ['***']" in text
     assert any(line.startswith("max_active = 24  # ") for line in lines)
+
+
+def test_serve_hands_zenoh_one_worker_unless_told_otherwise() -> None:
+    """``standstill serve`` sets ``ZENOH_RUNTIME`` for its process (one worker thread for
+    every Zenoh task kind: less CPU per check, docs/performance.md), never over the
+    operator's own, and not at all with ``zenoh_runtime`` unset; Zenoh parses it."""
+    import subprocess
+    import sys
+
+    from service.cli.serve import use_zenoh_runtime
+    from service.settings import ZENOH_RUNTIME_ONE_WORKER, Settings
+
+    env: dict[str, str] = {}
+    assert use_zenoh_runtime(Settings(), env) == ZENOH_RUNTIME_ONE_WORKER
+    assert env == {"ZENOH_RUNTIME": ZENOH_RUNTIME_ONE_WORKER}
+    mine = {"ZENOH_RUNTIME": "(app: (worker_threads: 2))"}
+    assert use_zenoh_runtime(Settings(), mine) == "(app: (worker_threads: 2))"
+    off: dict[str, str] = {}
+    none = Settings.model_validate({"engine": {"zenoh_runtime": None}})
+    assert use_zenoh_runtime(none, off) is None and off == {}
+    with pytest.raises(ValueError):  # not RON's (…): refused before Zenoh would panic on it
+        Settings.model_validate({"engine": {"zenoh_runtime": "one worker"}})
+    code = "import zenoh; zenoh.open(zenoh.Config()).close(); print('opened')"
+    run = subprocess.run(
+        [sys.executable, "-c", code], env={**os.environ, **env}, capture_output=True,
+        text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0 and "opened" in run.stdout, run.stderr
