@@ -122,6 +122,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from ..engine.local_port import LocalPort
     from ..engine.service import build_service
     from ..settings import Settings
+    from .serve import use_zenoh_runtime
 
     if not args.verbose:
         logging.getLogger().setLevel(logging.WARNING)  # the table is the demo's output
@@ -164,6 +165,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 "store": {"path": data / "standstill.sqlite3"},
             }
         )
+        use_zenoh_runtime(settings, os.environ)  # as `standstill serve` does
         with contextlib.ExitStack() as stack:
             svc = stack.enter_context(build_service(settings))
             http = stack.enter_context(
