@@ -693,9 +693,8 @@ class PycnometerEstimator:
             if t >= period:  # eq. (4) every lockin_every samples, once a period is seen
                 n_upd = self._n_upd + 1
                 self._n_upd = n_upd
-                if t < self._blank_until:
-                    pass  # a stall is in the window: keep the last ŷ
-                elif lock_y is None or not n_upd % self._lockin_every:
+                # (a stall in the window keeps the last ŷ)
+                if t >= self._blank_until and (lock_y is None or not n_upd % self._lockin_every):
                     raw = self._demodulate(*self._amplitudes())
                     if raw is not None:
                         self._lock_y = lock_y = self._clip(raw)

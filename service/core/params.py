@@ -391,7 +391,7 @@ class ActuatorParams:
         c = self.cylinder
         # Plausibility (a description is input too): the pneumatic force cannot exceed
         # S·(p_s − p_e), so a larger stated breakaway bound would switch the guard off.
-        f_max = c.piston_area_m2 * (ps - pe)
+        f_max = self.max_pneumatic_force_n
         if c.static_friction_min_n > f_max:
             raise ParameterError(
                 f"cylinder.static_friction_min_n {c.static_friction_min_n:.1f} N is beyond "
@@ -410,6 +410,11 @@ class ActuatorParams:
     @property
     def sample_period_s(self) -> float:
         return 1.0 / self.sample_rate_hz
+
+    @property
+    def max_pneumatic_force_n(self) -> float:
+        """``S·(p_s − p_e)``: the largest force the chambers can make, N."""
+        return self.cylinder.piston_area_m2 * (self.supply_pressure_pa - self.exhaust_pressure_pa)
 
     def to_description(self) -> dict[str, Any]:
         """The PROTOCOL.md actuator description (JSON-ready)."""

@@ -225,6 +225,16 @@ def test_start_a_homing_from_the_page_and_see_its_result(base_url: str, tmp_path
     assert urls and not [u for u in urls if TOKEN in u or READ_TOKEN in u]
 
 
+def _open_commissioning(page: Any, url: str, aid: str) -> None:
+    """Sign in with the write token and press ``aid``'s Commission button."""
+    page.goto(url + "/")
+    page.fill("#token", TOKEN)
+    page.click("#token-save")
+    button = page.locator(f'tr[data-aid="{aid}"] button[data-action="commission"]')
+    sync_api.expect(button).to_be_visible(timeout=15_000)
+    button.click()
+
+
 def test_commission_an_actuator_from_the_page(base_url: str) -> None:
     """The commissioning panel: the plan's four bands on the stroke, a session started, a
     point's check run where the piston is (−3 mm of abs-ui: in no band, so the point is
@@ -232,12 +242,7 @@ def test_commission_an_actuator_from_the_page(base_url: str) -> None:
     end-stop marks."""
     problems: list[str] = []
     with _dashboard_page(problems) as page:
-        page.goto(base_url + "/")
-        page.fill("#token", TOKEN)
-        page.click("#token-save")
-        open_abs = page.locator('tr[data-aid="abs-ui"] button[data-action="commission"]')
-        sync_api.expect(open_abs).to_be_visible(timeout=15_000)
-        open_abs.click()
+        _open_commissioning(page, base_url, "abs-ui")
         panel = page.locator("#commission-section")
         sync_api.expect(panel).to_be_visible()
         sync_api.expect(page.locator("#commission-title")).to_contain_text("abs-ui (absolute")
@@ -402,12 +407,7 @@ def test_a_service_without_commissioning_says_so_once_and_stops_asking(bare_url:
             "request",
             lambda req: asked.append(req.url) if "/commissioning" in req.url else None,
         )
-        page.goto(bare_url + "/")
-        page.fill("#token", TOKEN)
-        page.click("#token-save")
-        button = page.locator('tr[data-aid="cyl-bare"] button[data-action="commission"]')
-        sync_api.expect(button).to_be_visible(timeout=15_000)
-        button.click()
+        _open_commissioning(page, bare_url, "cyl-bare")
         sync_api.expect(page.locator("#commission-section")).to_be_visible()
         sync_api.expect(page.locator("#commission-session")).to_contain_text(
             "not_available: this service"

@@ -150,8 +150,7 @@ class StandstillCheck:
         lies within the stroke, so |value| ≤ 2h; absolute: ≤ h), with a quarter stroke to
         spare for a sensor's bias (a fault the check reports, not drops)."""
         self._fs = params.sample_rate_hz
-        self._ring_seq = [-1] * _SEQ_RING
-        self._ring_val = [(0.0, 0.0, 0.0)] * _SEQ_RING
+        self._taken: list[PressureSample | None] = [None] * _SEQ_RING
         """The last ``_SEQ_RING`` samples taken, by ``seq % _SEQ_RING``: a later sample with a
         taken ``seq`` and other values is a second source (``conflicting_samples``)."""
         self.reaction_s = 0.0
@@ -228,11 +227,7 @@ class StandstillCheck:
         self.load_n: float | None = None
         self._loads: tuple[float, float] | None = None
         """The lowest and highest load declared during the baseline."""
-        cyl = params.cylinder
-        self._load_limit = (
-            cyl.piston_area_m2 * (params.supply_pressure_pa - params.exhaust_pressure_pa)
-            + cyl.static_friction_min_n
-        )
+        self._load_limit = params.max_pneumatic_force_n + params.cylinder.static_friction_min_n
         """A declared load beyond the largest pneumatic force plus friction cannot stand
         still: the window message is dropped (``dropped_window_out_of_range``)."""
         self.margin = params.cylinder.static_friction_min_n
@@ -283,14 +278,15 @@ class StandstillCheck:
         with it (:meth:`_rebase_on`)."""
         self._pos_evidence = PositionEvidence(config.guards.motion_threshold_m)
         """Position samples are believed on two in a row (:class:`~.guards.PositionEvidence`)."""
-        self._pos_ahead = 0
-        self._pos_ahead_t = 0.0
+        self._pos_ahead_t: float | None = None
+        """Plant time of the last position sample ahead of the pressure stream, while no
+        sample in time came after it."""
         self._arrest: Arrest | None = None
+        """After a motion abort: the force pushed against the motion (``guards.arrest``)."""
         self._pos_ref: float | None = None
         """Before pos0: the position two samples in a row agree on (what the baseline takes)."""
         self._revoked_at: float | None = None
         """Plant time of a lone revocation not yet confirmed (``guards.window_confirm_s``)."""
-        """After a motion abort: the force pushed against the motion (``guards.arrest``)."""
 
     # ------------------------------------------------------------------ inputs
     def _set_phase(self, phase: Phase) -> None:
@@ -333,17 +329,15 @@ class StandstillCheck:
         if self._last_t is not None and t - self._last_t > g.max_gap_s and not self.finished:
             # ahead of the pressure stream: a forged or stale-clock sample, or the pressure
             # stream has stopped; two in a row that follow each other say the latter
-            follows = self._pos_ahead > 0 and 0.0 < t - self._pos_ahead_t <= _POS_AHEAD_PAIR_S
-            self._pos_ahead = self._pos_ahead + 1 if follows else 1
-            self._pos_ahead_t = t
+            prev, self._pos_ahead_t = self._pos_ahead_t, t
             c["dropped_position_ahead"] += 1
-            if g.enforce and self._pos_ahead >= 2:
+            if g.enforce and prev is not None and 0.0 < t - prev <= _POS_AHEAD_PAIR_S:
                 self.abort(
                     f"stale: no pressure sample for {(t - self._last_t) * 1e3:.0f} ms",
                     restore=False,
                 )
             return
-        self._pos_ahead = 0
+        self._pos_ahead_t = None
         arrest = self._arrest
         if arrest is not None and not self.finished:
             # the motion is known: follow it (to push against it), never abort on it again
@@ -588,8 +582,8 @@ class StandstillCheck:
         if self._last_t is not None and (
             t <= self._last_t or (self._last_seq is not None and s.seq <= self._last_seq)
         ):
-            i = s.seq % _SEQ_RING
-            if self._ring_seq[i] == s.seq and self._ring_val[i] != (t, p_p, p_n):
+            taken = self._taken[s.seq % _SEQ_RING]
+            if taken is not None and taken.seq == s.seq and taken != s:
                 self._conflict()
             else:
                 self.counters["dropped_out_of_order"] += 1
@@ -656,7 +650,7 @@ class StandstillCheck:
             return None
         p = pend[0]
         if s.t == p.t or s.seq == p.seq:
-            if (s.t, s.seq, s.p_p, s.p_n) == (p.t, p.seq, p.p_p, p.p_n):
+            if s == p:
                 self.counters["dropped_out_of_order"] += 1  # the held one again: a duplicate
             else:
                 self._pending = None  # neither can be trusted
@@ -723,7 +717,7 @@ class StandstillCheck:
     def _forget_first(self) -> None:
         """Undo the check's only sample (its baseline's first row)."""
         if self._last_seq is not None:
-            self._ring_seq[self._last_seq % _SEQ_RING] = -1
+            self._taken[self._last_seq % _SEQ_RING] = None
         self._last_t = self._last_seq = self._t0 = None
         for rows in (self._base_f, self._base_pt, self._base_pp, self._base_pn, self._base_pos):
             rows.clear()
@@ -785,9 +779,7 @@ class StandstillCheck:
             self._t0 = s.t
             self._positions_meet_the_clock(s.t)
         self._last_t, self._last_seq = s.t, s.seq
-        i = s.seq % _SEQ_RING
-        self._ring_seq[i] = s.seq
-        self._ring_val[i] = (s.t, s.p_p, s.p_n)
+        self._taken[s.seq % _SEQ_RING] = s
         self.counters["samples"] += 1
         if self._t0 is not None and s.t - self._t0 > g.timeout_s and not self._aborting:
             self.abort(f"timeout: not finished after {g.timeout_s:.1f} s")
