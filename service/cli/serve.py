@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import faulthandler
 import logging
 import os
 import signal
@@ -216,6 +217,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         return 2
 
     use_zenoh_runtime(settings, os.environ)
+    if hasattr(signal, "SIGUSR1"):
+        # `kill -USR1 <pid>`: every thread's stack into the log (a wedged check, on site)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     def body(stop: threading.Event) -> None:
         with contextlib.ExitStack() as stack:

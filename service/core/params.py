@@ -90,7 +90,10 @@ def _positive(name: str, value: Any) -> float:
 def _finite(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise ParameterError(f"{name} must be a number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond any float
+        raise ParameterError(f"{name} must be finite, got an integer beyond any float") from None
     if not math.isfinite(v):
         raise ParameterError(f"{name} must be finite, got {v!r}")
     return v
@@ -218,7 +221,7 @@ class GasParams:
 def _strictly_increasing(name: str, values: Sequence[float] | FloatArray) -> FloatArray:
     try:
         a = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ParameterError(f"{name} must be a list of numbers") from exc
     if a.ndim != 1 or a.size < 2:
         raise ParameterError(f"{name} must be a list of at least 2 numbers")
@@ -247,7 +250,7 @@ class ValveTable:
         p = _strictly_increasing("table.p_pa", self.p_pa)
         try:
             q = np.array(self.qm_kg_s, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise ParameterError("table.qm_kg_s must be a 2-D list of numbers") from exc
         if q.shape != (u.size, p.size):
             raise ParameterError(

@@ -209,7 +209,7 @@ class EngineApi:
 
     def _history(self, a: dict[str, Any]) -> Any:
         page = self._store().history(
-            a.get("aid"),
+            _opt_str(a, "aid"),
             kind=_opt_str(a, "kind"),
             outcome=_opt_str(a, "outcome"),
             since=_opt_float(a.get("since")),

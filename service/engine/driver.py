@@ -34,6 +34,13 @@ at once, without a restore (its loop would chase the dead reading and push the t
 force out of its margin: on the reference bench a frozen P sensor moved the piston
 0.55 mm before the force guard fired, 50 ms after the freeze). During an abort's
 restore it stops the restore (a second breach).
+
+No check outlives its **wall-clock bound**, whatever its samples say: the check's own
+bounds (its timeout, its restore's) run on the plant clock that the samples carry, and
+samples that keep arriving without ever being believed never reach them. From the grant,
+after the check's timeout plus ``overtime_s`` of wall time it is aborted (with the
+controlled restore the data allows), and ``overtime_s`` past the restore's bound it is
+released at once.
 """
 
 from __future__ import annotations
@@ -79,7 +86,8 @@ class CheckJob:
     window_timeout_s: float = 5.0
     """Give up when the window is not granted within this time (the driver's clock)."""
     silence_timeout_s: float = 0.25
-    """Abort (stale, no restore) after this long without any pressure sample."""
+    """Abort (stale, no restore) after this long without any pressure sample, or without
+    one the check believed (all held as outliers or dropped: the data is in doubt)."""
     window_duration_s: float = 20.0
     """Window length asked for."""
 
@@ -103,6 +111,8 @@ class DriverSettings:
     frozen_s: float = 0.02
     """Abort (sensor) when one chamber's reading stays bit-for-bit the same this long while
     the check drives the chambers (at least 3 samples)."""
+    overtime_s: float = 1.0
+    """Wall-clock slack past the check's plant-time bounds (module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -214,6 +224,16 @@ class CheckDriver:
         self._next_live = -math.inf
         self._cancel: tuple[str, bool] | None = None
         self._cancelled = False
+        self._released = self._reported = False
+        self._rebases = 0  # the check's first-sample rebases seen (its clock restarted)
+        g, cfg = job.config.guards, job.config
+        self._overtime = (g.timeout_s + st.overtime_s,
+                          g.timeout_s + cfg.abort_restore_max_s + 2.0 * st.overtime_s)
+        """Wall time from the grant to the abort, and to the release at once."""
+        self._granted_at = math.inf
+        self._last_believed = math.inf  # clock time of the last sample the check took
+        self._unbelieved = 0  # samples arrived since, all held or dropped
+        self._overdue = 0  # wall-clock bounds passed (module docstring)
         self.release_reason = ""
         self.counters = {
             "pressure": 0,
@@ -298,6 +318,23 @@ class CheckDriver:
                 f"stale: no pressure sample for {now - self._last_pressure:.2f} s",
                 restore=False,
             )
+        elif not check.finished and now - self._last_believed > self.job.silence_timeout_s:
+            check.abort(
+                f"stale: no pressure sample believed for {now - self._last_believed:.2f} s "
+                f"({self._unbelieved} arrived, every one held or dropped)",
+                restore=False,
+            )
+        ot = self._overtime
+        if (not check.finished and self._overdue < len(ot)
+                and now - self._granted_at > ot[self._overdue]):
+            self._overdue += 1
+            check.abort(
+                f"timeout: still running {now - self._granted_at:.1f} s after the grant "
+                "(its samples never reached the check's own bounds)",
+                restore=self._overdue == 1,  # past the second bound: released at once
+            )
+            if self._overdue == len(ot) and not check.finished:
+                check.abort("timeout: the restore outlived its bound", restore=False)
         if check.finished:
             self._end()
         return n
@@ -319,6 +356,7 @@ class CheckDriver:
                 if self.state == _REQUESTED:
                     if ev.granted:
                         self.state = _RUNNING
+                        self._granted_at = self._last_believed = self._clock()
                         check.on_window(True, ev.load_n, ev.t)
                 else:
                     check.on_window(ev.granted, ev.load_n, ev.t)
@@ -357,9 +395,17 @@ class CheckDriver:
                 continue  # before the grant the check takes only position samples
             held = s.t >= expiry
             new = check.on_pressure(s, held=held)
-            if check.last_t == s.t:
+            if check.rebases != self._rebases:
+                # the check forgot its first sample (a forged one): so does the clock
+                self._rebases = check.rebases
+                self._floor, self._last_t = math.inf, -math.inf
+            if check.last_t != s.t:
+                self._unbelieved += 1
+            else:
                 # accepted (a sample the check drops — replayed, out of order, malformed —
                 # says nothing about the plant's clock)
+                self._unbelieved = 0
+                self._last_believed = now
                 delay = now - s.t
                 if delay < self._floor:
                     self._floor = delay
@@ -465,15 +511,18 @@ class CheckDriver:
         )
 
     def fail(self, exc: BaseException) -> None:
-        """End after an unexpected error of this check's step: release at once (its state
-        is not to be trusted for a restore), report it aborted, free the loop for the rest."""
-        if self.state == _ENDED:
+        """End after an unexpected error of this check's step (or of its ending): release
+        at once unless released (its state is not to be trusted for a restore), report it
+        aborted, free the loop for the rest. Every check reports its end exactly once."""
+        if self._reported:
             return
         reason = f"internal error: {type(exc).__name__}: {exc}"[:500]
         try:
-            self.link.release(
-                self._last_t if self._last_t > -math.inf else 0.0, self.check_id, reason
-            )
+            if not self._released:
+                self._released = True
+                self.link.release(
+                    self._last_t if self._last_t > -math.inf else 0.0, self.check_id, reason
+                )
         finally:
             self.link.close()
             self.state = _ENDED
@@ -483,18 +532,26 @@ class CheckDriver:
                 job.check_id, job.aid, job.kind, job.params.position_sensor.kind, reason,
                 refused=not self._drove,
             )
+            self._reported = True
             self._emit(SlotFinished(self.check_id, self.aid, report, dict(self.counters), {}))
 
     def _end(self) -> None:
         report = self.check.report()
         reason = report.reason or "check finished"
+        c = dict(self.counters)
+        c["lateness_max_us"] = _us(self._late_max)
+        c["own_lag_max_us"] = _us(self._own_lag)
         self.link.release(
             self._last_t if self._last_t > -math.inf else 0.0, self.check_id, reason[:500]
         )
+        self._released = True
         self.link.close()
         self.state = _ENDED
         self.release_reason = reason
-        c = dict(self.counters)
-        c["lateness_max_us"] = int(self._late_max * 1e6)
-        c["own_lag_max_us"] = int(self._own_lag * 1e6)
+        self._reported = True
         self._emit(SlotFinished(self.check_id, self.aid, report, c, self.link.drops.snapshot()))
+
+
+def _us(s: float) -> int:
+    """Seconds as whole microseconds for a counter (−1: not a finite time)."""
+    return int(s * 1e6) if math.isfinite(s) else -1

@@ -212,6 +212,7 @@ class Lifecycle:
         self._load = _Load(self.admission.cost_s_per_sample)
         self._last_admit = -math.inf
         self._closing = False
+        self._wedged = False
         self.last_load: LoadReport | None = None
         self.started_total = 0
         self.finished_total: dict[tuple[str, str], int] = {}
@@ -322,7 +323,7 @@ class Lifecycle:
 
     def _room(self) -> bool:
         adm = self.admission
-        if len(self._in_loop) >= adm.max_active:
+        if len(self._in_loop) >= adm.max_active or self._wedged:
             return False
         if self._in_loop and self.clock() - self._last_admit < adm.ramp_s:
             return False  # slow start (module docstring); the next LoadReport pumps again
@@ -441,6 +442,7 @@ class Lifecycle:
             self.pump()
         elif isinstance(ev, LoadReport):
             self.last_load = ev
+            self._wedged = False  # it turns
             ld = self._load
             cost = max(ev.cost_s_per_sample, ev.loop_cpu_s_per_sample)
             if ev.samples_per_s > 200.0 and cost > 0.0:
@@ -469,8 +471,8 @@ class Lifecycle:
             self.drops.add(key, why, n)
         with self._lock:
             rec = self._checks.get(ev.check_id)
-            if rec is None:
-                log.error("loop finished unknown check %s", ev.check_id)
+            if rec is None or rec.state == "finished":
+                log.error("loop finished unknown or ended check %s", ev.check_id)
                 return
             self._in_loop.pop(ev.check_id, None)
             a = self.registry.get(rec.aid)
@@ -479,18 +481,39 @@ class Lifecycle:
                 if a is not None and a.params is not None
                 else None
             )
-        result = CheckResult.from_report(
-            report,
-            rec.started_at or ended,
-            ended,
-            service=self.instance,
-            calibrated=rec.calibration_version is not None,
-            calibration_version=rec.calibration_version,
-            dropped=dict(ev.dropped),
-        )
-        # a homing's offset also in encoder counts (CiA 402 home offset), once, here
-        result = replace(result, counters=counters).with_counts(resolution)
+        try:
+            result = CheckResult.from_report(
+                report,
+                rec.started_at or ended,
+                ended,
+                service=self.instance,
+                calibrated=rec.calibration_version is not None,
+                calibration_version=rec.calibration_version,
+                dropped=dict(ev.dropped),
+            )
+            # a homing's offset also in encoder counts (CiA 402 home offset), once, here
+            result = replace(result, counters=counters).with_counts(resolution)
+        except Exception as exc:  # noqa: BLE001 - a check always ends, and is never ok unread
+            log.exception("check %s: its result could not be built", ev.check_id)
+            report = CheckReport.aborted(
+                report.check_id, report.aid, report.kind, report.sensor_kind,
+                f"internal error: its result could not be built ({type(exc).__name__})",
+                refused=not rec.drove,
+            )
+            result = CheckResult.from_report(report, rec.started_at or ended, ended,
+                                             service=self.instance)
         self._record_end(rec, result, report)
+
+    def end_wedged(self, reason: str) -> None:
+        """End every check in the loop, which has stopped turning (``reason``): aborted,
+        never ok; what the loop may still say of them later is ignored."""
+        with self._lock:
+            recs = list(self._in_loop.values())
+            self._in_loop.clear()
+            self._wedged = True  # nothing more goes in until the loop reports again
+        for rec in recs:
+            log.error("check %s ended: %s", rec.check_id, reason)
+            self._finish_unrun(rec, reason, refused=not rec.drove)
 
     def _finish_unrun(self, rec: CheckRecord, reason: str, refused: bool) -> None:
         """End a check that never reached the loop."""

@@ -166,8 +166,11 @@ class LocalPort:
 
     def readiness(self) -> Readiness:
         reasons: list[str] = []
-        if self.svc.node is None:
+        node = self.svc.node
+        if node is None:
             reasons.append("the service is not started")
+        elif (stalled := node.loop.stalled_s()) > node.loop.settings.wedged_s:
+            reasons.append(f"the real-time loop has not turned for {stalled:.0f} s")
         h = self._history()
         details: dict[str, Any] = {"instance": self.instance}
         own = self.svc.ownership

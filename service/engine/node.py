@@ -90,7 +90,7 @@ def fetch_description(
             raise ParameterError(f"description of {aid} is {len(raw)} bytes, too large")
         try:
             obj = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError) as exc:
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
             raise ParameterError(f"description of {aid} is not UTF-8 JSON: {exc}") from None
         if not isinstance(obj, dict):
             raise ParameterError(f"description of {aid} is not a JSON object")
@@ -409,6 +409,10 @@ class ZenohNode:
         except (LinkError, zenoh.ZError, RuntimeError) as exc:
             error = f"no actuator description: {exc}"
             desc, params, transient = None, None, True
+        except Exception as exc:  # noqa: BLE001 - a description must not kill its fetch
+            log.exception("actuator %s: its description could not be read", aid)
+            error = f"bad actuator description: {type(exc).__name__}: {exc}"[:500]
+            desc = params = None
         rec = self.registry.described(aid, gen, desc, params, error, transient)
         if rec is None:
             return
@@ -529,6 +533,12 @@ class ZenohNode:
     def _heartbeat_loop(self) -> None:
         period = self.health_interval_s
         while not self._stop.wait(min(1.0, period / 4.0)):
+            stalled = self.loop.stalled_s()
+            if stalled > self.loop.settings.wedged_s:
+                self.lifecycle.end_wedged(
+                    f"internal error: the real-time loop has not turned for {stalled:.1f} s "
+                    "(the adapter took the valves back after its silence bound)"
+                )
             now = time.monotonic()
             due: list[tuple[str, Health]] = []
             with self.registry.lock:

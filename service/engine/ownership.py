@@ -646,7 +646,7 @@ class Ownership:
             return None
         try:
             obj = json.loads(smp.payload.to_bytes())
-        except ValueError:
+        except (ValueError, RecursionError):  # not JSON, or nested beyond the parser
             return None
         return (aid, obj) if isinstance(obj, dict) else None
 

@@ -112,6 +112,10 @@ class LoopSettings:
     report_interval_s: float = 0.5
     max_hold_s: float = 0.2
     """A check aborts for overload after the valves held this long without a command."""
+    wedged_s: float = 5.0
+    """A loop that has not turned this long is wedged (a defect, a call that never
+    returns): its checks are ended by the lifecycle and the service reads not-ready. The
+    adapters took the valves back long before (no command for 0.5 s, PROTOCOL.md)."""
     channel_capacity: int = 8192
     """Pressure samples Zenoh holds per check before it blocks its own receive task."""
 
@@ -173,6 +177,8 @@ class RealTimeLoop:
         self.wake_offset_s = -self.settings.wake_margin_s
         """Where the loop aims its wake-up, relative to the predicted arrival (adapted)."""
         self.wakes = {"hit": 0, "miss": 0, "poll": 0}
+        self.turned = clock()
+        """Clock time the loop last began an iteration (:meth:`stalled_s`)."""
 
     # ------------------------------------------------------------ control
     def start(self) -> RealTimeLoop:
@@ -227,6 +233,12 @@ class RealTimeLoop:
         self._inbox.append(("cancel_all", reason))
         self._wake.set()
 
+    def stalled_s(self) -> float:
+        """How long the loop has not turned (0 while it is not running)."""
+        if self._thread is None or self._stop.is_set():
+            return 0.0
+        return max(0.0, self._clock() - self.turned)
+
     def active(self) -> int:
         """Checks in the loop (including those not yet taken from the inbox)."""
         return len(self._slots) + sum(1 for k, _ in list(self._inbox) if k == "start")
@@ -247,7 +259,16 @@ class RealTimeLoop:
                 s.cancel(arg, True)
 
     def run(self) -> None:
-        """The loop (runs in its own thread after :meth:`start`)."""
+        """The loop (runs in its own thread after :meth:`start`); a defect outside any one
+        check's step is logged and the loop goes on (its checks' own bounds still hold)."""
+        while not self._stop.is_set():
+            try:
+                self._run()
+            except Exception:  # noqa: BLE001 - the loop thread must never die
+                log.exception("the real-time loop failed; it goes on")
+                self._stop.wait(0.01)
+
+    def _run(self) -> None:
         clock = self._clock
         st = self.settings
         inbox = self._inbox
@@ -261,7 +282,7 @@ class RealTimeLoop:
         period_cap = 1e-3
         self._window.loop_cpu0 = time.thread_time()
         while not self._stop.is_set():
-            now = clock()
+            self.turned = now = clock()
             while inbox:
                 kind, arg = inbox.popleft()
                 self._handle(kind, arg)

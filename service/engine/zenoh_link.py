@@ -19,7 +19,6 @@ QoS of what it publishes (reasons in ``docs/protocol.md``):
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -29,6 +28,7 @@ from ..core.errors import SampleError
 from ..core.types import PositionSample, PressureSample, ValveCommand, WindowState
 from ..link import SideEvent
 from ..protocol.codec import (
+    MAX_PLANT_TIME_S,
     MAX_PRESSURE_PA,
     DropCounter,
     decode_position,
@@ -200,7 +200,7 @@ def _fast_pressure(sample: zenoh.Sample, loads: Callable[[bytes], Any]) -> Press
         and type(p_n) is float
         and type(seq) is int
         and seq >= 0
-        and 0.0 <= t < math.inf
+        and 0.0 <= t <= MAX_PLANT_TIME_S
         and 0.0 <= p_p <= MAX_PRESSURE_PA
         and 0.0 <= p_n <= MAX_PRESSURE_PA
         and sample.kind == zenoh.SampleKind.PUT

@@ -23,6 +23,7 @@ from ..core.types import PositionSample, PressureSample, ValveCommand, WindowSta
 __all__ = [
     "PROTOCOL_VERSION",
     "MAX_PRESSURE_PA",
+    "MAX_PLANT_TIME_S",
     "decode_json",
     "decode_pressure",
     "decode_position",
@@ -49,6 +50,9 @@ MAX_LOAD_N = 1.0e6
 MAX_PRESSURE_PA = 5.0e6
 """Absolute pressures above 50 bar are outside any pneumatic actuator's range."""
 MAX_POSITION_M = 10.0
+MAX_PLANT_TIME_S = 1.0e10
+"""A plant clock beyond ≈ 300 years is no clock: where differences of such times are taken
+(lateness, deadlines) they would lose every digit of a millisecond, or overflow."""
 log = logging.getLogger(__name__)
 
 
@@ -109,7 +113,7 @@ def _str(obj: Mapping[str, Any], key: str, max_len: int = 256) -> str:
 def decode_pressure(payload: bytes | str) -> PressureSample:
     o = decode_json(payload)
     return PressureSample(
-        t=_num(o, "t", 0.0),
+        t=_num(o, "t", 0.0, MAX_PLANT_TIME_S),
         seq=_int(o, "seq"),
         p_p=_num(o, "p_p", 0.0, MAX_PRESSURE_PA),
         p_n=_num(o, "p_n", 0.0, MAX_PRESSURE_PA),
@@ -122,7 +126,9 @@ def decode_position(payload: bytes | str) -> PositionSample:
     if kind not in ("incremental", "absolute"):
         raise SampleError("field 'kind' must be 'incremental' or 'absolute'")
     return PositionSample(
-        t=_num(o, "t", 0.0), kind=kind, value=_num(o, "value", -MAX_POSITION_M, MAX_POSITION_M)
+        t=_num(o, "t", 0.0, MAX_PLANT_TIME_S),
+        kind=kind,
+        value=_num(o, "value", -MAX_POSITION_M, MAX_POSITION_M),
     )
 
 
@@ -133,13 +139,13 @@ def decode_window(payload: bytes | str) -> WindowState:
         raise SampleError("field 'granted' must be a boolean")
     load = o.get("load_n")
     load_n = None if load is None else _num(o, "load_n", -MAX_LOAD_N, MAX_LOAD_N)
-    return WindowState(t=_num(o, "t", 0.0), granted=g, load_n=load_n)
+    return WindowState(t=_num(o, "t", 0.0, MAX_PLANT_TIME_S), granted=g, load_n=load_n)
 
 
 def decode_valves(payload: bytes | str) -> ValveCommand:
     o = decode_json(payload)
     return ValveCommand(
-        t=_num(o, "t", 0.0),
+        t=_num(o, "t", 0.0, MAX_PLANT_TIME_S),
         seq=_int(o, "seq"),
         u_p=_num(o, "u_p", -1e3, 1e3),
         u_n=_num(o, "u_n", -1e3, 1e3),
@@ -171,7 +177,7 @@ def decode_release(payload: bytes | str) -> Release:
     o = decode_json(payload)
     reason = o.get("reason", "")
     return Release(
-        t=_num(o, "t", 0.0),
+        t=_num(o, "t", 0.0, MAX_PLANT_TIME_S),
         check_id=_str(o, "check_id"),
         reason=reason if isinstance(reason, str) else str(reason),
     )

@@ -81,6 +81,11 @@ def test_parse_and_round_trip() -> None:
         ),
         (("valves", "n", "table", "p_pa"), [1.0, 2.0, math.inf, 4.0], "non-finite"),
         (("valves", "n", "table", "qm_kg_s"), [[0.0] * 4] * 6, "must have shape"),
+        # integers beyond any float (the fuzz's: an OverflowError killed the fetch)
+        (("sample_rate_hz",), 10**400, "sample_rate_hz must be finite"),
+        (("cylinder", "bore_m"), -(10**400), "bore_m must be finite"),
+        (("valves", "p", "table", "u_v"), [0.0, 10**400], "must be a list of numbers"),
+        (("valves", "p", "table", "qm_kg_s"), [[10**400]], "must be a 2-D list of numbers"),
     ],
 )
 def test_invalid_fields_are_named(path: tuple[str, ...], value: Any, message: str) -> None:

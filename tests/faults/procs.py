@@ -12,6 +12,8 @@ account of each check's grant, release and hand-back).
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import sys
 import threading
@@ -268,10 +270,28 @@ class Stack:
         return str(replies[0][1]["check_id"])
 
     def wait_result(self, cid: str, timeout_s: float = 60.0) -> dict[str, Any]:
-        assert self.seen.wait(lambda: cid in self.seen.results, timeout_s), (
-            f"no result of {cid}; see {self.service.log}"
-        )
+        if not self.seen.wait(lambda: cid in self.seen.results, timeout_s):
+            raise AssertionError(f"no result of {cid}; see {self.service.log}\n"
+                                 + self.diagnose(cid))
         return self.seen.results[cid]
+
+    def diagnose(self, cid: str) -> str:
+        """What the service says of ``cid``, its log lines about it and every thread's
+        stack (SIGUSR1, ``standstill serve``'s faulthandler): for a failure seen in CI
+        only, where the log itself is gone."""
+        out = []
+        try:
+            out.append(f"check: {self.api('check', {'check_id': cid}, timeout_s=3.0)}")
+        except Exception as exc:  # noqa: BLE001 - a diagnosis never raises
+            out.append(f"check: {type(exc).__name__}: {exc}")
+        size = self.service.log.stat().st_size
+        if self.service.alive():
+            os.kill(self.service.pid, signal.SIGUSR1)  # the service alone, not its group
+            time.sleep(1.0)
+        text = self.service.log.read_text(errors="replace")
+        out += [ln for ln in text[:size].splitlines() if cid in ln][-12:]
+        out += ["--- threads (SIGUSR1):", text[size:][-6000:]]
+        return "\n".join(out)
 
     def stats(self, aid: str, timeout_s: float = 5.0) -> dict[str, Any]:
         """The plant's ``stats`` of ``aid`` (the simulator's truth among them)."""

@@ -312,8 +312,9 @@ def test_samples_decoded_by_the_plant_side_helpers_roundtrip() -> None:
         b"[" * 100_000 + b"]" * 100_000,  # nested beyond the JSON module's recursion
         b'{"t": 1.0, "seq": 1, "p_p": ' + b"9" * 400 + b', "p_n": 1e5}',  # int → float
         b'{"t": ' + b"9" * 400 + b', "seq": 1, "p_p": 1e5, "p_n": 1e5}',
+        b'{"t": 1.7e308, "seq": 1, "p_p": 1e5, "p_n": 1e5}',  # a float, but no clock
     ],
-    ids=["deep", "huge p_p", "huge t"],
+    ids=["deep", "huge p_p", "huge t", "t beyond any clock"],
 )
 def test_every_bad_payload_is_a_sample_error(raw: bytes) -> None:
     """One error tree: the decoders raise SampleError (dropped and counted) and nothing

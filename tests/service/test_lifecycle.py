@@ -259,6 +259,46 @@ def test_a_finished_check_makes_room_for_the_next_in_the_queue(env: Env) -> None
     assert status is not None and status.active_check is None and status.latest == r
 
 
+def test_a_result_that_cannot_be_built_still_ends_the_check(
+    env: Env, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The finished check's result fails to build (a defect): the check still ends,
+    aborted with the reason, never ok; the actuator takes a new check."""
+    lc = env.lc
+    a = lc.request("h1", "homing").check_id
+
+    def broken(self: Any, resolution_m: float | None) -> Any:
+        raise OverflowError("cannot convert float infinity to integer")
+
+    monkeypatch.setattr("service.core.results.CheckResult.with_counts", broken)
+    lc.on_engine_event(finished(job_of(env, a)))
+    monkeypatch.undo()
+    (fin,) = env.of(CheckFinished)
+    assert fin.result.outcome is Outcome.ABORTED and fin.result.offset_m is None
+    assert fin.result.reason == "internal error: its result could not be built (OverflowError)"
+    assert lc.request("h1", "homing").check_id != a
+
+
+def test_checks_of_a_wedged_loop_are_ended_and_a_late_word_is_ignored(env: Env) -> None:
+    """The loop stopped turning: its checks end aborted with the reason, the queue waits
+    until the loop reports again, and what it says of the ended checks changes nothing."""
+    lc = env.lc
+    a, b, c = (lc.request(x, "homing").check_id for x in ("h1", "h2", "h3"))
+    assert env.loop.ids() == [a, b]
+    lc.end_wedged("internal error: the real-time loop has not turned for 6.0 s")
+    ended = {e.result.check_id: e.result for e in env.of(CheckFinished)}
+    assert set(ended) == {a, b}
+    assert all(r.outcome is Outcome.ABORTED and "not turned" in r.reason for r in ended.values())
+    assert lc.queue_position(c) == 0  # nothing goes into a loop that does not turn
+    d = lc.request("h4", "homing").check_id
+    assert env.loop.ids() == [a, b]
+    lc.on_engine_event(finished(job_of(env, a)))  # the loop, late
+    assert len(env.of(CheckFinished)) == 2
+    assert lc.get(a).result.outcome is Outcome.ABORTED  # type: ignore[union-attr]
+    lc.on_engine_event(LoadReport(0, 0.0, 0.0, 0.0, 0.0, 0.0))  # it turns again
+    assert env.loop.ids() == [a, b, c, d]
+
+
 def test_measured_cost_and_lateness_limit_admission(
     incremental: ActuatorParams, absolute: ActuatorParams
 ) -> None:

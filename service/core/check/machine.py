@@ -216,6 +216,9 @@ class StandstillCheck:
         self._t0: float | None = None
         self._last_t: float | None = None
         self._last_seq: int | None = None
+        self.rebases = 0
+        """Times the check forgot its first sample (a forged one): the driver restarts the
+        clock it judges lateness by."""
         self._bad_run = 0
         self._base_f: list[float] = []
         self._base_pt: list[float] = []
@@ -716,6 +719,7 @@ class StandstillCheck:
 
     def _forget_first(self) -> None:
         """Undo the check's only sample (its baseline's first row)."""
+        self.rebases += 1
         if self._last_seq is not None:
             self._taken[self._last_seq % _SEQ_RING] = None
         self._last_t = self._last_seq = self._t0 = None
