@@ -42,7 +42,10 @@ def iso_utc(t: datetime) -> str:
 def _finite(v: Any) -> float | None:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return None
-    f = float(v)
+    try:
+        f = float(v)
+    except OverflowError:  # an integer beyond any float
+        return None
     return f if math.isfinite(f) else None
 
 

@@ -497,7 +497,7 @@ def test_a_deeply_nested_api_body_is_refused(fuzz: Fuzz) -> None:
 
 @pytest.mark.parametrize("body", [b'{"limit": Infinity}', b'{"limit": 1e400}',
                                   b'{"offset": 9223372036854775808}', b'{"kind": 3}',
-                                  b'{"since": NaN}'])  # fmt: skip
+                                  b'{"since": NaN}', b'{"aid": ["fz-1"]}'])  # fmt: skip
 def test_an_unusable_history_argument_is_refused(fuzz: Fuzz, body: bytes) -> None:
     r = _one(fuzz.stack, f"diag/service/{fuzz.stack.instance}/api/history", body)
     assert [(w, b["error"]) for w, b in r] == [("err", "bad_request")], r
@@ -508,3 +508,18 @@ def test_an_invalid_id_is_refused_on_check_and_latest(fuzz: Fuzz) -> None:
     assert _one(fuzz.stack, f"diag/{long_id}/check?kind=homing", None)[0][1]["error"] == "bad_aid"
     r = _one(fuzz.stack, f"diag/{long_id}/result/latest", None)
     assert [(w, b["error"]) for w, b in r] == [("err", "bad_aid")], r
+
+
+def test_the_service_logged_no_defect(fuzz: Fuzz) -> None:
+    """Last: over the whole fuzz the service logged no traceback. Every payload above is
+    dropped or refused by a rule that says why; a traceback is a path no rule covers (the
+    fuzz found five: an integer beyond any float killing a description's fetch, and in a
+    result from another instance; JSON nested beyond the parser in the fleet's events; a
+    list for an actuator id; a forged first sample overflowing a check's counters, which
+    left it running for good)."""
+    text = fuzz.stack.service.log.read_text(errors="replace")
+    where = [i for i, ln in enumerate(text.splitlines()) if ln.startswith("Traceback")]
+    lines = text.splitlines()
+    assert not where, "\n".join(
+        "\n".join(lines[max(0, i - 2): i + 24]) for i in where[:3]
+    )
