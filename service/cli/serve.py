@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import faulthandler
+import gc
 import logging
 import os
 import signal
@@ -224,6 +225,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     def body(stop: threading.Event) -> None:
         with contextlib.ExitStack() as stack:
             svc = stack.enter_context(build_service(settings))
+            # everything built so far lives as long as the process: out of the collector's
+            # sight, so a full collection scans only what checks make (docs/performance.md)
+            gc.collect()
+            gc.freeze()
             locators = listening_locators(svc.session)
             if settings.http.enabled:
                 web = stack.enter_context(WebProcess(args, settings, locators))

@@ -483,3 +483,35 @@ def test_a_check_stepped_after_a_slow_neighbour_reads_its_own_clock(
         rig.gate.only = None
         rig.gate.open()
         other.close()
+
+
+def test_a_loop_that_stops_turning_has_its_checks_ended(rig: Rig, plant: FakePlant) -> None:
+    """The loop is held inside a step (a call that never returns) past its ``wedged_s``:
+    the check ends aborted with the reason and the service reads not-ready; once the loop
+    turns again, what it says of that check changes nothing, and readiness comes back."""
+    from service.engine.local_port import LocalPort
+
+    port = LocalPort(rig.svc)
+    cid = plant.start()  # the loop is held after its first step of the check
+    _grant(plant)
+    for k in range(1, 4):
+        plant.pressure(k)
+    plant.delivered()
+    ev = rig.wait_finished(cid, 15.0)
+    r = ev.result
+    assert r.outcome is Outcome.ABORTED and r.offset_m is None
+    assert r.reason.startswith("internal error: the real-time loop has not turned for"), r.reason
+    ready = port.readiness()
+    assert not ready.ready
+    assert any(x.startswith("the real-time loop has not turned") for x in ready.reasons)
+    # the loop turns again; the plant revokes: the driver ends the check its own way and
+    # releases, which changes nothing
+    ev2 = plant.end(cid, T0 + 4 * DT)
+    assert ev2 is ev
+    rel = plant.releases.wait_for(lambda k, o: o.get("check_id") == cid, 10.0)
+    assert rel is not None
+    assert rig.svc.wait_result(cid, 5.0) == r
+    deadline = time.monotonic() + 10.0
+    while not port.readiness().ready and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert port.readiness().ready, port.readiness().reasons
