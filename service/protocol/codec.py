@@ -51,8 +51,9 @@ MAX_PRESSURE_PA = 5.0e6
 """Absolute pressures above 50 bar are outside any pneumatic actuator's range."""
 MAX_POSITION_M = 10.0
 MAX_PLANT_TIME_S = 1.0e10
-"""A plant clock beyond ≈ 300 years is no clock: where differences of such times are taken
-(lateness, deadlines) they would lose every digit of a millisecond, or overflow."""
+"""A plant clock beyond ≈ 300 years is no clock: where the service takes differences of
+such times (lateness, deadlines) they would lose every digit of a millisecond, or
+overflow. Bounds the samples the service reads (the adapter's own decoders keep theirs)."""
 log = logging.getLogger(__name__)
 
 
@@ -145,7 +146,7 @@ def decode_window(payload: bytes | str) -> WindowState:
 def decode_valves(payload: bytes | str) -> ValveCommand:
     o = decode_json(payload)
     return ValveCommand(
-        t=_num(o, "t", 0.0, MAX_PLANT_TIME_S),
+        t=_num(o, "t", 0.0),
         seq=_int(o, "seq"),
         u_p=_num(o, "u_p", -1e3, 1e3),
         u_n=_num(o, "u_n", -1e3, 1e3),
@@ -177,7 +178,7 @@ def decode_release(payload: bytes | str) -> Release:
     o = decode_json(payload)
     reason = o.get("reason", "")
     return Release(
-        t=_num(o, "t", 0.0, MAX_PLANT_TIME_S),
+        t=_num(o, "t", 0.0),
         check_id=_str(o, "check_id"),
         reason=reason if isinstance(reason, str) else str(reason),
     )
