@@ -516,7 +516,8 @@ class Lifecycle:
             self._finish_unrun(rec, reason, refused=not rec.drove)
 
     def _finish_unrun(self, rec: CheckRecord, reason: str, refused: bool) -> None:
-        """End a check that never reached the loop."""
+        """End a check the loop has no word on (it never reached the loop, or the loop
+        stopped turning)."""
         now = datetime.now(UTC)
         with self._lock:
             a = self.registry.get(rec.aid)
@@ -526,7 +527,9 @@ class Lifecycle:
                 else "?"
             )
         report = CheckReport.aborted(rec.check_id, rec.aid, rec.kind, sensor, reason, refused)
-        result = CheckResult.from_report(report, rec.queued_at, now, service=self.instance)
+        result = CheckResult.from_report(
+            report, rec.started_at or rec.queued_at, now, service=self.instance
+        )
         self._record_end(rec, result, report)
 
     def _record_end(self, rec: CheckRecord, result: CheckResult, report: CheckReport) -> None:
