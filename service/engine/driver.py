@@ -232,7 +232,6 @@ class CheckDriver:
         """Wall time from the grant to the abort, and to the release at once."""
         self._granted_at = math.inf
         self._last_believed = math.inf  # clock time of the last sample the check took
-        self._unbelieved = 0  # samples arrived since, all held or dropped
         self._overdue = 0  # wall-clock bounds passed (module docstring)
         self.release_reason = ""
         self.counters = {
@@ -321,7 +320,7 @@ class CheckDriver:
         elif not check.finished and now - self._last_believed > self.job.silence_timeout_s:
             check.abort(
                 f"stale: no pressure sample believed for {now - self._last_believed:.2f} s "
-                f"({self._unbelieved} arrived, every one held or dropped)",
+                "(samples arrived, every one held or dropped)",
                 restore=False,
             )
         ot = self._overtime
@@ -333,8 +332,6 @@ class CheckDriver:
                 "(its samples never reached the check's own bounds)",
                 restore=self._overdue == 1,  # past the second bound: released at once
             )
-            if self._overdue == len(ot) and not check.finished:
-                check.abort("timeout: the restore outlived its bound", restore=False)
         if check.finished:
             self._end()
         return n
@@ -399,12 +396,9 @@ class CheckDriver:
                 # the check forgot its first sample (a forged one): so does the clock
                 self._rebases = check.rebases
                 self._floor, self._last_t = math.inf, -math.inf
-            if check.last_t != s.t:
-                self._unbelieved += 1
-            else:
+            if check.last_t == s.t:
                 # accepted (a sample the check drops — replayed, out of order, malformed —
                 # says nothing about the plant's clock)
-                self._unbelieved = 0
                 self._last_believed = now
                 delay = now - s.t
                 if delay < self._floor:

@@ -169,7 +169,7 @@ class LocalPort:
         node = self.svc.node
         if node is None:
             reasons.append("the service is not started")
-        elif (stalled := node.loop.stalled_s()) > node.loop.settings.wedged_s:
+        elif (stalled := node.loop.wedged_for()) is not None:
             reasons.append(f"the real-time loop has not turned for {stalled:.0f} s")
         h = self._history()
         details: dict[str, Any] = {"instance": self.instance}

@@ -533,8 +533,8 @@ class ZenohNode:
     def _heartbeat_loop(self) -> None:
         period = self.health_interval_s
         while not self._stop.wait(min(1.0, period / 4.0)):
-            stalled = self.loop.stalled_s()
-            if stalled > self.loop.settings.wedged_s:
+            stalled = self.loop.wedged_for()
+            if stalled is not None:
                 self.lifecycle.end_wedged(
                     f"internal error: the real-time loop has not turned for {stalled:.1f} s "
                     "(the adapter took the valves back after its silence bound)"

@@ -178,7 +178,7 @@ class RealTimeLoop:
         """Where the loop aims its wake-up, relative to the predicted arrival (adapted)."""
         self.wakes = {"hit": 0, "miss": 0, "poll": 0}
         self.turned = clock()
-        """Clock time the loop last began an iteration (:meth:`stalled_s`)."""
+        """Clock time the loop last began an iteration (:meth:`wedged_for`)."""
 
     # ------------------------------------------------------------ control
     def start(self) -> RealTimeLoop:
@@ -233,11 +233,13 @@ class RealTimeLoop:
         self._inbox.append(("cancel_all", reason))
         self._wake.set()
 
-    def stalled_s(self) -> float:
-        """How long the loop has not turned (0 while it is not running)."""
+    def wedged_for(self) -> float | None:
+        """How long the loop has not turned, once that is beyond ``wedged_s`` (else None;
+        also while it is not running)."""
         if self._thread is None or self._stop.is_set():
-            return 0.0
-        return max(0.0, self._clock() - self.turned)
+            return None
+        stalled = self._clock() - self.turned
+        return stalled if stalled > self.settings.wedged_s else None
 
     def active(self) -> int:
         """Checks in the loop (including those not yet taken from the inbox)."""

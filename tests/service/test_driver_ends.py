@@ -23,9 +23,9 @@ from service.core.types import (
     ValveCommand,
     WindowState,
 )
-from service.engine.driver import CheckDriver, CheckJob, DriverEvent, SlotFinished
+from service.engine.driver import CheckJob
 from service.link import Event, LinkPoller
-from tests.support.drive import drive
+from tests.support.drive import drive, driver_for
 
 pytestmark = pytest.mark.slow
 
@@ -141,14 +141,7 @@ def test_a_check_that_never_reaches_its_own_bounds_ends_on_the_wall_clock() -> N
     where the data allows, released past the second bound; reported once."""
     link = SimLink(reference_bench(), y0=Y0, seed=21)
     job = _job(link, "wb")
-    poller = LinkPoller(link)
-    done: list[SlotFinished] = []
-
-    def emit(ev: DriverEvent) -> None:
-        if isinstance(ev, SlotFinished):
-            done.append(ev)
-
-    driver = CheckDriver(poller, job, emit, poller.clock)
+    driver, done = driver_for(LinkPoller(link), job)
     check = driver.check
     real = check.on_pressure
     last: list[ValveCommand] = []
@@ -180,7 +173,6 @@ def test_an_ending_that_fails_is_still_reported_once(broken: str) -> None:
     tries the release again only if the release itself failed."""
     link = SimLink(reference_bench(), y0=Y0, seed=21)
     poller = LinkPoller(link)
-    done: list[SlotFinished] = []
     calls = {"release": 0, "close": 0}
 
     def release(t: float, check_id: str, reason: str) -> None:
@@ -196,8 +188,7 @@ def test_an_ending_that_fails_is_still_reported_once(broken: str) -> None:
 
     poller.release = release  # type: ignore[method-assign]
     poller.close = close  # type: ignore[method-assign]
-    driver = CheckDriver(poller, _job(link, "ef"), lambda ev: done.append(ev)
-                         if isinstance(ev, SlotFinished) else None, poller.clock)
+    driver, done = driver_for(poller, _job(link, "ef"))
     while not driver.ended:
         try:
             driver.step()

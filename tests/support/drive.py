@@ -10,7 +10,23 @@ from service.core.check import StandstillCheck
 from service.engine.driver import CheckDriver, CheckJob, DriverEvent, SlotFinished
 from service.link import LinkPoller
 
-__all__ = ["drive"]
+__all__ = ["drive", "driver_for"]
+
+
+def driver_for(
+    poller: LinkPoller,
+    job: CheckJob,
+    on_step: Callable[[StandstillCheck], None] | None = None,
+) -> tuple[CheckDriver, list[SlotFinished]]:
+    """A :class:`CheckDriver` over ``poller`` in plant time, and the list its
+    ``SlotFinished`` events go to (for a test that steps it itself)."""
+    done: list[SlotFinished] = []
+
+    def emit(ev: DriverEvent) -> None:
+        if isinstance(ev, SlotFinished):
+            done.append(ev)
+
+    return CheckDriver(poller, job, emit, poller.clock, on_step=on_step), done
 
 
 def drive(
@@ -19,13 +35,7 @@ def drive(
     on_step: Callable[[StandstillCheck], None] | None = None,
 ) -> SlotFinished:
     """Step a :class:`CheckDriver` over ``poller`` until it ends; its one ``SlotFinished``."""
-    done: list[SlotFinished] = []
-
-    def emit(ev: DriverEvent) -> None:
-        if isinstance(ev, SlotFinished):
-            done.append(ev)
-
-    driver = CheckDriver(poller, job, emit, poller.clock, on_step=on_step)
+    driver, done = driver_for(poller, job, on_step)
     while not driver.ended:
         driver.step()
     (fin,) = done

@@ -627,9 +627,7 @@ class StandstillCheck:
         values is a second source (``max_conflicting_samples``)."""
         if self.finished:
             return None
-        if self._rebase is not None or (
-            self.counters["samples"] == 1 and self._contradicts_first(s)
-        ):
+        if self._rebase is not None or self.counters["samples"] == 1:
             done, cmd = self._rebase_on(s, held)
             if done:
                 return cmd
