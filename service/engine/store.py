@@ -118,31 +118,49 @@ def downsample_trace(
     Non-finite values are ignored when looking for extrema. Columns of a
     different length from the longest are cut to the shortest common length.
     """
+    names, rows, _ = _downsampled(trace, max_points)
+    return {k: rows[i].tolist() for i, k in enumerate(names)}
+
+
+def _downsampled(
+    trace: Mapping[str, Sequence[float]], max_points: int
+) -> tuple[list[str], np.ndarray, int]:
+    """:func:`downsample_trace` as the column names, a (columns × rows) array and the
+    rows it was taken from."""
     if max_points < 2:
         raise ValueError("max_points must be at least 2")
     table = trace_table(trace)
-    if not table:
-        return {}
-    cols = {k: np.asarray(v, dtype=np.float64) for k, v in table.items()}
-    n = len(cols[next(iter(cols))])
+    names = list(table)
+    if not names:
+        return [], np.zeros((0, 0)), 0
+    data = np.array([np.asarray(table[k], dtype=np.float64) for k in names])
+    n = data.shape[1]
     if n <= max_points:
-        return {k: c.tolist() for k, c in cols.items()}
+        return names, data, n
+    # every column at once, padded once (a bucketing pads by less than a bucket, at most
+    # n): each step of the search reads views of these
+    finite = np.isfinite(data)
+    lo_all = np.full((len(names), 2 * n), np.inf)
+    hi_all = np.full((len(names), 2 * n), -np.inf)
+    lo_all[:, :n] = np.where(finite, data, np.inf)
+    hi_all[:, :n] = np.where(finite, data, -np.inf)
 
     def rows_for(buckets: int) -> np.ndarray:
         size = math.ceil(n / buckets)
         buckets = math.ceil(n / size)
-        pad = buckets * size - n
         starts = np.arange(buckets) * size
-        keep = [starts, np.minimum(starts + size - 1, n - 1)]
-        for c in cols.values():
-            lo = np.where(np.isfinite(c), c, np.inf)
-            hi = np.where(np.isfinite(c), c, -np.inf)
-            lo = np.concatenate([lo, np.full(pad, np.inf)]).reshape(buckets, size)
-            hi = np.concatenate([hi, np.full(pad, -np.inf)]).reshape(buckets, size)
-            keep.append(starts + np.argmin(lo, axis=1))
-            keep.append(starts + np.argmax(hi, axis=1))
-        idx = np.unique(np.concatenate(keep))
-        return idx[idx < n]
+        shape = (len(names), buckets, size)
+        width = buckets * size
+        keep = [
+            starts,
+            np.minimum(starts + size - 1, n - 1),
+            (starts + np.argmin(lo_all[:, :width].reshape(shape), axis=2)).ravel(),
+            (starts + np.argmax(hi_all[:, :width].reshape(shape), axis=2)).ravel(),
+        ]
+        mask = np.zeros(n, dtype=bool)
+        for k in keep:
+            mask[k[k < n]] = True
+        return np.flatnonzero(mask)
 
     lo_b, hi_b = 1, max_points // 2
     best = rows_for(1)
@@ -153,40 +171,54 @@ def downsample_trace(
             best, lo_b = idx, mid + 1
         else:
             hi_b = mid - 1
-    return {k: c[best].tolist() for k, c in cols.items()}
+    return names, data[:, best], n
 
 
-def _finite_or_none(values: Sequence[float]) -> list[float | None]:
-    return [v if math.isfinite(v) else None for v in values]
-
-
-def trace_json(body: Mapping[str, Sequence[float | None]], chunk: int = 256) -> str:
-    """``json.dumps(body, separators=(",", ":"))`` of a trace, built ``chunk`` values at a
-    time, so the GIL is free between the pieces: one ``json.dumps`` of a check's trace
-    holds it 11 ms on this host, and the real-time loop waited on it at every end."""
-    parts = ["{"]
-    for i, (k, v) in enumerate(body.items()):
-        parts.append(("," if i else "") + json.dumps(k) + ":[")
-        vals = list(v)
-        for j in range(0, len(vals), chunk):
-            parts.append(("," if j else "") + json.dumps(vals[j : j + chunk],
-                                                         separators=(",", ":"))[1:-1])
-        parts.append("]")
-    parts.append("}")
-    return "".join(parts)
+_TRACE_MAGIC = b"SSTR"
+"""The first bytes of a binary trace (:func:`encode_trace`); older rows hold JSON."""
 
 
 def encode_trace(trace: Mapping[str, Sequence[float]]) -> bytes:
-    """zlib-compressed JSON; NaN and infinities become ``null`` (zlib frees the GIL, and
-    :func:`trace_json` frees it between pieces)."""
-    body = {k: _finite_or_none([float(x) for x in v]) for k, v in trace.items()}
-    return zlib.compress(trace_json(body).encode(), level=6)
+    """A trace table as kept in the history and sent between instances.
+
+    zlib (level 1) of ``SSTR``, a little-endian ``uint32`` header length, the header
+    (JSON: ``{"fields": [...], "rows": n}``) and each field's ``n`` float64 values,
+    little-endian, one field after another. NaN and infinities stay what they are.
+
+    Binary, not JSON: a check's 2,000-row trace took 43 ms of CPU as JSON (the float
+    reprs under the GIL, then zlib level 6), and the real-time loop lost its share of
+    the interpreter while a finished check's trace was stored beside the running ones
+    (``docs/performance.md``); this takes ≈ 5 ms, most of it in zlib, which frees the
+    GIL. Decoding it is 40× faster too. Columns of unequal length are refused.
+    """
+    names = list(trace)
+    cols = [np.asarray(trace[k], dtype="<f8") for k in names]
+    rows = len(cols[0]) if cols else 0
+    if any(c.ndim != 1 or len(c) != rows for c in cols):
+        raise ValueError("a trace's columns must be equal-length sequences of numbers")
+    head = json.dumps({"fields": names, "rows": rows}, separators=(",", ":")).encode()
+    body = b"".join(c.tobytes() for c in cols)
+    return zlib.compress(_TRACE_MAGIC + len(head).to_bytes(4, "little") + head + body, 1)
 
 
 def decode_trace(blob: bytes) -> dict[str, list[float]]:
-    """The inverse of :func:`encode_trace` (``null`` comes back as NaN)."""
-    raw: dict[str, list[float | None]] = json.loads(zlib.decompress(blob))
-    return {k: [math.nan if x is None else float(x) for x in v] for k, v in raw.items()}
+    """The inverse of :func:`encode_trace`; also reads the JSON traces of older rows
+    (``null`` comes back as NaN)."""
+    try:
+        raw = zlib.decompress(blob)
+        if raw[:4] != _TRACE_MAGIC:
+            old: dict[str, list[float | None]] = json.loads(raw)
+            return {k: [math.nan if x is None else float(x) for x in v] for k, v in old.items()}
+        n = int.from_bytes(raw[4:8], "little")
+        head = json.loads(raw[8 : 8 + n])
+        names, rows = [str(k) for k in head["fields"]], int(head["rows"])
+        data = np.frombuffer(raw, dtype="<f8", offset=8 + n)
+    except (zlib.error, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"not a stored trace ({type(exc).__name__}: {exc})") from exc
+    if rows < 0 or data.size != len(names) * rows:
+        raise ValueError(f"not a stored trace: {data.size} values for {len(names)} × {rows}")
+    table = data.reshape(len(names), rows)
+    return {k: table[i].tolist() for i, k in enumerate(names)}
 
 
 # -------------------------------------------------------------------- records
@@ -569,12 +601,10 @@ class CheckStore:
         body.setdefault("ended_at", iso_utc(ended_ts))
         blob: bytes | None = None
         points = source = 0
-        table = trace_table(trace) if trace else {}
-        if table and len(next(iter(table.values()))) > 0:
-            source = len(next(iter(table.values())))
-            small = downsample_trace(table, self.trace_max_points)
-            points = len(next(iter(small.values())))
-            blob = encode_trace(small)
+        names, rows, n = _downsampled(trace or {}, self.trace_max_points)
+        if rows.size:
+            source, points = n, rows.shape[1]
+            blob = encode_trace(dict(zip(names, rows, strict=True)))
         offset = result.get("offset_m") if outcome == "ok" and kind == "homing" else None
         offset_f = float(offset) if isinstance(offset, (int, float)) else None
         ran_on = result.get("service")

@@ -278,7 +278,7 @@ def test_a_batch_is_fed_in_plant_time_order_and_only_its_newest_command_is_sent(
     tr = ev.trace
     assert tr["t"] == pytest.approx([T0 + k * DT for k in range(1, 7)])
     # each sample saw the position of its own plant time
-    assert tr["position"] == [0.010, 0.010, 0.010002, 0.010002, 0.010004, 0.010004]
+    assert list(tr["position"]) == [0.010, 0.010, 0.010002, 0.010002, 0.010004, 0.010004]
     c = r.counters
     assert c["samples"] == 6 and c["link_pressure"] == 6
     assert c["link_commands_sent"] == 1 and c["link_commands_superseded"] == 5

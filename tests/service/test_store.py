@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sqlite3
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,6 @@ from service.engine.store import (
     encode_trace,
     iso_utc,
     parse_iso,
-    trace_json,
 )
 
 T0 = 1_790_000_000.0  # a fixed Unix time
@@ -327,13 +327,32 @@ def test_trace_codec_round_trip_with_nan() -> None:
     assert len(encode_trace(big)) < len(repr(big)) / 2  # compressed
 
 
-@pytest.mark.parametrize("n", [0, 1, 255, 256, 257, 1661])
-def test_the_piecewise_trace_json_is_json_dumps_byte_for_byte(n: int) -> None:
+@pytest.mark.parametrize("n", [0, 1, 2000, 9001])
+def test_the_trace_codec_keeps_every_value_bit_for_bit(n: int) -> None:
     rng = np.random.default_rng(n)
-    body: dict[str, list[float | None]] = {
-        "t": [float(x) for x in rng.normal(size=n)],
-        'q"\\u': [None if i % 7 == 0 else float(x) for i, x in enumerate(rng.normal(size=n))],
-        "e": [],
-    }
-    assert trace_json(body, chunk=256) == json.dumps(body, separators=(",", ":"))
-    assert trace_json(body, chunk=1) == json.dumps(body, separators=(",", ":"))
+    odd = 'q"\\u'  # a field name JSON must escape
+    tr = {"t": np.arange(n) * 1e-3, odd: rng.normal(size=n) * 1e5, "e": rng.normal(size=n)}
+    if n:
+        tr["e"][::7] = np.nan
+        tr["e"][0], tr[odd][-1] = np.inf, -np.inf
+    back = decode_trace(encode_trace({k: list(v) for k, v in tr.items()}))
+    assert list(back) == list(tr)
+    for k, v in tr.items():
+        assert np.array_equal(np.asarray(back[k]), v, equal_nan=True), k
+    assert decode_trace(encode_trace({})) == {}
+
+
+def test_the_json_traces_of_older_rows_still_decode() -> None:
+    old = zlib.compress(json.dumps({"t": [0.0, 1.0], "x": [None, 2.5]}).encode(), level=6)
+    back = decode_trace(old)
+    assert back["t"] == [0.0, 1.0] and math.isnan(back["x"][0]) and back["x"][1] == 2.5
+
+
+def test_a_malformed_trace_is_a_clear_error() -> None:
+    good = zlib.decompress(encode_trace({"t": [0.0, 1.0, 2.0]}))
+    for blob in (b"", b"not zlib", zlib.compress(b"SSTR"), zlib.compress(good[:-3]),
+                 zlib.compress(good[:8] + b"{]" + good[10:]), zlib.compress(b"[1, 2]")):
+        with pytest.raises(ValueError, match="not a stored trace"):
+            decode_trace(blob)
+    with pytest.raises(ValueError, match="equal-length"):
+        encode_trace({"t": [0.0, 1.0], "x": [1.0]})

@@ -42,6 +42,7 @@ restoring it.
 from __future__ import annotations
 
 import math
+from array import array
 from collections import deque
 from dataclasses import replace
 
@@ -212,7 +213,9 @@ class StandstillCheck:
             "dropped_window_out_of_range": 0,
             "blind_samples": 0,
         }
-        self.trace: dict[str, list[float]] = {k: [] for k in TRACE_FIELDS}
+        # float arrays, not lists: no float object per value, nothing for the collector to
+        # walk, and the history takes them as they are (the buffer protocol)
+        self.trace: dict[str, array[float]] = {k: array("d") for k in TRACE_FIELDS}
         self._t0: float | None = None
         self._last_t: float | None = None
         self._last_seq: int | None = None
@@ -724,7 +727,7 @@ class StandstillCheck:
         for rows in (self._base_f, self._base_pt, self._base_pp, self._base_pn, self._base_pos):
             rows.clear()
         for col in self.trace.values():
-            col.clear()
+            del col[:]
         self.counters["samples"] = 0
         self._slope_f = self._slope_pt = 0.0
 

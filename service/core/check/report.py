@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,7 +49,8 @@ class CheckReport:
     duration_s: float
     converged_at_s: float | None
     counters: dict[str, int]
-    trace: dict[str, list[float]]
+    trace: Mapping[str, Sequence[float]]
+    """One column per :data:`TRACE_FIELDS` (float arrays from a check), a value per sample."""
     refused: bool = False
     """Ended before driving anything beyond a hold: the check could not be run safely
     (force margin too small, no window, bad description)."""
