@@ -12,6 +12,12 @@ over repeats of the per-call median and of the per-call mean (µs), and the per-
 percentile; the mean includes the rare heavy calls (e.g. a lock-in demodulation) that the
 median hides. ``StandstillCheck.on_pressure`` is timed the same way on the whole replay.
 
+A check's end is timed too, off the real-time path but in the same process: building
+its result (``CheckResult.from_report``) and the history's record of it
+(``CheckStore.record_result``: the trace downsampled, encoded and written to SQLite), in
+milliseconds of the calling thread's CPU (a finished check's record used to cost
+60-80 ms, and the real-time loop lost its share of the interpreter meanwhile).
+
 Writes ``bench/out/core_speed.json``.
 
     python -m bench.core_speed [--repeats 7] [--out bench/out]
@@ -26,8 +32,10 @@ import json
 import platform
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +49,9 @@ from service.core.estimator import PycnometerEstimator
 from service.core.observer import PaperObserver
 from service.core.params import ActuatorParams, actuator_from_description
 from service.core.presets import ekf_config, paper_config, project_config, tuned_config
+from service.core.results import CheckResult
 from service.core.types import PositionSample, PressureSample, ValveCommand, WindowState
+from service.engine.store import CheckStore
 from service.link import Event
 from service.runner import run_check
 
@@ -253,6 +263,33 @@ TARGETS_US = {
 }
 
 
+def end_cost(session: Session, repeats: int) -> dict[str, dict[str, float]]:
+    """CPU (ms, the calling thread's) of a finished check's result and its history
+    record, median and max over ``repeats``."""
+    chk, _ = replay(session.params, session.config, session.events)
+    report = chk.report()
+    out: dict[str, list[float]] = {"CheckResult.from_report": [], "CheckStore.record_result": []}
+    with tempfile.TemporaryDirectory() as d:
+        store = CheckStore(Path(d) / "bench.sqlite3")
+        for i in range(repeats):
+            now = datetime.now(UTC)
+            t0 = time.thread_time()
+            result = CheckResult.from_report(report, now, now, service="bench")
+            t1 = time.thread_time()
+            body = {**result.to_json(), "check_id": f"bench-{i}"}
+            t2 = time.thread_time()
+            store.record_result(body, report.trace)
+            t3 = time.thread_time()
+            out["CheckResult.from_report"].append((t1 - t0) * 1e3)
+            out["CheckStore.record_result"].append((t3 - t2) * 1e3)
+        store.close()
+    rows = len(report.trace["t"])
+    return {
+        k: {"median_ms": statistics.median(v), "max_ms": max(v), "trace_rows": rows}
+        for k, v in out.items()
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7, help="replays per function (median)")
@@ -297,6 +334,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if gc_was:
             gc.enable()
     results = {label: _stats(r, overhead) for label, r in raw.items()}
+    ends = end_cost(sessions["project"], args.repeats)
 
     print(f"core speed, median of {args.repeats} replays; µs per call "
           f"(timer overhead {overhead:.0f} ns removed)")  # fmt: skip
@@ -308,6 +346,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{label:40s} {r['median_us']:8.2f} {r['mean_us']:8.2f} {r['p99_us']:8.2f} "
             f"{ts:>7s} {int(r['calls']):7d}"
         )
+    rows_n = int(ends["CheckStore.record_result"]["trace_rows"])
+    print(f"\na check's end (the project's check, {rows_n} trace rows); ms of CPU")
+    for label, r in ends.items():
+        print(f"{label:40s} {r['median_ms']:8.2f} median {r['max_ms']:8.2f} max")
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "core_speed.json"
     payload = {
@@ -318,6 +360,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "service_path": str(Path(service.__file__).parent),
         "targets_us": TARGETS_US,
         "results": results,
+        "check_end_ms": ends,
         "wall_s": time.perf_counter() - t_start,
     }
     path.write_text(json.dumps(payload, indent=2) + "\n")
