@@ -321,6 +321,12 @@ def run_fleet(
                 tok.undeclare()  # type: ignore[no-untyped-call]
     row = _row(n, by_aid, list(results.values()), stats, queued, refused, wall, cpu)
     row["service_cpu_core_by_thread"] = dict(sorted(threads.items(), key=lambda kv: -kv[1]))
+    # accepted checks whose result never came within the timeout (their ids, to find in
+    # the service's log: keep it with BENCH_KEEP=<dir>)
+    row["missing_results"] = sorted(wanted - set(results))
+    if row["missing_results"]:
+        print(f"N = {n}: no result within {timeout_s:.0f} s for {row['missing_results']}"
+              + (f" (logs in {keep}/n{n})" if keep else " (BENCH_KEEP=<dir> keeps the logs)"))
     return row
 
 
