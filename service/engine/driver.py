@@ -224,7 +224,7 @@ class CheckDriver:
         self._next_live = -math.inf
         self._cancel: tuple[str, bool] | None = None
         self._cancelled = False
-        self._released = self._reported = False
+        self._released = False
         self._rebases = 0  # the check's first-sample rebases seen (its clock restarted)
         g, cfg = job.config.guards, job.config
         self._overtime = (g.timeout_s + st.overtime_s,
@@ -508,7 +508,7 @@ class CheckDriver:
         """End after an unexpected error of this check's step (or of its ending): release
         at once unless released (its state is not to be trusted for a restore), report it
         aborted, free the loop for the rest. Every check reports its end exactly once."""
-        if self._reported:
+        if self.state == _ENDED:  # reported already: state ENDED is set only to report
             return
         reason = f"internal error: {type(exc).__name__}: {exc}"[:500]
         try:
@@ -526,7 +526,6 @@ class CheckDriver:
                 job.check_id, job.aid, job.kind, job.params.position_sensor.kind, reason,
                 refused=not self._drove,
             )
-            self._reported = True
             self._emit(SlotFinished(self.check_id, self.aid, report, dict(self.counters), {}))
 
     def _end(self) -> None:
@@ -542,7 +541,6 @@ class CheckDriver:
         self.link.close()
         self.state = _ENDED
         self.release_reason = reason
-        self._reported = True
         self._emit(SlotFinished(self.check_id, self.aid, report, c, self.link.drops.snapshot()))
 
 

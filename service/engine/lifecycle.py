@@ -495,13 +495,9 @@ class Lifecycle:
             result = replace(result, counters=counters).with_counts(resolution)
         except Exception as exc:  # noqa: BLE001 - a check always ends, and is never ok unread
             log.exception("check %s: its result could not be built", ev.check_id)
-            report = CheckReport.aborted(
-                report.check_id, report.aid, report.kind, report.sensor_kind,
-                f"internal error: its result could not be built ({type(exc).__name__})",
-                refused=not rec.drove,
-            )
-            result = CheckResult.from_report(report, rec.started_at or ended, ended,
-                                             service=self.instance)
+            reason = f"internal error: its result could not be built ({type(exc).__name__})"
+            self._finish_unrun(rec, reason, refused=not rec.drove)
+            return
         self._record_end(rec, result, report)
 
     def end_wedged(self, reason: str) -> None:
@@ -516,8 +512,8 @@ class Lifecycle:
             self._finish_unrun(rec, reason, refused=not rec.drove)
 
     def _finish_unrun(self, rec: CheckRecord, reason: str, refused: bool) -> None:
-        """End a check the loop has no word on (it never reached the loop, or the loop
-        stopped turning)."""
+        """End a check the loop has no word on that can be used (it never reached the
+        loop, the loop stopped turning, or its report could not be made a result)."""
         now = datetime.now(UTC)
         with self._lock:
             a = self.registry.get(rec.aid)
