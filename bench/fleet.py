@@ -18,10 +18,13 @@ Each row reports: checks ok / queued at the request / aborted and why; the
 offset error against the truth (p95, max); max |F − F0|; the true piston
 displacement (the plant's own, not the sensor's); late commands (plant ticks
 between the service's first command and its release with no unexpired command
-applied); the command latency (publication of a pressure sample → arrival of
-its command at the adapter, timed in a callback as the ping-pong does; median,
-p99) beside the ping-pong's; the service CPU per checked actuator; the plant's
-real-time factor (its slowest 1 s window).
+applied), and in brackets how many of them the plant's own lag made (the service had
+less than 5 ms to answer any sample whose command could have covered the tick: the
+simulator publishing a run of samples at once as it catches up after a stall of its
+own, which a real plant's time does not do); the command latency (publication of a
+pressure sample → arrival of its command at the adapter, timed in a callback as the
+ping-pong does; median, p99) beside the ping-pong's; the service CPU per checked
+actuator; the plant's real-time factor (its slowest 1 s window).
 
     python -m bench.fleet [--n 1 10 20 50] [--seed 1] [--quick]
 
@@ -371,6 +374,7 @@ def _row(
     ]  # fmt: skip
     lat: list[float] = []
     late = 0
+    plant_late = 0
     missed = 0
     disp: list[float] = []
     moved: dict[str, Any] = {}
@@ -381,6 +385,7 @@ def _row(
         for c in st.get("checks", {}).values():
             lat += c.get("latencies_s", [])
             late += int(c.get("late_ticks", c.get("missed_deadlines", 0)))
+            plant_late += int(c.get("late_ticks_plant_behind", 0))
             missed += int(c.get("missed_deadlines", 0))
         if "true_y_m" in st:
             d = abs(float(st["true_y_m"]) - truth[aid]["y_m"])
@@ -430,6 +435,8 @@ def _row(
         ) * 1e6 if results else None,
         "moved": moved,
         "late_commands": late,
+        # of them, those the service had < 5 ms to answer (the simulator catching up)
+        "late_commands_plant_behind": plant_late,
         "missed_deadlines": missed,
         "latency_median_ms": (_pct(lat, 50) or 0.0) * 1e3 if lat else None,
         "latency_p99_ms": (_pct(lat, 99) or 0.0) * 1e3 if lat else None,
@@ -452,7 +459,7 @@ def _f(v: Any, spec: str = ".2f") -> str:
 def table(rows: list[dict[str, Any]]) -> str:
     hdr = (
         f"{'N':>3} {'ok':>4} {'queued':>6} {'abort':>5} {'offset p95/max mm':>18} "
-        f"{'max|F-F0|':>9} {'disp µm':>8} {'late':>5} {'lat med/p99 ms':>15} "
+        f"{'max|F-F0|':>9} {'disp µm':>8} {'late (plant)':>12} {'lat med/p99 ms':>15} "
         f"{'ping med/p99':>13} {'CPU/act':>8} {'at once':>7} {'CPU/run':>7} {'RTF':>5}"
     )
     lines = [hdr, "-" * len(hdr)]
@@ -462,7 +469,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['n']:>3} {r['ok']:>4} {r['queued']:>6} {r['aborted']:>5} "
             f"{_f(r['offset_err_p95_mm'], '.3f'):>8}/{_f(r['offset_err_max_mm'], '.3f'):<9} "
             f"{_f(r['max_abs_force_n'], '.0f'):>9} {_f(r['max_displacement_um'], '.1f'):>8} "
-            f"{r['late_commands']:>5} "
+            f"{r['late_commands']:>5} ({r.get('late_commands_plant_behind', 0):>4}) "
             f"{_f(r['latency_median_ms']):>6}/{_f(r['latency_p99_ms']):<8} "
             f"{_f(pp.get('median_ms')):>5}/{_f(pp.get('p99_ms')):<7} "
             f"{_f(r['service_cpu_per_actuator'], '.3f'):>8} {r['peak_at_once']:>7} "

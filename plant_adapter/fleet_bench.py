@@ -228,12 +228,13 @@ def run_row(
                 burner.wait()
             echo.close()
     st0 = stats[aids[0]]
-    late = ticks = 0
+    late = plant_late = ticks = 0
     lat: list[float] = []
     for a in aids:
         chk = stats[a]["checks"].get(f"bench-{a}", {})
         acc = chk.get("account", {})
         late += int(acc.get("late_ticks", 0))
+        plant_late += int(chk.get("late_ticks_plant_behind", 0))
         ticks += int(acc.get("ticks", 0))
         if (m := chk.get("latency", {}).get("median_s")) is not None:
             lat.append(float(m))
@@ -255,6 +256,7 @@ def run_row(
         "echo_cpu_per_actuator": echo_cpu / wall / n,
         "samples_per_s": samples / wall,
         "late_ticks": late,
+        "late_ticks_plant_behind": plant_late,
         "ticks": ticks,
         "granted": len(echo.granted),
     }
@@ -298,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"echo CPU {r['echo_cpu']:.2f} core ({r['echo_cpu_per_actuator']:.3f} per "
                 "actuator), "
                 f"{lat_txt}"
-                f"late ticks {r['late_ticks']} of {r['ticks']}, granted {r['granted']}",
+                f"late ticks {r['late_ticks']} of {r['ticks']} "
+                f"({r['late_ticks_plant_behind']} the plant's own), granted {r['granted']}",
                 flush=True,
             )
     if args.json:

@@ -96,6 +96,10 @@ _RING = 8192
 _VALVES_FIFO = 65536  # commands queued between two ticks, at most
 
 _MAX_REQUEST_BYTES = 4096
+ANSWER_BUDGET_S = 5e-3
+"""A late tick is the plant's own (``late_ticks_plant_behind``) when the service had less
+than this to answer every sample whose command could have covered it: issue 8's bound on a
+command's p99 latency."""
 _KEEP_CHECKS = 32
 _EPS = 1e-12  # plant-time tolerance of the adapter core's comparisons
 
@@ -337,6 +341,8 @@ class _CheckStats:
     drain_latencies: list[float] = field(default_factory=list)  # when the loop took it
     missed: int = 0
     received: int = 0
+    late_seen: int = 0  # the core's late_ticks of this check at the last look
+    plant_late: int = 0  # of them, the plant's own (:meth:`ZenohPlantAdapter._late_tick`)
 
 
 class _Served:
@@ -363,6 +369,8 @@ class _Served:
             "second_source": 0,
         }
         self.cmd_seq = -1  # newest seq commanded (the double-drive detector in _drain)
+        self.last_vf = 0.02  # valid_for_s of the newest command
+        self.period = 1.0 / self.config.sample_rate_hz
         self.last_t = -math.inf  # plant time and wall time of the newest published sample
         self.last_wall = -math.inf
         self.decls: list[Any] = []
@@ -745,6 +753,8 @@ class PlantAdapter:
             per recent check ``checks[check_id]``: ``commands_received``,
             ``missed_deadlines``, ``late_ticks`` and ``ticks`` (pressure samples from
             the first command to the release without / with an unexpired command),
+            ``late_ticks_plant_behind`` (of the late ticks, those the service had less
+            than :data:`ANSWER_BUDGET_S` to answer: the simulator's own lag),
             the force at the grant, the hand-back's true excursions, and two latency
             summaries from the publication of a pressure sample: ``latency`` to the
             arrival of its command (with ``measure_latency``; else ``n`` is 0) and
@@ -761,6 +771,7 @@ class PlantAdapter:
                     "commands_received": st.received,
                     "missed_deadlines": st.missed,
                     "late_ticks": acc.late_ticks if acc is not None else 0,
+                    "late_ticks_plant_behind": st.plant_late,
                     "latency": _summary(st.latencies),
                     "latency_drain": _summary(st.drain_latencies),
                     **({"account": acc.summary()} if acc is not None else {}),
@@ -839,6 +850,7 @@ class PlantAdapter:
             for arrival, s, v in cmds:
                 t, seq, u_p, u_n, vf = v
                 s.received["valves"] += 1
+                s.last_vf = vf
                 # One publisher's commands arrive in seq order (one reliable stream); a
                 # command that answers no newer sample than the last is a second driver's.
                 if seq <= s.cmd_seq:
@@ -928,6 +940,24 @@ class PlantAdapter:
         if put is not None:
             # encode_pressure's JSON, written directly (repr of a finite float is JSON)
             put(f'{head}{seq},"p_p":{p_p!r},"p_n":{p_n!r}}}')
+        if (acc := s.core.account) is not None and (st := s.current) is not None:
+            if acc.late_ticks != st.late_seen:
+                self._late_tick(s, st, acc.late_ticks, seq, wall)
+
+    @staticmethod
+    def _late_tick(s: _Served, st: _CheckStats, late: int, seq: int, wall: float) -> None:
+        """The core counted sample ``seq`` late (no unexpired command drove the valves):
+        the plant's own if the service had less than :data:`ANSWER_BUDGET_S` to answer
+        the oldest sample whose command could still have covered it (published at
+        ``seq − valid_for_s / period``) — the simulator catching up after its own stall,
+        publishing a run of samples at once; a real plant's time does not stall."""
+        if st.check_id != getattr(s.core.account, "check_id", None):
+            return
+        st.late_seen = late
+        k = seq - int(s.last_vf / s.period + 1e-9)
+        i = k % _RING
+        if k >= 0 and s.pub_seq[i] == k and wall - s.pub_wall[i] < ANSWER_BUDGET_S:
+            st.plant_late += 1
 
     def _apply_commands(self, t_next: float) -> None:
         """This tick's valve commands (:meth:`_drain`): in one compiled call
@@ -1078,6 +1108,9 @@ class PlantAdapter:
                 s.last_wall = wall
                 if (put := s.put_pressure) is not None:
                     put(f'{h}{seq},"p_p":{p_p!r},"p_n":{p_n!r}}}')
+                if (acc := core.account) is not None and (st := s.current) is not None:
+                    if acc.late_ticks != st.late_seen:
+                        self._late_tick(s, st, acc.late_ticks, seq, wall)
                 y = core.position_tick(t_next)
                 if y is not None:
                     s.pubs["position"].put(f'{{"t":{t_rep}{s.position_head}{y!r}}}')
