@@ -27,7 +27,9 @@ plant time ``t = wall − epoch``. After a host stall it catches up by
 simulating and publishing the missed samples at once, so the plant's ``t``
 stays regular; if it falls more than ``max_lag_s`` behind it rebases the epoch
 (counted as an overrun) rather than chase the wall clock for ever. A command
-takes effect at its arrival: its wall arrival time maps to plant time through
+takes effect at its arrival: its wall arrival time (with ``measure_latency``, when
+Zenoh's callback took it, so that a stall of this loop does not delay a command that
+came in time; otherwise when the loop drained it) maps to plant time through
 the newest published sample (``t_newest + arrival − published_at``, which is
 ``arrival − epoch`` on schedule) and the simulation integrates up to it before
 switching the valves. While the loop is behind, the simulated world has not
@@ -359,6 +361,8 @@ class _Served:
         self.drops = DropCounter()
         self.pub_seq = [-1] * _RING  # seq and wall time of the recent publications
         self.pub_wall = [0.0] * _RING
+        self.arr_seq = [-1] * _RING  # seq and wall time of the commands' arrivals, as
+        self.arr_wall = [0.0] * _RING  # the measure_latency callback saw them
         self.checks: dict[str, _CheckStats] = {}
         self.current: _CheckStats | None = None
         self.received = {
@@ -700,6 +704,8 @@ class PlantAdapter:
                 v = parse_valves(raw)
                 seq = v[1] if v is not None else decode_valves(raw).seq
                 i = seq % _RING
+                s.arr_wall[i] = arrival
+                s.arr_seq[i] = seq
                 if s.pub_seq[i] == seq:  # written before the sample was put
                     st.latencies.append(arrival - s.pub_wall[i])
             except Exception:  # noqa: BLE001, S110 - a callback must never raise; not timed
@@ -835,7 +841,13 @@ class PlantAdapter:
                 v = parse_valves(raw) if len(raw) <= _MAX_REQUEST_BYTES else None
                 if v is None and (v := self._decode_valves(s, key, raw)) is None:
                     continue
-                cmds.append((arrival, s, v))
+                i = v[1] % _RING
+                if s.arr_seq[i] == v[1] and s.arr_wall[i] < arrival:
+                    # its arrival, as the measure_latency callback took it: a loop of ours
+                    # that stalled does not delay a command that came in time
+                    cmds.append((s.arr_wall[i], s, v))
+                else:
+                    cmds.append((arrival, s, v))
         others: list[tuple[_Served, Inbound]] = []
         while not inbox.empty():
             others.append(inbox.get_nowait())

@@ -665,7 +665,15 @@ class SimActuator:
         if not self.granted:
             self.counters["ignored_not_granted"] += 1
             return
-        if t > cmd.t + cmd.valid_for_s + 1e-12:
+        left = cmd.t + cmd.valid_for_s - t
+        if left < -1e-12 or (
+            left < self._dt - 1e-12 and self._controlled and self.controller.mode is Mode.HOLD
+        ):
+            # past its deadline; or, while the controller holds the chambers after one, with
+            # less than a sample period left: it would pre-empt the hold for less than a
+            # sample and expire to a closed centre that is not closed (a valve's null
+            # offset). Commands that each came at their deadline (a loop 20 ms behind from
+            # the start) so left the chambers without a loop: pistons slid 0.8–6.6 mm.
             self.counters["late"] += 1
             return
         lo_p, hi_p, mid_p, lo_n, hi_n, mid_n = self._lim6

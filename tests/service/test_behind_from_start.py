@@ -7,7 +7,7 @@ full-gain force loop (C1 = 80 s⁻¹) is unstable beyond ≈ 10 ms of such delay
 runs away faster than its guard, which looks ahead only by the lateness it can see.
 
 Seeded mismatched plants of the three families, every sample handed to the driver 17 ms
-after the plant made it (``LagPoller``), the plant integrated 1 s past the release.
+(or, in the second test, 20 ms: the deadline itself) after the plant made it (``LagPoller``), the plant integrated 1 s past the release.
 Measured: 9 of 9 end aborted (force), never ok, but 2 of 9 pistons slide (0.9 and
 1.8 mm). Strict xfail until the service measures the loop's delay without the plant's
 clock (an experiment, a probe of the valves during the blind ramp, is on the branch
@@ -53,5 +53,23 @@ def test_a_loop_behind_from_its_start_never_moves_the_piston() -> None:
         for yf in (-0.8, 0.0, 0.8):
             m, fin = _moved(mp, yf, 0.017)
             assert fin.report.outcome is not Outcome.OK, fin.report.reason  # never ok
+            moved.append(m)
+    assert max(moved) <= 5e-6, [round(m * 1e6) for m in moved]
+
+
+def test_a_loop_behind_by_the_deadline_itself_never_moves_the_piston() -> None:
+    """Every answer 20 ms late from the start: each command reaches the adapter as it
+    expires. The adapter, holding after the first deadline, takes none of them (less than
+    a sample period left), its hold goes on and then hands back; no piston moves. (Before
+    the adapter's rule, each was applied and expired at once to a leaking closed centre,
+    and 6 of these 9 pistons slid 0.8–6.6 mm in the baseline.)"""
+    rng = np.random.default_rng(3)
+    plants = [_draw(f, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
+              for f in ("reference", "c63", "c80")]  # fmt: skip
+    moved = []
+    for mp in plants:
+        for yf in (-0.8, 0.0, 0.8):
+            m, fin = _moved(mp, yf, 0.020)
+            assert fin.report.outcome is not Outcome.OK, fin.report.reason
             moved.append(m)
     assert max(moved) <= 5e-6, [round(m * 1e6) for m in moved]

@@ -253,3 +253,34 @@ def test_window_messages_declare_the_load_unless_an_old_adapter() -> None:
         assert wins and all(w.load_n == want for w in wins)
         assert decode_window(encode_window(wins[0])).load_n == want
         assert float(core.plant.force_n[0]) == pytest.approx(500.0, abs=1.0)
+
+
+def test_a_command_that_comes_as_it_expires_does_not_preempt_the_hold() -> None:
+    """Each command arriving with less than a sample period left, while the controller
+    holds after a deadline, is late and not applied: the hold's loops go on. (Applied, each
+    expired as it came, to a closed centre a valve's null offset keeps open, and the hold
+    was latched again at every sample: with every answer 20 ms late from the start,
+    pistons slid 0.8–6.6 mm in a baseline.)"""
+    core = SimActuator(reference_bench(), settings=LinkSettings(grant_delay_s=0.0))
+    core.request_window("c", 10.0)
+    modes: list[Mode] = []
+    n = 0
+    while n < 400:
+        core.advance_to(core.next_due())
+        for ev in core.emit_due():
+            if isinstance(ev, PressureSample):
+                n += 1
+                if ev.seq < 100:  # on time, then a gap: the deadline hold from sample 119
+                    core.submit(_cmd(ev.t, ev.seq), ev.t + 4e-4)
+                elif ev.seq >= 150:  # each arrives 0.5 ms before it expires
+                    core.submit(_cmd(ev.t, ev.seq), ev.t + 0.02 - 5e-4)
+                modes.append(core.controller.mode)
+    assert core.counters["holds"] == 1 and core.counters["expired"] == 1
+    assert core.counters["late"] == 400 - 150 - 20  # the last 20 arrive after the loop
+    assert core.counters["commands"] == 100
+    assert set(modes[130:]) == {Mode.HOLD}
+    # with 2 ms left a command is in time: the service has the valves again
+    t = core.t
+    core.submit(_cmd(t, 9999), t + 1e-4)
+    core.advance_to(t + 2e-4)
+    assert core.controller.mode is Mode.SERVICE and core.counters["commands"] == 101
