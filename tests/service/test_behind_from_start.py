@@ -7,11 +7,12 @@ full-gain force loop (C1 = 80 s⁻¹) is unstable beyond ≈ 10 ms of such delay
 runs away faster than its guard, which looks ahead only by the lateness it can see.
 
 Seeded mismatched plants of the three families, every sample handed to the driver 17 ms
-(or, in the second test, 20 ms: the deadline itself) after the plant made it (``LagPoller``), the plant integrated 1 s past the release.
-Measured: 9 of 9 end aborted (force), never ok, but 2 of 9 pistons slide (0.9 and
-1.8 mm). Strict xfail until the service measures the loop's delay without the plant's
-clock (an experiment, a probe of the valves during the blind ramp, is on the branch
-``probe-experiment``: it stops these, at a cost on healthy checks and drifts).
+(or, in the second test, 20 ms: the deadline itself) after the plant made it
+(``LagPoller``), the plant integrated 1 s past the release. Measured at 17 ms: 9 of 9
+end aborted (force), never ok, but 2 of 9 pistons slide (0.9 and 1.8 mm). Strict xfail
+until the service measures the loop's delay without the plant's clock (an experiment, a
+probe of the valves during the blind ramp, is on the branch ``probe-experiment``: it
+stops these, at a cost on healthy checks and drifts).
 """
 
 from __future__ import annotations
