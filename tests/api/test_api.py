@@ -480,6 +480,21 @@ def test_aborted_check_without_trace(client: TestClient, fake: FakePort) -> None
         assert_error(client.get(f"/api/v1/checks/{cid}{suffix}"), 404, "no_trace")
 
 
+def test_a_damaged_stored_trace_is_a_clear_error_and_the_result_stays(
+    client: TestClient, fake: FakePort
+) -> None:
+    cid = start(client)
+    fake.finish(cid, trace=make_trace(500))
+    store = fake._history.store  # type: ignore[union-attr]
+    with store._lock:
+        store._conn.execute("UPDATE checks SET trace_z = ? WHERE check_id = ?", (b"rot", cid))
+        store._conn.commit()
+    for suffix in ("/trace", "/trace.csv", "/report.png"):
+        body = assert_error(client.get(f"/api/v1/checks/{cid}{suffix}"), 500, "trace_unreadable")
+        assert "not a stored trace" in body["message"], body
+    assert client.get(f"/api/v1/checks/{cid}").json()["outcome"] == "ok"
+
+
 def test_long_trace_is_downsampled_in_the_store(client: TestClient, fake: FakePort) -> None:
     cid = start(client)
     full = make_trace(9000)

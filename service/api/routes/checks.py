@@ -55,7 +55,13 @@ def _trace_of(ctx: AppContext, check_id: str) -> tuple[Mapping[str, Sequence[flo
     """(trace, source): the full one while the service holds it, else the stored one."""
     find_check(ctx, check_id)  # 404 if unknown
     store = ctx.store
-    stored = store.trace(check_id) if store is not None else None
+    try:
+        stored = store.trace(check_id) if store is not None else None
+    except ValueError as exc:  # a damaged row: the result itself stays readable
+        raise ApiError(
+            500, "trace_unreadable", f"the stored trace of check {check_id!r} cannot be read: "
+            f"{exc}", {"check_id": check_id},
+        ) from exc
     if stored:
         return stored, "store"
     raise ApiError(404, "no_trace", f"check {check_id!r} has no trace", {"check_id": check_id})
