@@ -6,13 +6,15 @@ hold, no command dropped, no overload. Its commands reach the valves late, and t
 full-gain force loop (C1 = 80 s⁻¹) is unstable beyond ≈ 10 ms of such delay: the force
 runs away faster than its guard, which looks ahead only by the lateness it can see.
 
-Seeded mismatched plants of the three families, every sample handed to the driver 17 ms
-(or, in the second test, 20 ms: the deadline itself) after the plant made it
-(``LagPoller``), the plant integrated 1 s past the release. Measured at 17 ms: 9 of 9
-end aborted (force), never ok, but 2 of 9 pistons slide (0.9 and 1.8 mm). Strict xfail
-until the service measures the loop's delay without the plant's clock (an experiment, a
-probe of the valves during the blind ramp, is on the branch ``probe-experiment``: it
-stops these, at a cost on healthy checks and drifts).
+Seeded mismatched plants of the three families, every sample handed to the driver 6, 12,
+17 or 20 ms after the plant made it (``LagPoller``), the plant integrated 1 s past the
+release. Measured: at 12 and 17 ms all 9 end aborted (force), never ok, but pistons
+slide up to 0.3 and 1.8 mm: strict xfails until the service measures the loop's delay
+without the plant's clock (an 8 ms command deadline stops them, and was not kept: see
+``CheckConfig.valid_for_max_s``; a probe of the valves during the blind ramp is on the
+branch ``probe-experiment``, at a cost on healthy checks and drifts). At 20 ms each
+command comes as it expires: 6 of 9 slid 0.8–6.6 mm until the adapter stopped such
+commands pre-empting its hold; now none moves.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ from tests.support.drive import drive
 pytestmark = pytest.mark.slow
 
 
-def _moved(mp: object, yf: float, lag: float) -> tuple[float, SlotFinished]:
+def _moved(mp: object, yf: float, lag: float) -> tuple[float, SlotFinished, float]:
+    """(how far the piston moved, the check's end, its true position at the start)."""
     params = actuator_from_description(mp.description)  # type: ignore[attr-defined]
     h = mp.config.cylinder.half_stroke_m  # type: ignore[attr-defined]
     link = _link(mp, yf * h, 7)
@@ -41,36 +44,49 @@ def _moved(mp: object, yf: float, lag: float) -> tuple[float, SlotFinished]:
     t_end = link.t
     while link.t < t_end + 1.0:  # the plant's controller takes the valves back
         link.next_event(0.1)
-    return abs(link.true_y - y0), fin
+    return abs(link.true_y - y0), fin, y0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 8: a loop behind from its start reads on time")
-def test_a_loop_behind_from_its_start_never_moves_the_piston() -> None:
+_SLIDES = pytest.mark.xfail(
+    strict=True, reason="issue 8: a loop behind from its start reads on time"
+)
+
+
+@pytest.mark.parametrize(
+    "lag_s", [0.006, pytest.param(0.012, marks=_SLIDES), pytest.param(0.017, marks=_SLIDES)]
+)
+def test_a_loop_behind_from_its_start_never_moves_the_piston(lag_s: float) -> None:
+    """Never ok and wrong (an ok check is within twice its interval of the truth), and
+    the piston stays (at 6 ms the loop keeps its margin; at 12 and 17 ms it does not)."""
     rng = np.random.default_rng(3)
     plants = [_draw(f, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
               for f in ("reference", "c63", "c80")]  # fmt: skip
     moved = []
     for mp in plants:
         for yf in (-0.8, 0.0, 0.8):
-            m, fin = _moved(mp, yf, 0.017)
-            assert fin.report.outcome is not Outcome.OK, fin.report.reason  # never ok
+            m, fin, y0 = _moved(mp, yf, lag_s)
+            rep = fin.report
+            if rep.outcome is Outcome.OK:  # never ok and wrong
+                assert rep.y_hat_m is not None and rep.uncertainty_m is not None
+                assert abs(rep.y_hat_m - y0) <= 2.0 * rep.uncertainty_m, (rep.y_hat_m, y0)
             moved.append(m)
     assert max(moved) <= 5e-6, [round(m * 1e6) for m in moved]
 
 
 def test_a_loop_behind_by_the_deadline_itself_never_moves_the_piston() -> None:
-    """Every answer 20 ms late from the start: each command reaches the adapter as it
-    expires. The adapter, holding after the first deadline, takes none of them (less than
-    a sample period left), its hold goes on and then hands back; no piston moves. (Before
-    the adapter's rule, each was applied and expired at once to a leaking closed centre,
-    and 6 of these 9 pistons slid 0.8–6.6 mm in the baseline.)"""
+    """Every answer 20 ms late from the start, the deadline itself: each command
+    reaches the adapter as it expires. The adapter, holding after the first deadline,
+    takes none of them (less than a sample period left), its hold goes on and then hands
+    back; no piston moves. (Before the adapter's rule, each was applied and expired at
+    once to a leaking closed centre, and 6 of these 9 pistons slid 0.8–6.6 mm in the
+    baseline.)"""
     rng = np.random.default_rng(3)
     plants = [_draw(f, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
               for f in ("reference", "c63", "c80")]  # fmt: skip
     moved = []
     for mp in plants:
         for yf in (-0.8, 0.0, 0.8):
-            m, fin = _moved(mp, yf, 0.020)
+            m, fin, _ = _moved(mp, yf, 0.020)
             assert fin.report.outcome is not Outcome.OK, fin.report.reason
             moved.append(m)
     assert max(moved) <= 5e-6, [round(m * 1e6) for m in moved]

@@ -153,7 +153,17 @@ class CheckConfig:
     systematic_uncertainty_m: float = 1.5e-4
     """Model-error floor of the 95 % interval (valve table, thermal model), m."""
     valid_for_periods: float = 20.0
-    """Valve command deadline in sample periods."""
+    """Valve command deadline in sample periods (within ``valid_for_max_s``)."""
+    valid_for_max_s: float = 20e-3
+    """The deadline is never longer than this (but at least two sample periods), s.
+
+    It bounds the delay a command can have and still drive the valves: 20 ms at 1 kHz, and
+    not 100 ms at 200 Hz. A shorter bound (8 ms, inside the full-gain force loop's delay
+    margin of ≈ 10 ms) stops the slides of checks answered 12-17 ms late from the first
+    sample (``tests/service/test_behind_from_start.py``), but it was not kept: under a
+    random delay of up to 15 ms on every message the commands past 8 ms are dropped where
+    the service cannot see it, and the force left its margin (129 N of 119) where 20 ms
+    ends on the validity gate at ≤ 50 N (``docs/performance.md``)."""
     differentiator: Literal["levant", "linear"] = "levant"
     """The paper's sliding-mode differentiator, or a linear second-order one."""
     differentiator_margin: float = 3.0

@@ -159,7 +159,10 @@ class StandstillCheck:
         its lateness, recent peaks kept); the force guard looks this far ahead."""
         self.consistency: FlowConsistency | None = flow_consistency(params, config)
         """The flow-consistency guard (:class:`~.guards.FlowConsistency`), when enabled."""
-        self._valid_for = config.valid_for_periods / params.sample_rate_hz
+        period = 1.0 / params.sample_rate_hz
+        self._valid_for = max(
+            min(config.valid_for_periods * period, config.valid_for_max_s), 2.0 * period
+        )
         ex = config.excitation
         fs = params.sample_rate_hz
         dt = 1.0 / fs
