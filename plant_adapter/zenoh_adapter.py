@@ -344,7 +344,7 @@ class _CheckStats:
     missed: int = 0
     received: int = 0
     late_seen: int = 0  # the core's late_ticks of this check at the last look
-    plant_late: int = 0  # of them, the plant's own (:meth:`ZenohPlantAdapter._late_tick`)
+    plant_late: int = 0  # of them, the plant's own (:meth:`PlantAdapter._late_tick`)
 
 
 class _Served:
