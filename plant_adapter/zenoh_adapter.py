@@ -826,13 +826,13 @@ class PlantAdapter:
         epoch = self._epoch
         clock = self.clock
         inbox = self._inbox
-        cmds: list[tuple[float, _Served, Valves]] = []
+        cmds: list[tuple[float, float, _Served, Valves]] = []  # (arrival, drained, ...)
         sub = self._valves_sub
         if sub is not None:
             a, b = self._valves_key
             by_aid = self._by_aid
             while (smp := sub.try_recv()) is not None:
-                arrival = clock()
+                drained = clock()
                 key = str(smp.key_expr)
                 s = by_aid.get(key[a:b])
                 if s is None:
@@ -842,12 +842,10 @@ class PlantAdapter:
                 if v is None and (v := self._decode_valves(s, key, raw)) is None:
                     continue
                 i = v[1] % _RING
-                if s.arr_seq[i] == v[1] and s.arr_wall[i] < arrival:
-                    # its arrival, as the measure_latency callback took it: a loop of ours
-                    # that stalled does not delay a command that came in time
-                    cmds.append((s.arr_wall[i], s, v))
-                else:
-                    cmds.append((arrival, s, v))
+                # its arrival as the measure_latency callback took it, if it did: a loop of
+                # ours that stalled does not delay a command that came in time
+                arrival = s.arr_wall[i] if s.arr_seq[i] == v[1] else drained
+                cmds.append((min(arrival, drained), drained, s, v))
         others: list[tuple[_Served, Inbound]] = []
         while not inbox.empty():
             others.append(inbox.get_nowait())
@@ -859,7 +857,7 @@ class PlantAdapter:
             for j in touched:  # their cores take everything, commands waiting from before first
                 for waiting in commands.pop(j, ()):
                     self._submit(j, waiting)
-            for arrival, s, v in cmds:
+            for arrival, drained, s, v in cmds:
                 t, seq, u_p, u_n, vf = v
                 s.received["valves"] += 1
                 s.last_vf = vf
@@ -880,7 +878,7 @@ class PlantAdapter:
                     st.received += 1
                     i = seq % _RING
                     if s.pub_seq[i] == seq:
-                        st.drain_latencies.append(arrival - s.pub_wall[i])
+                        st.drain_latencies.append(drained - s.pub_wall[i])
                     if at > dl:
                         st.missed += 1
                 j = s.index

@@ -4,6 +4,8 @@ A late tick (no unexpired command drove the valves) after the simulator's loop s
 comes from its catch-up, a run of samples published at once that no service could have
 answered in time; a late tick while the plant keeps time is the service's. The adapter's
 stats say which (``late_ticks_plant_behind``, what ``bench.fleet`` prints in brackets).
+And with ``measure_latency`` a command applies from its arrival, not from when a stalled
+loop of the adapter took it.
 Here a responder answers every sample 3 ms after it came (within the 5 ms the adapter
 grants a service): on actuator ``a`` the plant's clock jumps 100 ms (its loop stalled),
 on ``b`` the responder is silent for 60 ms.
@@ -109,3 +111,66 @@ def test_the_adapter_charges_its_own_lag_and_not_the_service_silence() -> None:
     # 60 ms without a command, the plant on time: ≈ 40 ticks past the deadline, the
     # service's (a stall of this host's own may excuse a few)
     assert silent["late_ticks"] - silent["late_ticks_plant_behind"] >= 25, silent
+
+
+class _Sample:
+    """What the adapter reads of a Zenoh sample: its key and payload."""
+
+    def __init__(self, key: str, raw: bytes) -> None:
+        self.key_expr = key
+        self._raw = raw
+
+    @property
+    def payload(self) -> _Sample:
+        return self
+
+    def to_bytes(self) -> bytes:
+        return self._raw
+
+
+class _Fifo:
+    def __init__(self, items: list[_Sample]) -> None:
+        self.items = items
+
+    def try_recv(self) -> _Sample | None:
+        return self.items.pop(0) if self.items else None
+
+
+@pytest.mark.parametrize("stamped", [True, False])
+def test_a_command_applies_from_its_arrival_not_from_a_stalled_loop(stamped: bool) -> None:
+    """With ``measure_latency`` the adapter applies a command from the arrival Zenoh's
+    callback stamped: a command that came 1 ms after its sample, taken by a loop that
+    stalled 30 ms meanwhile, is in time (its deadline is 20 ms); without the stamp it would
+    read as 30 ms late and be dropped."""
+    wall = [100.0]
+    settings = AdapterSettings(
+        actuators=(ActuatorSpec(aid="a", y0_m=0.0, seed=1),), measure_latency=True
+    )
+    with zenoh.open(peer_config()) as ses:
+        adapter = PlantAdapter(ses, settings, clock=lambda: wall[0]).open()
+        try:
+            s = adapter._by_aid["a"]
+            st = s.current = s.stats_for("c")
+            adapter._epoch = 0.0  # plant time = wall time, on schedule
+            s.last_t = s.last_wall = 100.0  # sample 41 published at 100.0
+            s.pub_seq[41], s.pub_wall[41] = 41, 100.0
+            cmd = _Sample(
+                "plant/a/valves",
+                b'{"t":100.0,"seq":41,"u_p":5.0,"u_n":5.0,"valid_for_s":0.02}',
+            )
+            wall[0] = 100.001
+            if stamped:
+                adapter._on_arrival()(cmd)  # type: ignore[arg-type]
+            wall[0] = 100.031  # the loop stalled; it takes the command now
+            adapter._valves_sub = _Fifo([cmd])
+            adapter._drain()
+            (at, deadline, *_), = adapter._commands[s.index]
+        finally:
+            adapter.close()
+    assert deadline == pytest.approx(100.02)
+    assert st.drain_latencies == [pytest.approx(0.031)]  # when the loop took it
+    if stamped:
+        assert at == pytest.approx(100.001) and st.missed == 0
+        assert st.latencies == [pytest.approx(0.001)]
+    else:
+        assert at == pytest.approx(100.031) and st.missed == 1
