@@ -76,7 +76,14 @@ from service.protocol import (
 from service.protocol.handles import undeclare
 from service.protocol.keys import PlantKeys, validate_aid
 
-from .sim.adapter_core import Event, LinkSettings, SimActuator, WindowPolicy, initial_state
+from .sim.adapter_core import (
+    CheckAccount,
+    Event,
+    LinkSettings,
+    SimActuator,
+    WindowPolicy,
+    initial_state,
+)
 from .sim.characterise import describe
 from .sim.config import PlantConfig, SensorConfig, reference_bench
 from .sim.fleet import PlantFleet
@@ -952,18 +959,20 @@ class PlantAdapter:
             put(f'{head}{seq},"p_p":{p_p!r},"p_n":{p_n!r}}}')
         if (acc := s.core.account) is not None and (st := s.current) is not None:
             if acc.late_ticks != st.late_seen:
-                self._late_tick(s, st, acc.late_ticks, seq, wall)
+                self._late_tick(s, st, acc, seq, wall)
 
     @staticmethod
-    def _late_tick(s: _Served, st: _CheckStats, late: int, seq: int, wall: float) -> None:
+    def _late_tick(
+        s: _Served, st: _CheckStats, acc: CheckAccount, seq: int, wall: float
+    ) -> None:
         """The core counted sample ``seq`` late (no unexpired command drove the valves):
         the plant's own if the service had less than :data:`ANSWER_BUDGET_S` to answer
         the oldest sample whose command could still have covered it (published at
         ``seq − valid_for_s / period``) — the simulator catching up after its own stall,
         publishing a run of samples at once; a real plant's time does not stall."""
-        if st.check_id != getattr(s.core.account, "check_id", None):
+        if st.check_id != acc.check_id:
             return
-        st.late_seen = late
+        st.late_seen = acc.late_ticks
         k = seq - int(s.last_vf / s.period + 1e-9)
         i = k % _RING
         if k >= 0 and s.pub_seq[i] == k and wall - s.pub_wall[i] < ANSWER_BUDGET_S:
@@ -1120,7 +1129,7 @@ class PlantAdapter:
                     put(f'{h}{seq},"p_p":{p_p!r},"p_n":{p_n!r}}}')
                 if (acc := core.account) is not None and (st := s.current) is not None:
                     if acc.late_ticks != st.late_seen:
-                        self._late_tick(s, st, acc.late_ticks, seq, wall)
+                        self._late_tick(s, st, acc, seq, wall)
                 y = core.position_tick(t_next)
                 if y is not None:
                     s.pubs["position"].put(f'{{"t":{t_rep}{s.position_head}{y!r}}}')

@@ -47,6 +47,15 @@ def _moved(mp: object, yf: float, lag: float) -> tuple[float, SlotFinished, floa
     return abs(link.true_y - y0), fin, y0
 
 
+def _nine(lag: float) -> list[tuple[float, SlotFinished, float]]:
+    """:func:`_moved` for the nine seeded checks: three families, ±0.8 and 0 of the half
+    stroke."""
+    rng = np.random.default_rng(3)
+    plants = [_draw(f, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
+              for f in ("reference", "c63", "c80")]  # fmt: skip
+    return [_moved(mp, yf, lag) for mp in plants for yf in (-0.8, 0.0, 0.8)]
+
+
 _SLIDES = pytest.mark.xfail(
     strict=True, reason="issue 8: a loop behind from its start reads on time"
 )
@@ -58,18 +67,13 @@ _SLIDES = pytest.mark.xfail(
 def test_a_loop_behind_from_its_start_never_moves_the_piston(lag_s: float) -> None:
     """Never ok and wrong (an ok check is within twice its interval of the truth), and
     the piston stays (at 6 ms the loop keeps its margin; at 12 and 17 ms it does not)."""
-    rng = np.random.default_rng(3)
-    plants = [_draw(f, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
-              for f in ("reference", "c63", "c80")]  # fmt: skip
-    moved = []
-    for mp in plants:
-        for yf in (-0.8, 0.0, 0.8):
-            m, fin, y0 = _moved(mp, yf, lag_s)
-            rep = fin.report
-            if rep.outcome is Outcome.OK:  # never ok and wrong
-                assert rep.y_hat_m is not None and rep.uncertainty_m is not None
-                assert abs(rep.y_hat_m - y0) <= 2.0 * rep.uncertainty_m, (rep.y_hat_m, y0)
-            moved.append(m)
+    checks = _nine(lag_s)
+    for _, fin, y0 in checks:
+        rep = fin.report
+        if rep.outcome is Outcome.OK:  # never ok and wrong
+            assert rep.y_hat_m is not None and rep.uncertainty_m is not None
+            assert abs(rep.y_hat_m - y0) <= 2.0 * rep.uncertainty_m, (rep.y_hat_m, y0)
+    moved = [m for m, _, _ in checks]
     assert max(moved) <= 5e-6, [round(m * 1e6) for m in moved]
 
 
@@ -80,13 +84,8 @@ def test_a_loop_behind_by_the_deadline_itself_never_moves_the_piston() -> None:
     back; no piston moves. (Before the adapter's rule, each was applied and expired at
     once to a leaking closed centre, and 6 of these 9 pistons slid 0.8–6.6 mm in the
     baseline.)"""
-    rng = np.random.default_rng(3)
-    plants = [_draw(f, int(rng.integers(1 << 30)), sensors__position_kind="absolute")
-              for f in ("reference", "c63", "c80")]  # fmt: skip
-    moved = []
-    for mp in plants:
-        for yf in (-0.8, 0.0, 0.8):
-            m, fin, _ = _moved(mp, yf, 0.020)
-            assert fin.report.outcome is not Outcome.OK, fin.report.reason
-            moved.append(m)
+    checks = _nine(0.020)
+    for _, fin, _ in checks:
+        assert fin.report.outcome is not Outcome.OK, fin.report.reason
+    moved = [m for m, _, _ in checks]
     assert max(moved) <= 5e-6, [round(m * 1e6) for m in moved]

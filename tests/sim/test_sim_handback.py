@@ -10,6 +10,7 @@ window-start value F0 (``static_friction_min_n − |F0 + load_n|``).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pytest
@@ -220,18 +221,25 @@ def _cmd(t: float, seq: int) -> ValveCommand:
     return ValveCommand(t=t, seq=seq, u_p=4.9, u_n=4.9, valid_for_s=0.02)
 
 
+def _samples(core: SimActuator, n: int) -> Iterator[PressureSample]:
+    """The core's pressure samples until ``n`` are out (the plant integrated between them:
+    whatever the caller submits on one takes effect from there)."""
+    k = 0
+    while k < n:
+        core.advance_to(core.next_due())
+        for ev in core.emit_due():
+            if isinstance(ev, PressureSample):
+                k += 1
+                yield ev
+
+
 def test_late_ticks_count_the_samples_without_an_unexpired_command() -> None:
     core = SimActuator(reference_bench(), settings=LinkSettings(grant_delay_s=0.0))
     core.request_window("c", 10.0)
     gap = range(300, 341)  # no command answers these 41 samples
-    n = 0
-    while n < 600:
-        core.advance_to(core.next_due())
-        for ev in core.emit_due():
-            if isinstance(ev, PressureSample):
-                n += 1
-                if ev.seq not in gap:
-                    core.submit(_cmd(ev.t, ev.seq), ev.t + 4e-4)
+    for ev in _samples(core, 600):
+        if ev.seq not in gap:
+            core.submit(_cmd(ev.t, ev.seq), ev.t + 4e-4)
     core.release("done")
     acc = core.accounts["c"]
     # the command of sample 299 expires at sample 319; samples 319..340 and 341 (whose
@@ -264,17 +272,12 @@ def test_a_command_that_comes_as_it_expires_does_not_preempt_the_hold() -> None:
     core = SimActuator(reference_bench(), settings=LinkSettings(grant_delay_s=0.0))
     core.request_window("c", 10.0)
     modes: list[Mode] = []
-    n = 0
-    while n < 400:
-        core.advance_to(core.next_due())
-        for ev in core.emit_due():
-            if isinstance(ev, PressureSample):
-                n += 1
-                if ev.seq < 100:  # on time, then a gap: the deadline hold from sample 119
-                    core.submit(_cmd(ev.t, ev.seq), ev.t + 4e-4)
-                elif ev.seq >= 150:  # each arrives 0.5 ms before it expires
-                    core.submit(_cmd(ev.t, ev.seq), ev.t + 0.02 - 5e-4)
-                modes.append(core.controller.mode)
+    for ev in _samples(core, 400):
+        if ev.seq < 100:  # on time, then a gap: the deadline hold from sample 119
+            core.submit(_cmd(ev.t, ev.seq), ev.t + 4e-4)
+        elif ev.seq >= 150:  # each arrives 0.5 ms before it expires
+            core.submit(_cmd(ev.t, ev.seq), ev.t + 0.02 - 5e-4)
+        modes.append(core.controller.mode)
     assert core.counters["holds"] == 1 and core.counters["expired"] == 1
     assert core.counters["late"] == 400 - 150 - 20  # the last 20 arrive after the loop
     assert core.counters["commands"] == 100
